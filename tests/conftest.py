@@ -1,0 +1,30 @@
+"""Shared test fixtures: the ``../shared`` folder (override with UQ4R_SHARED)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_path() -> Path:
+    """The shared data folder: $UQ4R_SHARED, else ../shared beside the repository."""
+    return Path(os.environ.get("UQ4R_SHARED", REPO.parent / "shared")).resolve()
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    """Path of ../shared; skips the test with a clear reason when it is absent."""
+    p = shared_path()
+    if not p.is_dir():
+        pytest.skip(f"shared data folder not found at {p} (set UQ4R_SHARED to its location)")
+    return p
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_threads():
+    torch.manual_seed(0)
+    yield

@@ -1,0 +1,207 @@
+"""One flat registry per extension point, plus plugin discovery.
+
+A component registers by name with a decorator and is built from a config node
+``{name: <registered name>, **kwargs}``. Typos fail early: an unknown name lists the
+registered names and the closest match, an unknown kwarg lists the accepted arguments.
+"""
+from __future__ import annotations
+
+import difflib
+import fnmatch
+import importlib
+import inspect
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping
+
+__all__ = [
+    "Registry",
+    "RegistryEntry",
+    "BACKBONES",
+    "DECODERS",
+    "HEADS",
+    "FLOW_PARAMS",
+    "LOSSES",
+    "DATASETS",
+    "METRICS",
+    "ALL_REGISTRIES",
+    "import_modules",
+    "load_entry_point_plugins",
+]
+
+
+@dataclass
+class RegistryEntry:
+    """A registered component: the constructor and its smallest test config."""
+
+    name: str
+    obj: Callable[..., Any]
+    test_config: dict[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+
+class Registry:
+    """Name -> constructor map with decorator registration and checked ``build``."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self._entries: dict[str, RegistryEntry] = {}
+
+    # -- registration -------------------------------------------------------------
+    def register(
+        self,
+        name: str | None = None,
+        *,
+        test_config: Mapping[str, Any] | None = None,
+        override: bool = False,
+    ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+        """Decorator: register a class or factory under ``name`` (default: its __name__).
+
+        ``test_config`` holds the kwargs of the smallest instance that the generic
+        conformance tests build and run.
+        """
+
+        def deco(obj: Callable[..., Any]) -> Callable[..., Any]:
+            key = name or obj.__name__
+            if key in self._entries and not override and self._entries[key].obj is not obj:
+                raise KeyError(f"{self.kind} '{key}' is already registered (by {self._entries[key].obj!r})")
+            doc = (inspect.getdoc(obj) or "").strip().splitlines()
+            self._entries[key] = RegistryEntry(key, obj, dict(test_config or {}), doc[0] if doc else "")
+            return obj
+
+        return deco
+
+    # -- lookup -------------------------------------------------------------------
+    def __contains__(self, name: str) -> bool:
+        return name in self._entries
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __iter__(self):
+        return iter(sorted(self._entries))
+
+    def list(self, pattern: str = "*") -> list[str]:
+        """Registered names matching a glob ``pattern``, sorted."""
+        return sorted(n for n in self._entries if fnmatch.fnmatch(n, pattern))
+
+    def entry(self, name: str) -> RegistryEntry:
+        """The entry for ``name``; unknown names raise KeyError with the closest match."""
+        if name not in self._entries:
+            close = difflib.get_close_matches(str(name), list(self._entries), n=1, cutoff=0.0)
+            hint = f" Did you mean '{close[0]}'?" if close else ""
+            raise KeyError(
+                f"Unknown {self.kind} '{name}'.{hint} Registered {self.kind} names: {self.list()}"
+            )
+        return self._entries[name]
+
+    def get(self, name: str) -> Callable[..., Any]:
+        """The constructor registered as ``name``."""
+        return self.entry(name).obj
+
+    def test_config(self, name: str) -> dict[str, Any]:
+        """A copy of the smallest test config of ``name`` (including ``name``)."""
+        return {"name": name, **self.entry(name).test_config}
+
+    def accepted_kwargs(self, name: str) -> list[str] | None:
+        """Keyword arguments the constructor accepts; None when it takes ``**kwargs``."""
+        fn = self.get(name)
+        sig = inspect.signature(fn)
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
+            return None
+        return [
+            p.name
+            for p in sig.parameters.values()
+            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+            and p.name != "self"
+        ]
+
+    def check_kwargs(self, name: str, kwargs: Iterable[str]) -> None:
+        """Raise TypeError naming the component when a kwarg is not accepted."""
+        accepted = self.accepted_kwargs(name)
+        if accepted is None:
+            return
+        bad = [k for k in kwargs if k not in accepted]
+        if bad:
+            hints = []
+            for k in bad:
+                close = difflib.get_close_matches(k, accepted, n=1)
+                hints.append(f"'{k}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+            raise TypeError(
+                f"{self.kind} '{name}' got unknown argument(s) {', '.join(hints)}; "
+                f"accepted arguments: {accepted}"
+            )
+
+    def build(self, cfg: Mapping[str, Any] | str, **extra: Any) -> Any:
+        """Build from ``{name: ..., **kwargs}`` (or a bare name); ``extra`` fills in kwargs."""
+        if isinstance(cfg, str):
+            cfg = {"name": cfg}
+        cfg = _to_plain(cfg)
+        if not isinstance(cfg, dict) or "name" not in cfg:
+            raise KeyError(f"A {self.kind} config needs a 'name' key, got {cfg!r}")
+        cfg = dict(cfg)
+        name = cfg.pop("name")
+        kwargs = {**extra, **cfg}
+        self.entry(name)
+        self.check_kwargs(name, kwargs)
+        return self.get(name)(**kwargs)
+
+    def __repr__(self) -> str:
+        return f"Registry({self.kind!r}, {self.list()})"
+
+
+def _to_plain(cfg: Any) -> Any:
+    """OmegaConf containers -> plain dict/list, anything else unchanged."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(cfg, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover - omegaconf is a dependency
+        pass
+    return cfg
+
+
+BACKBONES = Registry("backbone")
+DECODERS = Registry("decoder")
+HEADS = Registry("head")
+FLOW_PARAMS = Registry("flow_param")
+LOSSES = Registry("loss")
+DATASETS = Registry("dataset")
+METRICS = Registry("metric")
+
+ALL_REGISTRIES: dict[str, Registry] = {
+    "backbones": BACKBONES,
+    "decoders": DECODERS,
+    "heads": HEADS,
+    "flow_params": FLOW_PARAMS,
+    "losses": LOSSES,
+    "datasets": DATASETS,
+    "metrics": METRICS,
+}
+
+
+def import_modules(modules: Iterable[str]) -> None:
+    """Import third-party modules (YAML ``imports:``) so their decorators register."""
+    for mod in modules:
+        try:
+            importlib.import_module(mod)
+        except ImportError as err:
+            raise ImportError(f"Could not import plugin module '{mod}' listed in 'imports': {err}") from err
+
+
+_ENTRY_POINTS_LOADED = False
+
+
+def load_entry_point_plugins(group: str = "uq4r.plugins") -> list[str]:
+    """Import every module advertised in the ``uq4r.plugins`` entry-point group (once)."""
+    global _ENTRY_POINTS_LOADED
+    if _ENTRY_POINTS_LOADED:
+        return []
+    _ENTRY_POINTS_LOADED = True
+    from importlib.metadata import entry_points
+
+    loaded = []
+    for ep in entry_points(group=group):
+        ep.load()
+        loaded.append(ep.name)
+    return loaded
