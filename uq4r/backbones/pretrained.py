@@ -1,0 +1,148 @@
+"""Pretrained-weight metadata and strict, all-or-nothing checkpoint loading from local files.
+
+Nothing here downloads: a user passes the path of a checkpoint they obtained themselves.
+Each backbone family registers its published checkpoints as ``PretrainedCfg`` entries
+(architecture arguments stay in the constructors) and a ``filter_fn`` that maps the
+published key layout onto our module's keys.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "PretrainedCfg",
+    "PRETRAINED",
+    "register_pretrained",
+    "read_state_dict",
+    "strip_prefix",
+    "check_state_dict",
+    "load_pretrained",
+    "CheckpointError",
+]
+
+StateDict = dict[str, Tensor]
+
+
+class CheckpointError(KeyError):
+    """A checkpoint does not match the module it is loaded into (names the keys)."""
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0]) if self.args else ""
+
+
+@dataclass(frozen=True)
+class PretrainedCfg:
+    """Metadata of one published checkpoint (kept apart from architecture arguments)."""
+
+    name: str
+    family: str
+    architecture: str
+    licence: str
+    source: str
+    input_size: tuple[int, int, int] = (3, 518, 518)
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    notes: str = ""
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+PRETRAINED: dict[str, PretrainedCfg] = {}
+
+
+def register_pretrained(cfg: PretrainedCfg) -> PretrainedCfg:
+    """Add a pretrained entry to the table (name must be unique)."""
+    if cfg.name in PRETRAINED and PRETRAINED[cfg.name] != cfg:
+        raise KeyError(f"pretrained entry '{cfg.name}' already registered")
+    PRETRAINED[cfg.name] = cfg
+    return cfg
+
+
+def read_state_dict(path: str | os.PathLike) -> StateDict:
+    """Read a ``.safetensors``, ``.pt`` or ``.pth`` file into a flat {key: tensor} dict.
+
+    Torch files may nest the weights under ``state_dict`` / ``model`` / ``module``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file not found: {path}")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            sd = load_file(str(path))
+        elif suffix in (".pt", ".pth", ".bin", ".ckpt"):
+            sd = torch.load(str(path), map_location="cpu", weights_only=True)
+        else:
+            raise ValueError(f"unsupported checkpoint format '{suffix}' for {path} (use .safetensors, .pt or .pth)")
+    except (ValueError, FileNotFoundError):
+        raise
+    except Exception as err:  # truncated / corrupt files surface as many exception types
+        raise ValueError(f"could not read checkpoint {path}: it is truncated or corrupt ({type(err).__name__}: {err})") from err
+    for key in ("state_dict", "model", "module"):
+        if isinstance(sd, Mapping) and key in sd and isinstance(sd[key], Mapping) and not isinstance(sd[key], Tensor):
+            sd = sd[key]
+            break
+    if not isinstance(sd, Mapping):
+        raise ValueError(f"checkpoint {path} does not hold a state dict (got {type(sd).__name__})")
+    bad = [k for k, v in sd.items() if not isinstance(v, Tensor)]
+    if bad:
+        raise ValueError(f"checkpoint {path} holds non-tensor entries: {bad[:5]}")
+    return dict(sd)
+
+
+def strip_prefix(sd: Mapping[str, Tensor], prefix: str, keep_others: bool = False) -> StateDict:
+    """Keys starting with ``prefix`` with it removed (others dropped unless ``keep_others``)."""
+    out: StateDict = {}
+    for k, v in sd.items():
+        if k.startswith(prefix):
+            out[k[len(prefix):]] = v
+        elif keep_others:
+            out[k] = v
+    return out
+
+
+def check_state_dict(module: nn.Module, sd: Mapping[str, Tensor], source: str = "checkpoint") -> None:
+    """Raise CheckpointError naming missing, unexpected and wrong-shape keys (no partial load)."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(sd))
+    unexpected = sorted(set(sd) - set(own))
+    wrong = sorted(k for k in set(own) & set(sd) if tuple(own[k].shape) != tuple(sd[k].shape))
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"missing keys ({len(missing)}): {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+        if unexpected:
+            parts.append(f"unexpected keys ({len(unexpected)}): {unexpected[:10]}{' ...' if len(unexpected) > 10 else ''}")
+        if wrong:
+            desc = [f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}" for k in wrong[:10]]
+            parts.append(f"wrong shapes ({len(wrong)}): {desc}")
+        raise CheckpointError(f"{source} does not match {type(module).__name__}: " + "; ".join(parts))
+
+
+def load_pretrained(
+    module: nn.Module,
+    path: str | os.PathLike | Mapping[str, Tensor],
+    filter_fn: Callable[[StateDict], StateDict] | None = None,
+) -> nn.Module:
+    """Strictly load a local checkpoint (path or state dict) into ``module``; all or nothing.
+
+    ``filter_fn`` maps the published key layout to ours (default: the module's own
+    ``checkpoint_filter_fn`` if it defines one). Missing, unexpected or wrong-shape keys
+    raise CheckpointError before any parameter is touched.
+    """
+    source = str(path) if not isinstance(path, Mapping) else "state dict"
+    sd = read_state_dict(path) if not isinstance(path, Mapping) else dict(path)
+    if filter_fn is None:
+        filter_fn = getattr(module, "checkpoint_filter_fn", None)
+    if filter_fn is not None:
+        sd = filter_fn(sd)
+    check_state_dict(module, sd, source)
+    module.load_state_dict(sd, strict=True)
+    return module
