@@ -1,0 +1,706 @@
+"""DA3-style multi-view ViT backbone (Depth Anything 3's DINOv2 encoder), timm-style family file.
+
+Architecture (checked tensor for tensor against ByteDance-Seed/Depth-Anything-3 @ 2c21ea8 =
+PyPI ``depth-anything-3`` 0.1.1, see ``tests/test_backbones_da3.py``):
+
+* 14 px conv patch embedding, a cls token and a learned absolute position embedding on a
+  square grid (``img_size // patch_size``), resampled to the input grid bicubically with
+  DINOv2's 0.1 offset (scale factor ``(h + 0.1) / M``) and no antialias;
+* pre-norm blocks (LayerNorm eps 1e-6, LayerScale, MLP-GELU or fused SwiGLU FFN);
+* blocks ``i < alt_start`` attend within each view; from ``alt_start`` on, odd blocks attend
+  jointly over all views of a clip and even blocks within a view;
+* at block ``alt_start`` token 0 (cls) is replaced by a learned camera token: index 0 for
+  the reference view, index 1 for all others;
+* from ``qknorm_start`` / ``rope_start`` on, attention uses per-head LayerNorm on q and k
+  (eps 1e-5) and 2D RoPE (rotate-half, first half of each head by row, second by column).
+  Per-view blocks place patches at (row + 1, col + 1); joint blocks put every patch at
+  (1, 1), i.e. no spatial position across views; token 0 always sits at (0, 0);
+* output layer ``i`` = concat(latest per-view block output (no norm), block ``i`` output
+  through the final LayerNorm (eps 1e-5)); token 0 is dropped from the features and kept,
+  un-normed, as that layer's camera token.
+
+Reference view: the paper (UniQuery4R) fixes view 0, so ``ref_view_strategy="first"`` is the
+default. DA3's automatic selection (``"saddle_balanced"``, also ``"middle"``,
+``"saddle_sim_range"``) is an option: the views are reordered so the chosen one comes first
+before block ``alt_start - 1`` (chosen from the cls tokens entering that block), and every
+output is put back in the caller's view order. As in DA3, selection only runs for clips of
+at least 3 views (``ref_select_min_views``).
+
+Checkpoints: DA3 releases prefix keys with ``model.``; the encoder sits under
+``model.backbone.pretrained.``. ``checkpoint_filter_fn`` maps that layout (and DA3's legacy
+``module.`` / ``.net.`` / ``camera_token_extra`` spellings) to ours; everything else in the
+file (heads, camera encoder/decoder) is dropped. Nothing is downloaded.
+"""
+from __future__ import annotations
+
+import difflib
+import inspect
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from timm.layers import DropPath, LayerScale, Mlp, PatchEmbed
+from torch import Tensor, nn
+
+from uq4r.backbones.base import Backbone, BackboneOutput, check_images
+from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained
+from uq4r.registry import BACKBONES
+
+__all__ = [
+    "DA3Tokens",
+    "DA3SwiGLU",
+    "DA3Attention",
+    "DA3Block",
+    "DA3ViT",
+    "DA3_CONFIGS",
+    "REF_VIEW_STRATEGIES",
+    "select_reference_view",
+    "reference_view_order",
+    "rope_2d_tables",
+    "apply_rope_2d",
+    "checkpoint_filter_fn",
+    "config_from_reference",
+    "run_fixture",
+    "da3_vit",
+    "da3_giant",
+    "da3_large",
+    "da3_base",
+    "da3_small",
+    "da3_tiny",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+REF_VIEW_STRATEGIES = ("first", "middle", "saddle_balanced", "saddle_sim_range")
+
+
+# ----------------------------------------------------------------------------- outputs
+@dataclass
+class DA3Tokens:
+    """Raw encoder outputs: ``feats`` 4 x (B, T, N, C_out), ``cameras`` 4 x (B, T, C_out), ``ref_view`` (B,)."""
+
+    feats: list[Tensor]
+    cameras: list[Tensor]
+    ref_view: Tensor
+
+
+# ----------------------------------------------------------------------------- rope
+def rope_2d_tables(
+    pos: Tensor, head_dim: int, base: float = 100.0, dtype: torch.dtype = torch.float32
+) -> tuple[Tensor, Tensor]:
+    """cos/sin tables (L, head_dim) for integer positions ``pos`` (L, 2) = (row, col).
+
+    The first half of each head is rotated by the row, the second by the column; within a
+    half, channel j and j + head_dim/4 form a rotation pair (rotate-half convention). The
+    sign of the rotation is folded into ``sin`` so that ``apply_rope_2d`` needs one flip.
+    """
+    if pos.ndim != 2 or pos.shape[-1] != 2:
+        raise ValueError(f"pos must be (L, 2), got {tuple(pos.shape)}")
+    if head_dim % 4:
+        raise ValueError(f"2D RoPE needs head_dim divisible by 4, got {head_dim}")
+    half = head_dim // 2
+    # Same float32 recipe as DA3 so the angles agree to the last bit.
+    exponents = torch.arange(0, half, 2, device=pos.device).float() / half
+    inv_freq = 1.0 / (base**exponents)  # (head_dim/4,)
+    ang = pos.float()[:, :, None] * inv_freq  # (L, 2, head_dim/4)
+    ang = torch.cat((ang, ang), dim=-1)  # (L, 2, head_dim/2)
+    cos = ang.cos()
+    sign = torch.ones(2, half, device=pos.device)
+    sign[:, : half // 2] = -1.0
+    sin = ang.sin() * sign
+    return cos.flatten(1).to(dtype), sin.flatten(1).to(dtype)
+
+
+def apply_rope_2d(t: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate ``t`` (..., L, head_dim) by tables ``cos``/``sin`` (L, head_dim) from ``rope_2d_tables``."""
+    if t.shape[-2:] != cos.shape or cos.shape != sin.shape:
+        raise ValueError(f"rope tables {tuple(cos.shape)} do not match tokens {tuple(t.shape)}")
+    hd = t.shape[-1]
+    # Swapping the two quarters of each half (the sign lives in ``sin``) is rotate-half.
+    swapped = t.unflatten(-1, (2, 2, hd // 4)).flip(-2).flatten(-3)
+    return torch.addcmul(t * cos, swapped, sin)
+
+
+# ----------------------------------------------------------------------------- layers
+class DA3SwiGLU(nn.Module):
+    """Fused SwiGLU FFN (DINOv2 ``SwiGLUFFNFused`` layout: ``w12`` packs value|gate, ``w3`` projects back)."""
+
+    def __init__(self, in_features: int, hidden_features: int, bias: bool = True) -> None:
+        super().__init__()
+        # DINOv2 keeps the parameter count of a 4x MLP: 2/3 of the hidden width, rounded up to 8.
+        hidden = (int(hidden_features * 2 / 3) + 7) // 8 * 8
+        self.hidden_features = hidden
+        self.w12 = nn.Linear(in_features, 2 * hidden, bias=bias)
+        self.w3 = nn.Linear(hidden, in_features, bias=bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(..., C) -> (..., C)."""
+        x1, x2 = self.w12(x).chunk(2, dim=-1)
+        return self.w3(F.silu(x1) * x2)
+
+
+class DA3Attention(nn.Module):
+    """Multi-head self-attention with optional per-head qk LayerNorm and 2D RoPE (SDPA kernel)."""
+
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        qkv_bias: bool = True,
+        proj_bias: bool = True,
+        qk_norm: bool = False,
+        qk_norm_eps: float = 1e-5,
+        use_rope: bool = False,
+    ) -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"embed_dim {dim} is not divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.use_rope = use_rope
+        self.qkv = nn.Linear(dim, 3 * dim, bias=qkv_bias)
+        self.q_norm = nn.LayerNorm(self.head_dim, eps=qk_norm_eps) if qk_norm else nn.Identity()
+        self.k_norm = nn.LayerNorm(self.head_dim, eps=qk_norm_eps) if qk_norm else nn.Identity()
+        self.proj = nn.Linear(dim, dim, bias=proj_bias)
+
+    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """x (B, L, C), rope tables 2 x (L, head_dim) or None -> (B, L, C)."""
+        B, L, C = x.shape
+        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if self.use_rope and rope is not None:
+            q = apply_rope_2d(q, *rope)
+            k = apply_rope_2d(k, *rope)
+        x = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(x.transpose(1, 2).reshape(B, L, C))
+
+
+class DA3Block(nn.Module):
+    """Pre-norm transformer block: x + ls1(attn(norm1 x)), then x + ls2(ffn(norm2 x))."""
+
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        mlp_ratio: float = 4.0,
+        ffn_layer: str = "mlp",
+        qkv_bias: bool = True,
+        proj_bias: bool = True,
+        ffn_bias: bool = True,
+        init_values: float | None = 1.0,
+        drop_path: float = 0.0,
+        norm_eps: float = 1e-6,
+        qk_norm: bool = False,
+        qk_norm_eps: float = 1e-5,
+        use_rope: bool = False,
+    ) -> None:
+        super().__init__()
+        hidden = int(dim * mlp_ratio)
+        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
+        self.attn = DA3Attention(dim, num_heads, qkv_bias, proj_bias, qk_norm, qk_norm_eps, use_rope)
+        self.ls1 = LayerScale(dim, init_values=init_values) if init_values else nn.Identity()
+        self.drop_path1 = DropPath(drop_path) if drop_path > 0.0 else nn.Identity()
+        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
+        if ffn_layer == "mlp":
+            self.mlp = Mlp(dim, hidden, act_layer=nn.GELU, bias=ffn_bias)
+        elif ffn_layer == "swiglu":
+            self.mlp = DA3SwiGLU(dim, hidden, bias=ffn_bias)
+        else:
+            raise ValueError(f"ffn_layer must be 'mlp' or 'swiglu', got {ffn_layer!r}")
+        self.ls2 = LayerScale(dim, init_values=init_values) if init_values else nn.Identity()
+        self.drop_path2 = DropPath(drop_path) if drop_path > 0.0 else nn.Identity()
+
+    def _residual(self, x: Tensor, y: Tensor, ls: nn.Module, dp: nn.Module) -> Tensor:
+        gamma = getattr(ls, "gamma", None)
+        if isinstance(dp, nn.Identity) and gamma is not None:
+            # One fused pass for scale + residual instead of two.
+            return torch.addcmul(x, y, gamma)
+        return x + dp(ls(y))
+
+    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """x (B, L, C) -> (B, L, C)."""
+        x = self._residual(x, self.attn(self.norm1(x), rope), self.ls1, self.drop_path1)
+        return self._residual(x, self.mlp(self.norm2(x)), self.ls2, self.drop_path2)
+
+
+# ----------------------------------------------------------------------------- reference view
+def select_reference_view(tokens: Tensor, strategy: str = "saddle_balanced") -> Tensor:
+    """Reference view index (B,) chosen from the cls tokens ``tokens[:, :, 0]`` of (B, T, N, C).
+
+    ``first`` -> 0, ``middle`` -> T // 2; ``saddle_balanced`` picks the view whose mean
+    cosine similarity to the others, cls-token norm and normalized-token variance (each
+    min-max scaled over the views) are jointly closest to the middle of their ranges;
+    ``saddle_sim_range`` the view with the widest spread of similarities (DA3's rules).
+    """
+    if tokens.ndim != 4:
+        raise ValueError(f"tokens must be (B, T, N, C), got {tuple(tokens.shape)}")
+    if strategy not in REF_VIEW_STRATEGIES:
+        raise ValueError(f"unknown ref_view_strategy {strategy!r}; choose one of {REF_VIEW_STRATEGIES}")
+    B, T = tokens.shape[:2]
+    if T <= 1 or strategy == "first":
+        return torch.zeros(B, dtype=torch.long, device=tokens.device)
+    if strategy == "middle":
+        return torch.full((B,), T // 2, dtype=torch.long, device=tokens.device)
+    cls = tokens[:, :, 0]
+    norm = cls.norm(dim=-1)  # (B, T)
+    unit = cls / norm[..., None]
+    # The diagonal of a cosine matrix is 1; DA3 subtracts it rather than masking it.
+    sim = unit @ unit.transpose(1, 2) - torch.eye(T, device=tokens.device, dtype=cls.dtype)
+    if strategy == "saddle_sim_range":
+        return (sim.max(dim=-1).values - sim.min(dim=-1).values).argmax(dim=1)
+
+    def minmax(m: Tensor) -> Tensor:
+        lo, hi = m.min(dim=1, keepdim=True).values, m.max(dim=1, keepdim=True).values
+        return (m - lo) / (hi - lo + 1e-8)
+
+    score = sum((minmax(m) - 0.5).abs() for m in (sim.sum(-1) / (T - 1), norm, unit.var(dim=-1)))
+    return score.argmin(dim=1)
+
+
+def reference_view_order(ref: Tensor, num_views: int) -> Tensor:
+    """View permutation (B, T) that moves view ``ref`` (B,) first and keeps the others in order."""
+    if ref.ndim != 1:
+        raise ValueError(f"ref must be (B,), got {tuple(ref.shape)}")
+    ar = torch.arange(num_views, device=ref.device).expand(ref.shape[0], -1)
+    r = ref[:, None]
+    return torch.where(ar == 0, r, torch.where(ar <= r, ar - 1, ar))
+
+
+def _take_views(x: Tensor, order: Tensor) -> Tensor:
+    """x (B, T, ...) gathered along T by order (B, T)."""
+    return x[torch.arange(x.shape[0], device=x.device)[:, None], order]
+
+
+# ----------------------------------------------------------------------------- model
+class DA3ViT(Backbone):
+    """DA3 multi-view ViT: images (B, T, 3, H, W) in [0, 1] -> 4 layers (B, T, h, w, 2C) + camera (B, T, 2C).
+
+    ``qknorm_start`` / ``rope_start`` default to ``alt_start``; a value >= ``depth``
+    switches the feature off. ``rope_freq <= 0`` disables RoPE. See the module docstring
+    for the block pattern and the output definition.
+    """
+
+    def __init__(
+        self,
+        embed_dim: int = 48,
+        depth: int = 12,
+        num_heads: int = 3,
+        mlp_ratio: float = 4.0,
+        ffn_layer: str = "swiglu",
+        patch_size: int = 14,
+        img_size: int = 98,
+        out_layers: Sequence[int] = (5, 7, 9, 11),
+        alt_start: int = 3,
+        qknorm_start: int | None = None,
+        rope_start: int | None = None,
+        rope_freq: float = 100.0,
+        init_values: float | None = 1.0,
+        qkv_bias: bool = True,
+        proj_bias: bool = True,
+        ffn_bias: bool = True,
+        cat_token: bool = True,
+        ref_view_strategy: str = "first",
+        ref_select_min_views: int = 3,
+        interpolate_offset: float = 0.1,
+        interpolate_antialias: bool = False,
+        block_norm_eps: float = 1e-6,
+        final_norm_eps: float = 1e-5,
+        qk_norm_eps: float = 1e-5,
+        drop_path_rate: float = 0.0,
+    ) -> None:
+        super().__init__()
+        out_layers = tuple(int(i) for i in out_layers)
+        if len(out_layers) != 4:
+            raise ValueError(f"out_layers must name 4 blocks, got {out_layers}")
+        if list(out_layers) != sorted(set(out_layers)) or out_layers[0] < 0 or out_layers[-1] >= depth:
+            raise ValueError(f"out_layers must be increasing block indices in [0, {depth}), got {out_layers}")
+        if not 0 <= alt_start < depth:
+            raise ValueError(f"alt_start must be in [0, depth={depth}), got {alt_start}")
+        if ref_view_strategy not in REF_VIEW_STRATEGIES:
+            raise ValueError(f"unknown ref_view_strategy {ref_view_strategy!r}; choose one of {REF_VIEW_STRATEGIES}")
+        if img_size % patch_size:
+            raise ValueError(f"img_size {img_size} must be a multiple of patch_size {patch_size}")
+        qknorm_start = alt_start if qknorm_start is None else qknorm_start
+        rope_start = alt_start if rope_start is None else rope_start
+        self.embed_dim = embed_dim
+        self.depth = depth
+        self.num_heads = num_heads
+        self.patch_size = patch_size
+        self.out_layers = out_layers
+        self.alt_start = alt_start
+        self.qknorm_start = qknorm_start
+        self.rope_start = rope_start if rope_freq > 0 else depth
+        self.rope_freq = float(rope_freq)
+        self.cat_token = cat_token
+        self.ref_view_strategy = ref_view_strategy
+        self.ref_select_min_views = ref_select_min_views
+        self.interpolate_offset = interpolate_offset
+        self.interpolate_antialias = interpolate_antialias
+        self.pos_grid = img_size // patch_size
+        out_dim = 2 * embed_dim if cat_token else embed_dim
+        self.layer_dims = (out_dim,) * 4
+        self.camera_dim = out_dim
+        self.grad_checkpointing = False
+
+        self.patch_embed = PatchEmbed(
+            img_size=None, patch_size=patch_size, in_chans=3, embed_dim=embed_dim, strict_img_size=False
+        )
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
+        self.camera_token = nn.Parameter(torch.zeros(1, 2, embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, self.pos_grid**2 + 1, embed_dim))
+        dpr = torch.linspace(0, drop_path_rate, depth).tolist() if drop_path_rate > 0 else [0.0] * depth
+        self.blocks = nn.ModuleList(
+            DA3Block(
+                embed_dim,
+                num_heads,
+                mlp_ratio,
+                ffn_layer,
+                qkv_bias,
+                proj_bias,
+                ffn_bias,
+                init_values,
+                dpr[i],
+                block_norm_eps,
+                qk_norm=i >= qknorm_start,
+                qk_norm_eps=qk_norm_eps,
+                use_rope=i >= self.rope_start,
+            )
+            for i in range(depth)
+        )
+        self.norm = nn.LayerNorm(embed_dim, eps=final_norm_eps)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1), persistent=False)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # DINOv2 recipe for training from scratch; checkpoints overwrite all of it.
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        nn.init.normal_(self.camera_token, std=0.02)
+
+    # -- helpers ------------------------------------------------------------------------
+    def is_global(self, i: int) -> bool:
+        """True when block ``i`` attends jointly over all views (odd blocks from alt_start on)."""
+        return i >= self.alt_start and i % 2 == 1
+
+    def set_grad_checkpointing(self, enable: bool = True) -> None:
+        """Recompute block activations in backward to save memory (same results)."""
+        self.grad_checkpointing = enable
+
+    def checkpoint_filter_fn(self, sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Map a published DA3 state dict to this module's keys (see ``checkpoint_filter_fn``)."""
+        return checkpoint_filter_fn(sd)
+
+    def example_inputs(self, batch_size: int = 1) -> tuple[Tensor]:
+        """A small valid clip (batch_size, 3 views, 3, 2p, 3p) in [0, 1]."""
+        p = self.patch_size
+        return (torch.rand(batch_size, 3, 3, 2 * p, 3 * p, device=self.pos_embed.device),)
+
+    def interpolate_pos_embed(self, h: int, w: int) -> Tensor:
+        """Position embedding (1, 1 + h*w, C) for an h x w patch grid (cls entry first)."""
+        M = self.pos_grid
+        if h * w == M * M and h == w:
+            return self.pos_embed
+        dtype = self.pos_embed.dtype
+        pe = self.pos_embed.float()
+        grid = pe[:, 1:].reshape(1, M, M, -1).permute(0, 3, 1, 2)
+        if self.interpolate_offset:
+            # DINOv2's offset kludge: the kernel then uses the given scale, not the output size.
+            kw: dict[str, Any] = {
+                "scale_factor": ((h + self.interpolate_offset) / M, (w + self.interpolate_offset) / M)
+            }
+        else:
+            kw = {"size": (h, w)}
+        grid = F.interpolate(grid, mode="bicubic", antialias=self.interpolate_antialias, **kw)
+        if tuple(grid.shape[-2:]) != (h, w):
+            raise ValueError(f"position embedding resampled to {tuple(grid.shape[-2:])}, expected {(h, w)}")
+        return torch.cat((pe[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h * w, -1)), dim=1).to(dtype)
+
+    def _rope_tables(self, h: int, w: int, T: int, device: torch.device, dtype: torch.dtype):
+        """(local, global) rope tables, each 2 x (L, head_dim), or (None, None) without RoPE."""
+        if self.rope_start >= self.depth:
+            return None, None
+        hd = self.embed_dim // self.num_heads
+        rows = torch.arange(h, device=device).repeat_interleave(w)
+        cols = torch.arange(w, device=device).repeat(h)
+        special = torch.zeros(1, 2, dtype=torch.long, device=device)
+        local_pos = torch.cat((special, torch.stack((rows, cols), dim=-1) + 1), dim=0)
+        global_pos = torch.cat((special, torch.ones(h * w, 2, dtype=torch.long, device=device)), dim=0)
+        local = rope_2d_tables(local_pos, hd, self.rope_freq, dtype)
+        cos_g, sin_g = rope_2d_tables(global_pos, hd, self.rope_freq, dtype)
+        return local, (cos_g.repeat(T, 1), sin_g.repeat(T, 1))
+
+    def _run_block(self, blk: DA3Block, x: Tensor, rope) -> Tensor:
+        if self.grad_checkpointing and torch.is_grad_enabled():
+            return torch.utils.checkpoint.checkpoint(blk, x, rope, use_reentrant=False)
+        return blk(x, rope)
+
+    # -- forward ------------------------------------------------------------------------
+    def forward_tokens(self, x: Tensor, ref_view_strategy: str | None = None) -> DA3Tokens:
+        """Already-normalized x (B, T, 3, H, W) -> DA3Tokens (feats 4 x (B, T, h*w, C_out), cameras 4 x (B, T, C_out)).
+
+        Outputs are in the caller's view order whatever the reference-view strategy
+        (default: the module's ``ref_view_strategy``).
+        """
+        check_images(x, self.patch_size)
+        strategy = self.ref_view_strategy if ref_view_strategy is None else ref_view_strategy
+        if strategy not in REF_VIEW_STRATEGIES:
+            raise ValueError(f"unknown ref_view_strategy {strategy!r}; choose one of {REF_VIEW_STRATEGIES}")
+        B, T, _, H, W = x.shape
+        h, w = H // self.patch_size, W // self.patch_size
+        N, C = h * w + 1, self.embed_dim
+        tok = self.patch_embed(x.flatten(0, 1))
+        tok = torch.cat((self.cls_token.expand(B * T, -1, -1).to(tok.dtype), tok), dim=1)
+        x = (tok + self.interpolate_pos_embed(h, w)).view(B, T, N, C)
+        rope_local, rope_global = self._rope_tables(h, w, T, x.device, x.dtype)
+
+        reorder = strategy != "first" and T >= self.ref_select_min_views
+        select_at = max(self.alt_start - 1, 0)
+        ref_view = torch.zeros(B, dtype=torch.long, device=x.device)
+        order = inverse = None
+        local_x = x
+        feats: list[Tensor] = []
+        cams: list[Tensor] = []
+        for i, blk in enumerate(self.blocks):
+            if reorder and i == select_at:
+                ref_view = select_reference_view(x, strategy)
+                order = reference_view_order(ref_view, T)
+                inverse = order.argsort(dim=1)
+                x, local_x = _take_views(x, order), _take_views(local_x, order)
+            if i == self.alt_start:
+                cam = torch.cat((self.camera_token[:, :1], self.camera_token[:, 1:].expand(-1, T - 1, -1)), dim=1)
+                x = torch.cat((cam.to(x.dtype).expand(B, -1, -1).unsqueeze(2), x[:, :, 1:]), dim=2)
+                # DA3 writes the camera token in place, so the per-view half sees it too.
+                local_x = x
+            if self.is_global(i):
+                x = self._run_block(blk, x.reshape(B, T * N, C), rope_global if i >= self.rope_start else None)
+                x = x.view(B, T, N, C)
+            else:
+                x = self._run_block(blk, x.reshape(B * T, N, C), rope_local if i >= self.rope_start else None)
+                x = x.view(B, T, N, C)
+                local_x = x
+            if i in self.out_layers:
+                normed = self.norm(x[:, :, 1:])
+                if self.cat_token:
+                    feat = torch.cat((local_x[:, :, 1:], normed), dim=-1)
+                    cam_tok = torch.cat((local_x[:, :, 0], x[:, :, 0]), dim=-1)
+                else:
+                    feat, cam_tok = normed, x[:, :, 0]
+                if inverse is not None:
+                    feat, cam_tok = _take_views(feat, inverse), _take_views(cam_tok, inverse)
+                feats.append(feat)
+                cams.append(cam_tok)
+        return DA3Tokens(feats, cams, ref_view)
+
+    def forward(self, images: Tensor, ref_view_strategy: str | None = None) -> BackboneOutput:
+        """images (B, T, 3, H, W) in [0, 1] -> BackboneOutput(layers 4 x (B, T, h, w, C_out), camera (B, T, C_out))."""
+        check_images(images, self.patch_size)
+        B, T, _, H, W = images.shape
+        x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        out = self.forward_tokens(x, ref_view_strategy)
+        h, w = H // self.patch_size, W // self.patch_size
+        layers = [f.reshape(B, T, h, w, f.shape[-1]) for f in out.feats]
+        return BackboneOutput(layers=layers, camera=out.cameras[-1])
+
+
+# ----------------------------------------------------------------------------- checkpoints
+_PREFIXES = ("model.backbone.pretrained.", "backbone.pretrained.", "pretrained.")
+
+
+def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Published DA3 state dict (any of its prefixings) -> DA3ViT keys; non-encoder keys are dropped.
+
+    Handles the release layout (``model.backbone.pretrained.*``), the bare encoder and the
+    legacy training layout (``module.`` / ``.net.`` with ``camera_token_extra``).
+    """
+    sd = {re.sub(r"^module\.", "model.", k).replace(".net.", ".backbone."): v for k, v in sd.items()}
+    for prefix in _PREFIXES:
+        if any(k.startswith(prefix) for k in sd):
+            sd = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+            break
+    if "camera_token_extra" in sd:
+        # Legacy checkpoints keep a stale ``camera_token`` next to the trained ``_extra`` one.
+        sd["camera_token"] = sd.pop("camera_token_extra")
+    return dict(sd)
+
+
+_SOURCE = "https://github.com/ByteDance-Seed/Depth-Anything-3"
+for _name, _lic in (("small", "Apache-2.0"), ("base", "Apache-2.0"), ("large", "CC-BY-NC-4.0"), ("giant", "CC-BY-NC-4.0")):
+    register_pretrained(
+        PretrainedCfg(
+            name=f"da3_{_name}.depth_anything_3",
+            family="da3",
+            architecture=f"da3_{_name}",
+            licence=f"weights {_lic}; code Apache-2.0",
+            source=f"https://huggingface.co/depth-anything/DA3-{_name.upper()} ({_SOURCE})",
+            input_size=(3, 504, 504),
+            notes="Load a local model.safetensors with load_pretrained(model, path); keys under "
+            "model.backbone.pretrained. are kept, the rest (heads, camera enc/dec) dropped.",
+        )
+    )
+
+
+# ----------------------------------------------------------------------------- configs
+DA3_CONFIGS: dict[str, dict[str, Any]] = {
+    # sizes from DA3's configs/da3-*.yaml; img_size 518 -> 37 x 37 position grid
+    "da3_giant": dict(embed_dim=1536, depth=40, num_heads=24, ffn_layer="swiglu", img_size=518,
+                      out_layers=(19, 27, 33, 39), alt_start=13),
+    "da3_large": dict(embed_dim=1024, depth=24, num_heads=16, ffn_layer="mlp", img_size=518,
+                      out_layers=(11, 15, 19, 23), alt_start=8),
+    "da3_base": dict(embed_dim=768, depth=12, num_heads=12, ffn_layer="mlp", img_size=518,
+                     out_layers=(5, 7, 9, 11), alt_start=4),
+    "da3_small": dict(embed_dim=384, depth=12, num_heads=6, ffn_layer="mlp", img_size=518,
+                      out_layers=(5, 7, 9, 11), alt_start=4),
+    # the parity fixture's config: CPU-sized, same block pattern as the released models
+    "da3_tiny": dict(embed_dim=48, depth=12, num_heads=3, ffn_layer="swiglu", img_size=98,
+                     out_layers=(5, 7, 9, 11), alt_start=3),
+}
+
+# Conformance tests run every registered name: keep each family's FFN and block pattern,
+# shrink width/depth so the sweep stays fast.
+_SMALLEST = dict(embed_dim=32, depth=6, num_heads=2, img_size=42, out_layers=(2, 3, 4, 5), alt_start=2)
+
+
+def _check_overrides(kwargs: Mapping[str, Any]) -> None:
+    accepted = [p for p in inspect.signature(DA3ViT.__init__).parameters if p != "self"]
+    bad = [k for k in kwargs if k not in accepted]
+    if bad:
+        hints = [f"'{k}'" + (f" (did you mean '{c[0]}'?)" if (c := difflib.get_close_matches(k, accepted, 1)) else "")
+                 for k in bad]
+        raise TypeError(f"DA3ViT got unknown argument(s) {', '.join(hints)}; accepted arguments: {accepted}")
+
+
+def _create(variant: str, pretrained: str | None, device: str | torch.device | None, **overrides: Any) -> DA3ViT:
+    _check_overrides(overrides)
+    cfg = {**DA3_CONFIGS[variant], **overrides}
+    if device is not None:
+        with torch.device(device):
+            model = DA3ViT(**cfg)
+    else:
+        model = DA3ViT(**cfg)
+    if pretrained is not None:
+        load_pretrained(model, pretrained)
+    return model
+
+
+@BACKBONES.register("da3_vit", test_config=dict(_SMALLEST))
+def da3_vit(
+    variant: str = "da3_tiny", pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any
+) -> DA3ViT:
+    """DA3 multi-view ViT of a named size (``variant``) with any architecture argument overridden."""
+    if variant not in DA3_CONFIGS:
+        close = difflib.get_close_matches(variant, list(DA3_CONFIGS), n=1)
+        raise KeyError(f"unknown DA3 variant {variant!r}{f' (did you mean {close[0]!r}?)' if close else ''}; "
+                       f"choose one of {sorted(DA3_CONFIGS)}")
+    return _create(variant, pretrained, device, **overrides)
+
+
+@BACKBONES.register("da3_giant", test_config=dict(_SMALLEST))
+def da3_giant(pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any) -> DA3ViT:
+    """DA3-Giant encoder: width 1536, 40 blocks, SwiGLU, outputs [19, 27, 33, 39] -> 3072-D tokens."""
+    return _create("da3_giant", pretrained, device, **overrides)
+
+
+@BACKBONES.register("da3_large", test_config=dict(_SMALLEST))
+def da3_large(pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any) -> DA3ViT:
+    """DA3-Large encoder: width 1024, 24 blocks, MLP, outputs [11, 15, 19, 23] -> 2048-D tokens."""
+    return _create("da3_large", pretrained, device, **overrides)
+
+
+@BACKBONES.register("da3_base", test_config=dict(_SMALLEST))
+def da3_base(pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any) -> DA3ViT:
+    """DA3-Base encoder: width 768, 12 blocks, MLP, outputs [5, 7, 9, 11] -> 1536-D tokens."""
+    return _create("da3_base", pretrained, device, **overrides)
+
+
+@BACKBONES.register("da3_small", test_config=dict(_SMALLEST))
+def da3_small(pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any) -> DA3ViT:
+    """DA3-Small encoder: width 384, 12 blocks, MLP, outputs [5, 7, 9, 11] -> 768-D tokens."""
+    return _create("da3_small", pretrained, device, **overrides)
+
+
+@BACKBONES.register("da3_tiny", test_config=dict(_SMALLEST))
+def da3_tiny(pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any) -> DA3ViT:
+    """CPU-sized DA3 encoder (the parity fixture's config): width 48, 12 blocks, SwiGLU."""
+    return _create("da3_tiny", pretrained, device, **overrides)
+
+
+# ----------------------------------------------------------------------------- parity
+def config_from_reference(cfg: Mapping[str, Any], out_layers: Sequence[int]) -> dict[str, Any]:
+    """DA3 ``DinoVisionTransformer`` kwargs (as stored in a parity fixture) -> DA3ViT kwargs."""
+    if int(cfg.get("num_register_tokens", 0)) != 0:
+        raise ValueError("DA3ViT has no register tokens; the reference config asks for "
+                         f"{cfg['num_register_tokens']}")
+    if int(cfg.get("in_chans", 3)) != 3:
+        raise ValueError(f"DA3ViT takes RGB input; the reference config has in_chans={cfg['in_chans']}")
+    if int(cfg.get("alt_start", -1)) < 0:
+        raise ValueError("DA3ViT always alternates per-view/joint attention; reference alt_start is -1")
+    ffn = str(cfg.get("ffn_layer", "mlp"))
+    if ffn not in ("mlp", "swiglu", "swiglufused"):
+        raise ValueError(f"unsupported reference ffn_layer {ffn!r}")
+    depth = int(cfg["depth"])
+
+    def start(key: str) -> int:
+        v = int(cfg.get(key, -1))
+        return depth if v < 0 else v  # -1 = off in DA3
+
+    return dict(
+        embed_dim=int(cfg["embed_dim"]),
+        depth=depth,
+        num_heads=int(cfg["num_heads"]),
+        mlp_ratio=float(cfg.get("mlp_ratio", 4.0)),
+        ffn_layer="mlp" if ffn == "mlp" else "swiglu",
+        patch_size=int(cfg.get("patch_size", 14)),
+        img_size=int(cfg.get("img_size", 518)),
+        out_layers=tuple(int(i) for i in out_layers),
+        alt_start=int(cfg["alt_start"]),
+        qknorm_start=start("qknorm_start"),
+        rope_start=start("rope_start"),
+        rope_freq=float(cfg.get("rope_freq", 100)),
+        init_values=cfg.get("init_values", 1.0),
+        qkv_bias=bool(cfg.get("qkv_bias", True)),
+        proj_bias=bool(cfg.get("proj_bias", True)),
+        ffn_bias=bool(cfg.get("ffn_bias", True)),
+        cat_token=bool(cfg.get("cat_token", True)),
+        interpolate_offset=float(cfg.get("interpolate_offset", 0.1)),
+        interpolate_antialias=bool(cfg.get("interpolate_antialias", False)),
+    )
+
+
+def run_fixture(fixture: Mapping[str, Any], variant: str = "outputs") -> dict[str, Tensor]:
+    """Run our DA3ViT on a DA3 parity fixture; returns "feats.k" (B, T, N, C_out), "camera_tokens.k" (B, T, C_out).
+
+    ``variant`` names the fixture entry to reproduce: ``"outputs"`` (view 0 is the
+    reference) or ``"outputs_<strategy>"`` (DA3's automatic reordering, e.g.
+    ``"outputs_saddle_balanced"``), which also returns "ref_view_index" (B,).
+    ``fixture["images"]`` is already normalized, so normalization is skipped.
+    """
+    for key in ("config", "out_layers", "state_dict", "images"):
+        if key not in fixture:
+            raise KeyError(f"DA3 parity fixture lacks '{key}' (has {sorted(fixture)})")
+    if variant == "outputs":
+        strategy = "first"
+    elif variant.startswith("outputs_") and variant[len("outputs_"):] in REF_VIEW_STRATEGIES:
+        strategy = variant[len("outputs_"):]
+    else:
+        raise KeyError(f"unknown DA3 fixture variant {variant!r}; use 'outputs' or one of "
+                       f"{['outputs_' + s for s in REF_VIEW_STRATEGIES]}")
+    images = fixture["images"]
+    if not isinstance(images, Tensor) or images.ndim != 5:
+        raise ValueError(f"fixture images must be a (B, T, 3, H, W) tensor, got {getattr(images, 'shape', type(images))}")
+    kwargs = config_from_reference(fixture["config"], fixture["out_layers"])
+    model = DA3ViT(**kwargs, ref_view_strategy=strategy)
+    model.load_state_dict(checkpoint_filter_fn(fixture["state_dict"]), strict=True)
+    model.eval()
+    with torch.no_grad():
+        out = model.forward_tokens(images.float(), strategy)
+    result: dict[str, Tensor] = {}
+    for k, (f, c) in enumerate(zip(out.feats, out.cameras)):
+        result[f"feats.{k}"] = f
+        result[f"camera_tokens.{k}"] = c
+    if strategy != "first":
+        result["ref_view_index"] = out.ref_view
+    return result
