@@ -1,0 +1,21 @@
+"""A third-party head living outside the package: picked up through YAML ``imports:``."""
+import torch
+from torch import nn
+
+from uq4r.registry import HEADS
+
+
+@HEADS.register("test_plugin_motion_energy", test_config={"dim": 8})
+class MotionEnergyHead(nn.Module):
+    """Toy plugin head: x (B, Q, dim) -> {"motion_energy": (B, Q)} >= 0."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+        self.lin = nn.Linear(dim, 1)
+
+    def example_inputs(self, batch_size: int = 2):
+        return (torch.randn(batch_size, 3, self.dim),)
+
+    def forward(self, x):
+        return {"motion_energy": nn.functional.softplus(self.lin(x)).squeeze(-1)}

@@ -1,0 +1,94 @@
+import sys
+import textwrap
+
+import pytest
+import torch
+
+import uq4r
+from uq4r.registry import HEADS, Registry, load_entry_point_plugins
+
+
+def test_register_build_and_list():
+    reg = Registry("widget")
+
+    @reg.register("box", test_config={"size": 1})
+    class Box:
+        """A box."""
+
+        def __init__(self, size: int = 2, colour: str = "red"):
+            self.size, self.colour = size, colour
+
+    @reg.register("ball")
+    def make_ball(radius: float = 1.0):
+        return ("ball", radius)
+
+    assert reg.list() == ["ball", "box"]
+    assert reg.list("b?x") == ["box"]
+    assert reg.build({"name": "box", "size": 3}).size == 3
+    assert reg.build("ball") == ("ball", 1.0)
+    assert reg.test_config("box") == {"name": "box", "size": 1}
+    assert reg.entry("box").description == "A box."
+
+
+def test_unknown_name_lists_names_and_closest_match():
+    with pytest.raises(KeyError) as err:
+        HEADS.build({"name": "flwo", "dim": 8})
+    msg = str(err.value)
+    assert "Did you mean 'flow'" in msg and "depth" in msg and "mlp" in msg
+
+
+def test_unknown_kwarg_names_component_and_accepted_arguments():
+    with pytest.raises(TypeError) as err:
+        HEADS.build({"name": "depth", "dim": 8, "hiden": 3})
+    msg = str(err.value)
+    assert "head 'depth'" in msg and "'hiden'" in msg and "hidden" in msg and "dim" in msg
+
+
+def test_missing_name_and_duplicate_registration():
+    with pytest.raises(KeyError, match="needs a 'name'"):
+        HEADS.build({"dim": 3})
+    reg = Registry("x")
+    reg.register("a")(lambda: 1)
+    with pytest.raises(KeyError, match="already registered"):
+        reg.register("a")(lambda: 2)
+
+
+def test_plugin_head_from_yaml_imports_alone(tmp_path, monkeypatch):
+    """A head defined outside the package is found through the YAML 'imports' list only."""
+    monkeypatch.syspath_prepend(str(uq4r.config.CONFIG_DIR.parents[1] / "tests" / "plugins"))
+    sys.modules.pop("uq4r_test_plugin", None)
+    cfg = tmp_path / "plugin.yaml"
+    cfg.write_text(
+        textwrap.dedent(
+            """
+            _base_: uq4r_tiny
+            imports: [uq4r_test_plugin]
+            model:
+              heads:
+                energy: {name: test_plugin_motion_energy}
+            """
+        )
+    )
+    model = uq4r.create_model(str(cfg)).eval()
+    enc = model.encode(torch.rand(1, 2, 3, 28, 28))
+    out = model.query(enc, torch.zeros(1, 4, 2), 0, 1)
+    assert out.raw["motion_energy"].shape == (1, 4)
+    assert (out.raw["motion_energy"] >= 0).all()
+
+
+def test_entry_point_plugins(tmp_path, monkeypatch):
+    """Modules advertised in the 'uq4r.plugins' entry-point group are imported."""
+    (tmp_path / "ep_plugin_mod.py").write_text(
+        "from uq4r.registry import FLOW_PARAMS\n"
+        "@FLOW_PARAMS.register('ep_test_flow')\n"
+        "def make():\n    return None\n"
+    )
+    dist = tmp_path / "ep_plugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: ep-plugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[uq4r.plugins]\nep = ep_plugin_mod\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(uq4r.registry, "_ENTRY_POINTS_LOADED", False)
+    loaded = load_entry_point_plugins()
+    assert "ep" in loaded
+    assert "ep_test_flow" in uq4r.FLOW_PARAMS

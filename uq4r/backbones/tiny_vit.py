@@ -1,0 +1,117 @@
+"""A CPU-sized multi-view ViT with frame/global alternating attention and camera tokens.
+
+Same contract as the large families (see ``base.py``) so every part of the toolkit runs on
+a laptop. Tokens per view are ``[camera, patches]``; view 0 uses its own learned camera
+token (it is the reference frame), the other views share a second one, as in VGGT.
+Patches carry a fixed 2D sin-cos embedding so the backbone sees where each token is.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from timm.models.vision_transformer import Block
+from torch import Tensor, nn
+
+from uq4r.backbones.base import Backbone, BackboneOutput, check_images
+from uq4r.registry import BACKBONES
+
+__all__ = ["TinyViT", "sincos_2d"]
+
+_MEAN = (0.485, 0.456, 0.406)
+_STD = (0.229, 0.224, 0.225)
+
+
+def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Tensor:
+    """Fixed 2D sin-cos embedding of an h x w grid -> (h*w, dim); dim divisible by 4."""
+    if dim % 4:
+        raise ValueError(f"sincos_2d needs dim divisible by 4, got {dim}")
+    q = dim // 4
+    omega = 1.0 / (10000 ** (torch.arange(q, device=device, dtype=torch.float32) / q))
+    ys, xs = torch.meshgrid(
+        torch.arange(h, device=device, dtype=torch.float32),
+        torch.arange(w, device=device, dtype=torch.float32),
+        indexing="ij",
+    )
+    out = []
+    for coord in (ys.reshape(-1), xs.reshape(-1)):
+        ang = coord[:, None] * omega[None]
+        out += [ang.sin(), ang.cos()]
+    return torch.cat(out, dim=1).to(dtype)
+
+
+@BACKBONES.register(
+    "tiny_vit",
+    test_config={"embed_dim": 32, "depth": 4, "num_heads": 2, "out_layers": (0, 1, 2, 3)},
+)
+class TinyViT(Backbone):
+    """Tiny alternating-attention ViT: block i attends within a view (even i) or over all views (odd i)."""
+
+    def __init__(
+        self,
+        embed_dim: int = 64,
+        depth: int = 8,
+        num_heads: int = 4,
+        mlp_ratio: float = 4.0,
+        patch_size: int = 14,
+        out_layers: tuple[int, ...] | list[int] = (1, 3, 5, 7),
+        qk_norm: bool = True,
+        init_values: float | None = 0.1,
+        drop_path: float = 0.0,
+    ) -> None:
+        super().__init__()
+        out_layers = tuple(int(i) for i in out_layers)
+        if len(out_layers) != 4 or any(not 0 <= i < depth for i in out_layers):
+            raise ValueError(f"out_layers must be 4 block indices in [0, {depth}), got {out_layers}")
+        self.patch_size = patch_size
+        self.embed_dim = embed_dim
+        self.out_layers = out_layers
+        self.layer_dims = (embed_dim,) * 4
+        self.camera_dim = embed_dim
+        self.patch_embed = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
+        # [reference view, other views] camera tokens
+        self.camera_token = nn.Parameter(torch.randn(2, embed_dim) * 0.02)
+        self.blocks = nn.ModuleList(
+            Block(
+                embed_dim,
+                num_heads,
+                mlp_ratio=mlp_ratio,
+                qkv_bias=True,
+                qk_norm=qk_norm,
+                init_values=init_values,
+                drop_path=drop_path,
+            )
+            for _ in range(depth)
+        )
+        self.norm = nn.LayerNorm(embed_dim)
+        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+
+    def example_inputs(self, batch_size: int = 1) -> tuple[Tensor]:
+        """A small valid clip (batch_size, 2, 3, 2p, 3p)."""
+        p = self.patch_size
+        return (torch.rand(batch_size, 2, 3, 2 * p, 3 * p),)
+
+    def forward(self, images: Tensor) -> BackboneOutput:
+        """images (B, T, 3, H, W) in [0, 1] -> 4 x (B, T, h, w, C) patch tokens + camera (B, T, C)."""
+        check_images(images, self.patch_size)
+        B, T, _, H, W = images.shape
+        h, w = H // self.patch_size, W // self.patch_size
+        x = (images.reshape(B * T, 3, H, W) - self.mean) / self.std
+        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B*T, h*w, C)
+        x = x + sincos_2d(h, w, self.embed_dim, x.device, x.dtype)[None]
+        cam = self.camera_token[torch.tensor([0] + [1] * (T - 1), device=x.device)]  # (T, C)
+        cam = cam[None].expand(B, T, -1).reshape(B * T, 1, -1)
+        x = torch.cat([cam, x], dim=1)  # (B*T, 1+N, C)
+        n = x.shape[1]
+        layers, camera = [], None
+        for i, blk in enumerate(self.blocks):
+            if i % 2 == 1:  # global attention over every view of the clip
+                x = blk(x.reshape(B, T * n, -1)).reshape(B * T, n, -1)
+            else:
+                x = blk(x)
+            if i in self.out_layers:
+                y = self.norm(x)
+                layers.append(y[:, 1:].reshape(B, T, h, w, -1))
+                camera = y[:, 0].reshape(B, T, -1)
+        return BackboneOutput(layers=layers, camera=camera)

@@ -1,0 +1,143 @@
+"""The ``uq4r`` command line: one entry point, one sub-command per job.
+
+Sub-commands import their implementation lazily so ``uq4r --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Callable
+
+__all__ = ["main", "SUBCOMMANDS"]
+
+# name -> (module:function taking argv, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("uq4r.cli:demo_main", "build the tiny model, encode a generated clip, answer sparse and dense queries"),
+    "list": ("uq4r.cli:list_main", "list registered components and shipped configs"),
+    "config": ("uq4r.cli:config_main", "print a resolved config (with overrides)"),
+    "check-parity": ("uq4r.parity:main", "compare our backbone with a reference parity fixture"),
+    "train": ("uq4r.lit.train:main", "train a model from a config"),
+    "quickstart": ("uq4r.lit.quickstart:main", "train the tiny model on synthetic data, evaluate, write pictures"),
+    "eval": ("uq4r.eval.protocols:main", "evaluate a checkpoint (WorldTrack, camera, video depth)"),
+    "sweep": ("uq4r.sweep:main", "run an ablation grid and collect a results table"),
+    "predict": ("uq4r.predict:main", "predict cameras, depth, tracks, flow and motion masks for a video"),
+    "view": ("uq4r.viewer:main", "open a 3D viewer on a predict output folder"),
+}
+
+
+def _resolve(target: str) -> Callable[[list[str]], int]:
+    mod, fn = target.split(":")
+    try:
+        return getattr(importlib.import_module(mod), fn)
+    except ModuleNotFoundError as err:
+        raise SystemExit(f"this sub-command is unavailable: {err}") from err
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``uq4r <command> ...``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        lines = ["usage: uq4r <command> [args]", "", "commands:"]
+        lines += [f"  {n:<14} {h}" for n, (_, h) in SUBCOMMANDS.items()]
+        print("\n".join(lines))
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in SUBCOMMANDS:
+        import difflib
+
+        close = difflib.get_close_matches(cmd, list(SUBCOMMANDS), n=1)
+        hint = f" Did you mean '{close[0]}'?" if close else ""
+        print(f"uq4r: unknown command '{cmd}'.{hint} Commands: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
+        return 2
+    code = _resolve(SUBCOMMANDS[cmd][0])(rest)
+    return int(code or 0)
+
+
+def demo_main(argv: list[str]) -> int:
+    """``uq4r demo``: the tiny model end to end on a generated clip (no training)."""
+    import time
+
+    import torch
+
+    from uq4r.config import create_model
+
+    p = argparse.ArgumentParser(prog="uq4r demo", description=demo_main.__doc__)
+    p.add_argument("--config", default="uq4r_tiny")
+    p.add_argument("--views", type=int, default=4)
+    p.add_argument("--size", type=int, nargs=2, default=(112, 112), metavar=("H", "W"))
+    p.add_argument("--queries", type=int, default=2048)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("overrides", nargs="*", help="key=value config overrides")
+    a = p.parse_args(argv)
+    torch.manual_seed(a.seed)
+    model = create_model(a.config, **dict(o.split("=", 1) for o in a.overrides)).eval()
+    H, W = a.size
+    images = _demo_clip(a.views, H, W, a.seed)
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        enc = model.encode(images)
+        t1 = time.perf_counter()
+        Q = a.queries
+        uv = torch.rand(1, Q, 2) * 2 - 1
+        s = torch.randint(0, a.views, (1, Q))
+        t = torch.randint(0, a.views, (1, Q))
+        out = model.query(enc, uv, s, t)
+        t2 = time.perf_counter()
+        dense = model.query_dense(enc, s=0, t=a.views - 1, stride=2)
+        t3 = time.perf_counter()
+    w2c, K = enc.camera_matrices() if enc.cameras else (None, None)
+    print(f"uq4r demo: config={a.config} params={model.num_parameters():,}")
+    print(f"clip: 1 x {a.views} views x {H}x{W}; encode {1e3 * (t1 - t0):.1f} ms")
+    print(f"sparse: {Q} queries with mixed (s, t) in {1e3 * (t2 - t1):.1f} ms")
+    for name, v in out.items():
+        if name in ("point", "flow", "corr", "depth", "point_conf", "depth_conf", "corr_conf"):
+            print(f"  {name:<11} {str(tuple(v.shape)):<16} finite={bool(torch.isfinite(v).all())}")
+    print(f"dense: s=0 -> t={a.views - 1} stride 2 grid {tuple(dense.point.shape[1:3])} in {1e3 * (t3 - t2):.1f} ms")
+    if w2c is not None:
+        print(f"cameras: world-to-camera extrinsics {tuple(w2c.shape)}, intrinsics {tuple(K.shape)}")
+    print("(untrained weights: run `uq4r quickstart` to train the tiny model)")
+    return 0
+
+
+def _demo_clip(T: int, H: int, W: int, seed: int):
+    """A synthetic clip (1, T, 3, H, W): the data generator when present, else smooth noise."""
+    import torch
+
+    try:
+        from uq4r.registry import DATASETS
+
+        ds = DATASETS.build({"name": "synthetic", "num_clips": 1, "num_views": T, "height": H, "width": W, "seed": seed})
+        return ds[0]["images"][None]
+    except Exception:  # the generator's kwargs are its own; fall back to smooth noise
+        g = torch.Generator().manual_seed(seed)
+        low = torch.rand(1, T, 3, H // 8, W // 8, generator=g)
+        return torch.nn.functional.interpolate(low.flatten(0, 1), size=(H, W), mode="bilinear").reshape(1, T, 3, H, W)
+
+
+def list_main(argv: list[str]) -> int:
+    """``uq4r list [PATTERN]``: registered components per registry and shipped configs."""
+    import uq4r  # noqa: F401  (registers everything)
+    from uq4r.config import list_configs
+    from uq4r.registry import ALL_REGISTRIES
+
+    pattern = argv[0] if argv else "*"
+    for kind, reg in ALL_REGISTRIES.items():
+        print(f"{kind}: {', '.join(reg.list(pattern)) or '-'}")
+    print(f"configs: {', '.join(list_configs(pattern)) or '-'}")
+    return 0
+
+
+def config_main(argv: list[str]) -> int:
+    """``uq4r config NAME [key=value ...]``: print the resolved YAML."""
+    from uq4r.config import load_config, to_yaml
+
+    if not argv:
+        print("usage: uq4r config NAME_OR_PATH [key=value ...]", file=sys.stderr)
+        return 2
+    print(to_yaml(load_config(argv[0], argv[1:])), end="")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""YAML configs: shipped files, ``_base_`` composition, checked dotlist overrides, ``create_model``.
+
+A config has top-level sections (``model``, ``data``, ``loss``, ``train``, ``eval``, ...).
+``_base_`` (a shipped name or a path relative to the file, or a list of them) is merged
+first, the file's own keys on top. Dotlist overrides (``model.decoder.num_blocks=1``) are
+checked: inside a component node (one with a ``name``) new keys are allowed -- the registry
+validates them when the component is built -- anywhere else an unknown key is an error that
+lists the valid keys. A first segment that is not a top-level section but a key of ``model``
+is routed there, so ``decoder.num_blocks=1`` works too.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from uq4r.registry import import_modules, load_entry_point_plugins
+
+__all__ = [
+    "CONFIG_DIR",
+    "list_configs",
+    "resolve_config_path",
+    "load_config",
+    "apply_overrides",
+    "create_model",
+    "to_yaml",
+]
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def list_configs(pattern: str = "*") -> list[str]:
+    """Names of shipped configs (relative to uq4r/configs, without .yaml) matching a glob."""
+    import fnmatch
+
+    names = sorted(str(p.relative_to(CONFIG_DIR).with_suffix("")) for p in CONFIG_DIR.rglob("*.yaml"))
+    return [n for n in names if fnmatch.fnmatch(n, pattern)]
+
+
+def resolve_config_path(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> Path:
+    """A config file path from a path, a path relative to ``relative_to`` or a shipped name."""
+    p = Path(name_or_path)
+    candidates = [p] if p.is_absolute() else ([relative_to / p] if relative_to else []) + [p]
+    name = str(name_or_path)
+    stem = name[:-5] if name.endswith(".yaml") else name
+    candidates += [CONFIG_DIR / f"{stem}.yaml"]
+    for c in candidates:
+        if c.is_file():
+            return c.resolve()
+    import difflib
+
+    close = difflib.get_close_matches(stem, list_configs(), n=1)
+    hint = f" Did you mean '{close[0]}'?" if close else ""
+    raise FileNotFoundError(f"config '{name_or_path}' is neither a file nor a shipped config.{hint} Shipped: {list_configs()}")
+
+
+def _load_file(path: Path, _seen: tuple[Path, ...] = ()) -> DictConfig:
+    if path in _seen:
+        raise ValueError(f"config _base_ cycle: {' -> '.join(str(p) for p in (*_seen, path))}")
+    cfg = OmegaConf.load(path)
+    if not isinstance(cfg, DictConfig):
+        raise ValueError(f"config {path} must be a mapping at the top level")
+    bases = cfg.pop("_base_", None)
+    if bases is None:
+        return cfg
+    if isinstance(bases, (str, os.PathLike)):
+        bases = [bases]
+    merged = OmegaConf.create()
+    for b in bases:
+        merged = OmegaConf.merge(merged, _load_file(resolve_config_path(b, path.parent), (*_seen, path)))
+    return _merge_replacing_lists(merged, cfg)
+
+
+def _merge_replacing_lists(base: DictConfig, top: DictConfig) -> DictConfig:
+    """Merge ``top`` over ``base``; a component node whose ``name`` changes is replaced whole."""
+    out = OmegaConf.merge(base, top)
+    _replace_renamed(out, base, top)
+    return out
+
+
+def _replace_renamed(out: Any, base: Any, top: Any) -> None:
+    # A changed component name means other kwargs of the old component are meaningless.
+    if not isinstance(top, DictConfig) or not isinstance(base, DictConfig):
+        return
+    for k in top.keys():
+        tv, bv = top.get(k), base.get(k)
+        if isinstance(tv, DictConfig) and isinstance(bv, DictConfig):
+            if "name" in tv and "name" in bv and tv.name != bv.name:
+                out[k] = tv
+            else:
+                _replace_renamed(out[k], bv, tv)
+
+
+def _is_component(node: Any) -> bool:
+    return isinstance(node, DictConfig) and "name" in node
+
+
+def apply_overrides(cfg: DictConfig, overrides: Iterable[str] | Mapping[str, Any] | None) -> DictConfig:
+    """Apply ``key=value`` dotlist overrides (or a {dotted key: value} mapping), checking keys."""
+    if not overrides:
+        return cfg
+    if isinstance(overrides, Mapping):
+        items = list(overrides.items())
+    else:
+        items = []
+        for o in overrides:
+            if "=" not in o:
+                raise ValueError(f"override '{o}' is not of the form key=value")
+            k, v = o.split("=", 1)
+            items.append((k.strip(), _parse_value(v)))
+    for key, value in items:
+        key = _route_key(cfg, key)
+        _check_key(cfg, key)
+        if isinstance(value, (Mapping, list, tuple)):
+            value = OmegaConf.create(value)
+        parent_key, _, leaf = key.rpartition(".")
+        parent = OmegaConf.select(cfg, parent_key) if parent_key else cfg
+        old = parent.get(leaf) if isinstance(parent, DictConfig) else None
+        if _is_component(old) and isinstance(value, DictConfig) and "name" in value and value.name != old.name:
+            OmegaConf.update(cfg, key, value, merge=False)
+        else:
+            OmegaConf.update(cfg, key, value, merge=True)
+    return cfg
+
+
+def _parse_value(v: str) -> Any:
+    return OmegaConf.from_dotlist([f"_={v}"]).get("_")
+
+
+def _route_key(cfg: DictConfig, key: str) -> str:
+    first = key.split(".", 1)[0]
+    if first not in cfg and "model" in cfg and isinstance(cfg.model, DictConfig) and first in cfg.model:
+        return f"model.{key}"
+    return key
+
+
+def _check_key(cfg: DictConfig, key: str) -> None:
+    node: Any = cfg
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        if isinstance(node, ListConfig):
+            if not part.isdigit() or int(part) >= len(node):
+                raise KeyError(f"override '{key}': '{part}' is not an index of the list at '{'.'.join(parts[:i])}'")
+            node = node[int(part)]
+            continue
+        if not isinstance(node, DictConfig):
+            raise KeyError(f"override '{key}': '{'.'.join(parts[:i])}' is a value, not a section")
+        if part not in node:
+            # New keys are fine in a component node (the registry checks its kwargs), in open
+            # name->component maps (heads, loss terms, datasets), or at the last level of imports.
+            if _is_component(node) or _is_open_map(node) or i == 0:
+                if i == 0 and part not in _TOP_LEVEL:
+                    raise KeyError(
+                        f"unknown config section '{part}' in override '{key}'; sections: {sorted(set(cfg.keys()) | _TOP_LEVEL)}"
+                    )
+                return
+            import difflib
+
+            close = difflib.get_close_matches(part, [str(k) for k in node.keys()], n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise KeyError(
+                f"unknown config key '{part}' in override '{key}'{hint}; valid keys at '{'.'.join(parts[:i]) or '<root>'}': "
+                f"{sorted(str(k) for k in node.keys())}"
+            )
+        node = node[part]
+
+
+_TOP_LEVEL = {"model", "data", "loss", "train", "eval", "predict", "sweep", "imports", "name", "seed", "bench"}
+
+
+def _is_open_map(node: DictConfig) -> bool:
+    # A mapping whose values are all component nodes (or null) is a name -> component map.
+    vals = list(node.values()) if len(node) else []
+    return bool(vals) and all(_is_component(v) or v is None for v in vals)
+
+
+def load_config(
+    name_or_path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig,
+    overrides: Iterable[str] | Mapping[str, Any] | None = None,
+) -> DictConfig:
+    """Load a shipped name, a YAML path or a mapping; compose ``_base_``; apply overrides; import plugins."""
+    load_entry_point_plugins()
+    if isinstance(name_or_path_or_cfg, (DictConfig, Mapping)):
+        cfg = OmegaConf.create(OmegaConf.to_container(name_or_path_or_cfg) if isinstance(name_or_path_or_cfg, DictConfig) else dict(name_or_path_or_cfg))
+        if "_base_" in cfg:
+            bases = cfg.pop("_base_")
+            bases = [bases] if isinstance(bases, str) else list(bases)
+            merged = OmegaConf.create()
+            for b in bases:
+                merged = OmegaConf.merge(merged, _load_file(resolve_config_path(b)))
+            cfg = _merge_replacing_lists(merged, cfg)
+    else:
+        cfg = _load_file(resolve_config_path(name_or_path_or_cfg))
+    cfg = apply_overrides(cfg, overrides)
+    if cfg.get("imports"):
+        import_modules(list(cfg.imports))
+    return cfg
+
+
+def create_model(name_or_path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig = "uq4r_tiny", **overrides: Any):
+    """timm-style entry point: build UniQuery4R from a shipped name, YAML path or config.
+
+    ``overrides`` address the ``model`` section: ``create_model("uq4r_tiny", dim=32)`` or
+    ``create_model("uq4r_tiny", **{"decoder.num_blocks": 1})``. The resolved config is kept
+    as ``model.config`` (and saved with every checkpoint).
+    """
+    from uq4r.model import UniQuery4R
+
+    cfg = load_config(name_or_path_or_cfg)
+    if "model" not in cfg:
+        # a bare model node was passed
+        cfg = OmegaConf.create({"model": cfg})
+    cfg = apply_overrides(cfg, {f"model.{k}": v for k, v in overrides.items()})
+    model = UniQuery4R.from_config(cfg.model)
+    model.config = cfg
+    return model
+
+
+def to_yaml(cfg: DictConfig | Mapping[str, Any]) -> str:
+    """Resolved YAML text of a config."""
+    if not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.create(dict(cfg))
+    return OmegaConf.to_yaml(cfg, resolve=True)

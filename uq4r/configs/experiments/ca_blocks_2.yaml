@@ -1,0 +1,3 @@
+# Ablation: 2 cross-attention block(s) instead of 4.
+_base_: uq4r_tiny
+model: {decoder: {num_blocks: 2}}

@@ -1,0 +1,90 @@
+"""Source-to-target cross-attention: q_s attends to the whole target map M_t -> q_c."""
+from __future__ import annotations
+
+import torch
+from timm.layers import Mlp
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from uq4r.registry import DECODERS
+
+__all__ = ["CrossAttentionBlock", "CrossAttentionDecoder", "group_by_key"]
+
+
+class CrossAttentionBlock(nn.Module):
+    """Pre-LN block: x += Attn(LN(x), LN(m)); x += FFN(LN(x)). No dropout, no temporal embedding."""
+
+    def __init__(self, dim: int, num_heads: int = 8, mlp_ratio: float = 4.0) -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"dim {dim} must be divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm_ffn = nn.LayerNorm(dim)
+        self.ffn = Mlp(dim, int(dim * mlp_ratio), dim, act_layer=nn.GELU)
+
+    def forward(self, x: Tensor, m: Tensor) -> Tensor:
+        """x (G, Q, D) queries, m (G, N, D) target tokens -> (G, Q, D)."""
+        G, Q, D = x.shape
+        N = m.shape[1]
+        h = self.num_heads
+        q = self.q(self.norm_q(x)).reshape(G, Q, h, D // h).transpose(1, 2)
+        k, v = self.kv(self.norm_kv(m)).reshape(G, N, 2, h, D // h).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v)
+        x = x + self.proj(a.transpose(1, 2).reshape(G, Q, D))
+        return x + self.ffn(self.norm_ffn(x))
+
+
+def group_by_key(key: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Flat group keys (Q,) -> (unique keys (G,), group index (Q,), rank in group (Q,), max group size)."""
+    groups, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    order = torch.argsort(inverse, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.empty_like(inverse)
+    rank[order] = torch.arange(key.numel(), device=key.device) - starts[inverse[order]]
+    return groups, inverse, rank, int(counts.max())
+
+
+@DECODERS.register("cross_attention", test_config={"dim": 16, "num_blocks": 1, "num_heads": 2})
+class CrossAttentionDecoder(nn.Module):
+    """Stack of Pre-LN cross-attention blocks + linear readout (q_s, M_t) -> q_c.
+
+    Queries of one call may target different views: they are grouped by (batch, target
+    view) and padded into one batched attention, so only the chosen targets' tokens are
+    attended and the cost does not grow with the clip length.
+    """
+
+    def __init__(self, dim: int = 256, num_blocks: int = 4, num_heads: int = 8, mlp_ratio: float = 4.0) -> None:
+        super().__init__()
+        if num_blocks < 0:
+            raise ValueError(f"num_blocks must be >= 0, got {num_blocks}")
+        self.dim = dim
+        self.blocks = nn.ModuleList(CrossAttentionBlock(dim, num_heads, mlp_ratio) for _ in range(num_blocks))
+        self.norm = nn.LayerNorm(dim)
+        self.readout = nn.Linear(dim, dim)
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, Tensor, Tensor]:
+        """(q_s (B, 5, D), t (B, 5), target tokens (B, 3, 6, D))."""
+        return (
+            torch.randn(batch_size, 5, self.dim),
+            torch.randint(0, 3, (batch_size, 5)),
+            torch.randn(batch_size, 3, 6, self.dim),
+        )
+
+    def forward(self, q_s: Tensor, t: Tensor, targets: Tensor) -> Tensor:
+        """q_s (B, Q, D), t (B, Q) long, targets (B, T, N, D) token maps -> q_c (B, Q, D)."""
+        B, Q, D = q_s.shape
+        T, N = targets.shape[1], targets.shape[2]
+        key = (torch.arange(B, device=t.device)[:, None] * T + t).reshape(-1)
+        groups, inverse, rank, qmax = group_by_key(key)
+        x = q_s.new_zeros(groups.numel(), qmax, D)
+        x[inverse, rank] = q_s.reshape(B * Q, D)
+        m = targets.reshape(B * T, N, D)[groups]
+        for blk in self.blocks:
+            x = blk(x, m)
+        x = self.readout(self.norm(x))
+        return x[inverse, rank].reshape(B, Q, D)

@@ -1,0 +1,48 @@
+"""Per-stage Linear + PixelShuffle feature pyramid (paper eq. pixel_shuffle, factors (4, 2, 1, 1))."""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from uq4r.registry import DECODERS
+
+__all__ = ["PixelShufflePyramid"]
+
+
+@DECODERS.register(
+    "pixel_shuffle_pyramid",
+    test_config={"in_dims": (16, 16, 16, 16), "dim": 16, "factors": (2, 1, 1, 1)},
+)
+class PixelShufflePyramid(nn.Module):
+    """Backbone tokens 4 x (B, T, h, w, C_l) -> pyramid 4 x (B, dim, T, h*s_l, w*s_l).
+
+    The output layout (channels before views) lets one 3D ``grid_sample`` call per level
+    sample every query from its own source view (views on the depth axis).
+    """
+
+    def __init__(self, in_dims: tuple[int, ...] | list[int], dim: int = 256, factors: tuple[int, ...] | list[int] = (4, 2, 1, 1)) -> None:
+        super().__init__()
+        if len(in_dims) != len(factors):
+            raise ValueError(f"in_dims ({len(in_dims)}) and factors ({len(factors)}) must have one entry per stage")
+        self.factors = tuple(int(f) for f in factors)
+        self.dim = dim
+        self.out_dims = (dim,) * len(self.factors)
+        self.proj = nn.ModuleList(nn.Linear(c, dim * f * f) for c, f in zip(in_dims, self.factors))
+        self._in_dims = tuple(in_dims)
+
+    def example_inputs(self, batch_size: int = 1) -> tuple[list[Tensor]]:
+        """Random tokens for a 2-view clip on a 2 x 3 grid."""
+        return ([torch.randn(batch_size, 2, 2, 3, c) for c in self._in_dims],)
+
+    def forward(self, layers: list[Tensor]) -> list[Tensor]:
+        """layers 4 x (B, T, h, w, C_l) -> 4 x (B, dim, T, h*s, w*s)."""
+        if len(layers) != len(self.proj):
+            raise ValueError(f"expected {len(self.proj)} backbone layers, got {len(layers)}")
+        out = []
+        for x, proj, f in zip(layers, self.proj, self.factors):
+            B, T, h, w, _ = x.shape
+            y = proj(x).reshape(B * T, h, w, -1).permute(0, 3, 1, 2)
+            y = F.pixel_shuffle(y, f) if f > 1 else y  # (B*T, dim, h*f, w*f)
+            out.append(y.reshape(B, T, self.dim, h * f, w * f).transpose(1, 2))
+        return out

@@ -1,0 +1,78 @@
+"""Scene-flow parameterizations (FLOW_PARAMS) and the flow head that uses one."""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from uq4r.heads.mlp import mlp2
+from uq4r.registry import FLOW_PARAMS, HEADS
+
+__all__ = ["DirMagFlow", "CartesianFlow", "FlowHead"]
+
+
+@FLOW_PARAMS.register("dir_mag", test_config={})
+class DirMagFlow(nn.Module):
+    """Direction-magnitude flow: m = softplus(m~), v = v~ / sqrt(|v~|^2 + eps^2), dP = m v (paper eq. flow_param)."""
+
+    num_channels = 4
+
+    def __init__(self, eps: float = 1e-4) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor]:
+        """Random raw outputs (batch_size, 5, 4)."""
+        return (torch.randn(batch_size, 5, 4),)
+
+    def forward(self, raw: Tensor) -> dict[str, Tensor]:
+        """raw (..., 4) -> flow (..., 3), flow_dir (..., 3) (|v| < 1), flow_mag (...) >= 0."""
+        if raw.shape[-1] != 4:
+            raise ValueError(f"dir_mag flow expects 4 raw channels, got {raw.shape[-1]}")
+        v = raw[..., :3]
+        # eps inside the square root keeps the direction's gradient finite at v~ = 0
+        direction = v / torch.sqrt((v * v).sum(-1, keepdim=True) + self.eps**2)
+        mag = F.softplus(raw[..., 3])
+        return {"flow": mag[..., None] * direction, "flow_dir": direction, "flow_mag": mag}
+
+
+@FLOW_PARAMS.register("cartesian", test_config={})
+class CartesianFlow(nn.Module):
+    """Cartesian ablation: dP = raw (3 channels); direction and magnitude derived for the losses."""
+
+    num_channels = 3
+
+    def __init__(self, eps: float = 1e-4) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor]:
+        """Random raw outputs (batch_size, 5, 3)."""
+        return (torch.randn(batch_size, 5, 3),)
+
+    def forward(self, raw: Tensor) -> dict[str, Tensor]:
+        """raw (..., 3) -> flow (..., 3), flow_dir (..., 3), flow_mag (...)."""
+        if raw.shape[-1] != 3:
+            raise ValueError(f"cartesian flow expects 3 raw channels, got {raw.shape[-1]}")
+        norm = torch.sqrt((raw * raw).sum(-1) + self.eps**2)
+        return {"flow": raw, "flow_dir": raw / norm[..., None], "flow_mag": norm}
+
+
+@HEADS.register("flow", test_config={"dim": 16, "param": {"name": "dir_mag"}})
+class FlowHead(nn.Module):
+    """Scene flow from q_c through a registered parameterization -> {flow, flow_dir, flow_mag, flow_raw}."""
+
+    def __init__(self, dim: int, param: dict | str = "dir_mag", hidden: int = 64) -> None:
+        super().__init__()
+        self.dim = dim
+        self.param = FLOW_PARAMS.build(param)
+        self.mlp = mlp2(dim, hidden, self.param.num_channels)
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor]:
+        """Random query features (batch_size, 5, dim)."""
+        return (torch.randn(batch_size, 5, self.dim),)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        """x (B, Q, dim) -> flow (B, Q, 3) in the view-0 frame, flow_dir, flow_mag (B, Q), flow_raw."""
+        raw = self.mlp(x)
+        return {**self.param(raw), "flow_raw": raw}

@@ -1,0 +1,318 @@
+"""UniQuery4R: encode a clip once, answer any number of (u, v, s, t) queries from it.
+
+Data flow (shapes for B clips of T views, H x W pixels, Q queries, decoder width D)::
+
+    images (B,T,3,H,W) --backbone--> 4 x tokens (B,T,h,w,C_l) + camera tokens (B,T,C)
+        --pyramid (Linear+PixelShuffle)--> 4 x (B,D,T,h*s_l,w*s_l)        } EncodedClip
+        --camera head--> per-view 9-D cameras, one per refinement step     }
+    query (uv (B,Q,2), s, t (B,Q)):
+        bilinear samples of view s at uv on every level --fusion--> q_s (B,Q,D)
+        q_s (+ uv embedding) cross-attends to the flattened deepest map of view t --> q_c
+        heads: point / flow / corr / confidences from q_c, depth from q_s
+"""
+from __future__ import annotations
+
+import inspect
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, Callable, Mapping
+
+import torch
+from torch import Tensor, nn
+
+from uq4r import geometry
+from uq4r.backbones.base import BackboneOutput
+from uq4r.decoders.position import FourierPosition, token_centres
+from uq4r.decoders.sampling import sample_views
+from uq4r.registry import BACKBONES, DECODERS, HEADS, _to_plain
+
+__all__ = ["EncodedClip", "QueryOutput", "UniQuery4R", "QUERY_FIELDS"]
+
+QUERY_FIELDS = ("point", "flow", "corr", "point_conf", "corr_conf", "depth", "depth_conf")
+
+
+@dataclass
+class EncodedClip:
+    """One encoding of a clip, reusable for any number of ``query`` calls.
+
+    pyramid: 4 x (B, D, T, H_l, W_l) source feature levels, finest first.
+    targets: (B, T, N, D) flattened deepest level with position embedding (keys/values of M_t).
+    cameras: per refinement step (B, T, 9) camera encodings ``[t, q_xyzw, fov_v, fov_h]``
+        of world(=view 0)-to-camera extrinsics; empty when the model has no camera head.
+    camera_tokens: (B, T, C) backbone camera tokens.
+    image_size: (H, W) of the encoded images.
+    """
+
+    pyramid: list[Tensor]
+    targets: Tensor
+    cameras: list[Tensor]
+    camera_tokens: Tensor
+    image_size: tuple[int, int]
+
+    @property
+    def batch_size(self) -> int:
+        """B."""
+        return self.targets.shape[0]
+
+    @property
+    def num_views(self) -> int:
+        """T."""
+        return self.targets.shape[1]
+
+    def camera_matrices(self, step: int = -1) -> tuple[Tensor, Tensor]:
+        """(world-to-camera extrinsics (B, T, 4, 4), intrinsics (B, T, 3, 3)) from refinement ``step``."""
+        if not self.cameras:
+            raise ValueError("this model has no camera head; no cameras were predicted")
+        H, W = self.image_size
+        return geometry.encoding_to_extrinsics_intrinsics(self.cameras[step], H, W)
+
+
+@dataclass
+class QueryOutput:
+    """Per-query predictions (view-0 frame, normalized scene scale).
+
+    point (B,Q,3) target-time 3D point; flow (B,Q,3) scene flow P(t) - P(s);
+    corr (B,Q,2) absolute normalized target uv (not clipped); point_conf (B,Q) = 1 + exp(logit);
+    corr_conf (B,Q,4) logits [visibility, within-one-pixel, 2 precision logits];
+    depth (B,Q) source depth (z in view s); depth_conf (B,Q) = 1 + exp(logit).
+    raw: every other head output (pre-activation values, flow direction/magnitude, plugin heads).
+    A field is None when the model has no head for it.
+    """
+
+    point: Tensor | None = None
+    flow: Tensor | None = None
+    corr: Tensor | None = None
+    point_conf: Tensor | None = None
+    corr_conf: Tensor | None = None
+    depth: Tensor | None = None
+    depth_conf: Tensor | None = None
+    raw: dict[str, Tensor] = field(default_factory=dict)
+
+    def items(self) -> list[tuple[str, Tensor]]:
+        """All non-None tensors, standard fields then raw, as (name, tensor)."""
+        out = [(f, getattr(self, f)) for f in QUERY_FIELDS if getattr(self, f) is not None]
+        return out + list(self.raw.items())
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> "QueryOutput":
+        """Apply ``fn`` to every tensor."""
+        kw = {f: (fn(getattr(self, f)) if getattr(self, f) is not None else None) for f in QUERY_FIELDS}
+        return QueryOutput(**kw, raw={k: fn(v) for k, v in self.raw.items()})
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Tensor]) -> "QueryOutput":
+        """Split a flat dict of head outputs into the standard fields and ``raw``."""
+        std = {k: v for k, v in d.items() if k in QUERY_FIELDS}
+        return cls(**std, raw={k: v for k, v in d.items() if k not in QUERY_FIELDS})
+
+    @classmethod
+    def cat(cls, outs: list["QueryOutput"], dim: int = 1) -> "QueryOutput":
+        """Concatenate chunks along the query axis."""
+        if len(outs) == 1:
+            return outs[0]
+        flat = [dict(o.items()) for o in outs]
+        return cls.from_dict({k: torch.cat([f[k] for f in flat], dim=dim) for k in flat[0]})
+
+
+def _accepts(fn: Callable, name: str) -> bool:
+    sig = inspect.signature(fn)
+    return name in sig.parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values())
+
+
+class UniQuery4R(nn.Module):
+    """Backbone + pyramid + source fusion + cross-attention decoder + query heads + camera head.
+
+    Every part is a registered component addressed by a config node ``{name: ..., **kwargs}``;
+    the model fills in the widths that follow from its neighbours (``in_dims``, ``dim``).
+    Heads read ``q_c`` unless their node says ``input: qs`` (the depth head does).
+    """
+
+    def __init__(
+        self,
+        backbone: Mapping[str, Any],
+        pyramid: Mapping[str, Any],
+        fusion: Mapping[str, Any],
+        decoder: Mapping[str, Any],
+        heads: Mapping[str, Mapping[str, Any]],
+        camera_head: Mapping[str, Any] | None = None,
+        dim: int = 256,
+        query_position: bool = True,
+        target_position: bool = True,
+        position_freqs: int = 8,
+        chunk_size: int = 30000,
+    ) -> None:
+        super().__init__()
+        self.dim = dim
+        self.chunk_size = int(chunk_size)
+        self.backbone = BACKBONES.build(backbone)
+        self.pyramid = DECODERS.build(_with_defaults(DECODERS, pyramid, in_dims=tuple(self.backbone.layer_dims), dim=dim))
+        self.fusion = DECODERS.build(_with_defaults(DECODERS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=dim))
+        self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=dim))
+        self.position = FourierPosition(dim, position_freqs) if (query_position or target_position) else None
+        self.query_position = query_position
+        self.target_position = target_position
+        self.heads = nn.ModuleDict()
+        self.head_inputs: dict[str, str] = {}
+        for hname, hcfg in _to_plain(dict(heads)).items():
+            if hcfg is None:  # a head switched off by an override (heads.corr=null)
+                continue
+            hcfg = dict(hcfg)
+            src = hcfg.pop("input", "qc")
+            if src not in ("qc", "qs"):
+                raise ValueError(f"head '{hname}': input must be 'qc' or 'qs', got '{src}'")
+            self.head_inputs[hname] = src
+            extra = {"dim": dim}
+            ctor = HEADS.get(hcfg.get("name", ""))
+            if _accepts(ctor, "key") and "key" not in hcfg:
+                extra["key"] = hname
+            self.heads[hname] = HEADS.build(hcfg, **extra)
+        self.camera_head = (
+            HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
+        )
+
+    # -- encoding -----------------------------------------------------------------------
+    def encode(self, images: Tensor) -> EncodedClip:
+        """images (B, T, 3, H, W) in [0, 1] -> EncodedClip (independent of any query)."""
+        feats: BackboneOutput = self.backbone(images)
+        pyramid = self.pyramid(feats.layers)
+        deepest = pyramid[-1]  # (B, D, T, h, w)
+        B, D, T, h, w = deepest.shape
+        targets = deepest.permute(0, 2, 3, 4, 1).reshape(B, T, h * w, D)
+        if self.target_position:
+            targets = targets + self.position(token_centres(h, w, targets.device, targets.dtype))
+        cameras = self.camera_head(feats.camera) if self.camera_head is not None else []
+        return EncodedClip(
+            pyramid=pyramid,
+            targets=targets,
+            cameras=list(cameras),
+            camera_tokens=feats.camera,
+            image_size=(images.shape[-2], images.shape[-1]),
+        )
+
+    # -- querying -----------------------------------------------------------------------
+    def query(
+        self,
+        enc: EncodedClip,
+        uv: Tensor,
+        s: Tensor | int,
+        t: Tensor | int,
+        chunk_size: int | None = None,
+    ) -> QueryOutput:
+        """uv (B, Q, 2) normalized source coords, s/t (B, Q) view indices (or ints) -> QueryOutput.
+
+        Queries may mix (s, t) pairs. They are decoded in chunks of ``chunk_size`` (default
+        the model's) to bound peak memory; chunking does not change the results.
+        """
+        uv, s, t = self._check_query(enc, uv, s, t)
+        Q = uv.shape[1]
+        if Q == 0:
+            # run one dummy query so every head reports its keys, then keep none
+            out = self._query_chunk(enc, uv.new_zeros(uv.shape[0], 1, 2), s.new_zeros(s.shape[0], 1), t.new_zeros(t.shape[0], 1))
+            return out.map(lambda x: x[:, :0])
+        chunk = int(chunk_size or self.chunk_size)
+        if chunk < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk}")
+        outs = [self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk]) for i in range(0, Q, chunk)]
+        return QueryOutput.cat(outs)
+
+    def query_dense(
+        self,
+        enc: EncodedClip,
+        s: Tensor | int,
+        t: Tensor | int,
+        stride: int = 1,
+        chunk_size: int | None = None,
+    ) -> QueryOutput:
+        """Dense grid of pixel-centre queries every ``stride`` pixels -> tensors (B, Hs, Ws, ...)."""
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        H, W = enc.image_size
+        B = enc.batch_size
+        device = enc.targets.device
+        uv = geometry.pixel_grid(H, W, stride, device=device)[None].expand(B, -1, -1)
+        Q = uv.shape[1]
+        s = self._expand_index(s, B, Q, device, "s")
+        t = self._expand_index(t, B, Q, device, "t")
+        out = self.query(enc, uv, s, t, chunk_size)
+        hs, ws = math.ceil(H / stride), math.ceil(W / stride)
+        return out.map(lambda x: x.reshape(B, hs, ws, *x.shape[2:]))
+
+    def forward(self, images: Tensor, uv: Tensor, s: Tensor, t: Tensor) -> tuple[EncodedClip, QueryOutput]:
+        """Encode then query in one call (training convenience) -> (EncodedClip, QueryOutput)."""
+        enc = self.encode(images)
+        return enc, self.query(enc, uv, s, t)
+
+    def _query_chunk(self, enc: EncodedClip, uv: Tensor, s: Tensor, t: Tensor) -> QueryOutput:
+        feats = [sample_views(level, uv, s) for level in enc.pyramid]
+        q_s = self.fusion(feats)
+        if self.query_position:
+            q_s = q_s + self.position(uv.to(q_s.dtype))
+        q_c = self.decoder(q_s, t, enc.targets)
+        results: dict[str, Tensor] = {}
+        for name, head in self.heads.items():
+            out = head(q_c if self.head_inputs[name] == "qc" else q_s)
+            if isinstance(out, Tensor):
+                out = {name: out}
+            results.update(out)
+        return QueryOutput.from_dict(results)
+
+    # -- validation -----------------------------------------------------------------------
+    @staticmethod
+    def _expand_index(idx: Tensor | int, B: int, Q: int, device, name: str) -> Tensor:
+        if isinstance(idx, int):
+            return torch.full((B, Q), idx, dtype=torch.long, device=device)
+        if not isinstance(idx, Tensor):
+            raise ValueError(f"{name} must be an int or an integer tensor, got {type(idx).__name__}")
+        if idx.ndim == 0:
+            return idx.long().expand(B, Q).to(device)
+        if idx.ndim == 1 and idx.shape[0] == B:
+            return idx.long()[:, None].expand(B, Q).to(device)
+        raise ValueError(f"{name} for dense queries must be an int, a scalar or (B,)={B} tensor, got shape {tuple(idx.shape)}")
+
+    def _check_query(self, enc: EncodedClip, uv: Tensor, s: Tensor | int, t: Tensor | int) -> tuple[Tensor, Tensor, Tensor]:
+        B, T = enc.batch_size, enc.num_views
+        if not isinstance(uv, Tensor) or uv.ndim != 3 or uv.shape[0] != B or uv.shape[2] != 2:
+            shape = tuple(uv.shape) if isinstance(uv, Tensor) else type(uv).__name__
+            raise ValueError(f"uv must be (B, Q, 2) with B={B}, got {shape}")
+        if uv.is_floating_point() is False:
+            raise ValueError(f"uv must be floating point normalized coordinates, got dtype {uv.dtype}")
+        if not torch.isfinite(uv).all():
+            raise ValueError("uv contains NaN or inf")
+        Q = uv.shape[1]
+        out = []
+        for name, idx in (("s", s), ("t", t)):
+            if isinstance(idx, int):
+                idx = torch.full((B, Q), idx, dtype=torch.long, device=uv.device)
+            if not isinstance(idx, Tensor) or idx.shape != (B, Q):
+                shape = tuple(idx.shape) if isinstance(idx, Tensor) else type(idx).__name__
+                raise ValueError(f"{name} must be (B, Q) = ({B}, {Q}) view indices, got {shape}")
+            if idx.is_floating_point() or idx.dtype == torch.bool:
+                raise ValueError(f"{name} must hold integer view indices, got dtype {idx.dtype}")
+            if Q and (int(idx.min()) < 0 or int(idx.max()) >= T):
+                raise ValueError(f"{name} must lie in [0, {T}) for a clip of {T} views, got range [{int(idx.min())}, {int(idx.max())}]")
+            out.append(idx.long().to(uv.device))
+        return uv, out[0], out[1]
+
+    # -- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "UniQuery4R":
+        """Build from the ``model`` node of a config (plain dict or OmegaConf)."""
+        cfg = dict(_to_plain(cfg))
+        accepted = set(inspect.signature(cls.__init__).parameters) - {"self"}
+        bad = sorted(set(cfg) - accepted)
+        if bad:
+            raise KeyError(f"unknown model config key(s) {bad}; accepted keys: {sorted(accepted)}")
+        return cls(**cfg)
+
+    def num_parameters(self, trainable_only: bool = False) -> int:
+        """Number of (trainable) parameters."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def _with_defaults(registry, cfg: Mapping[str, Any] | str, **defaults: Any) -> dict[str, Any]:
+    """Fill in derived kwargs (widths) that the component accepts and the config left out."""
+    cfg = {"name": cfg} if isinstance(cfg, str) else dict(_to_plain(cfg))
+    ctor = registry.get(cfg.get("name", ""))
+    for k, v in defaults.items():
+        if k not in cfg and _accepts(ctor, k):
+            cfg[k] = v
+    return cfg
