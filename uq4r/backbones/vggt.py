@@ -24,6 +24,7 @@ removed. Point/depth/track heads of a VGGT checkpoint are dropped by the filters
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any, Mapping, Sequence
 
@@ -100,6 +101,8 @@ class RotaryEmbedding2D(nn.Module):
         cos_y, sin_y, cos_x, sin_x = tables
         if x.shape[-2] != cos_y.shape[0] or x.shape[-1] != 2 * cos_y.shape[-1]:
             raise ValueError(f"RoPE tables {tuple(cos_y.shape)} do not fit tokens {tuple(x.shape)}")
+        # Tables follow x's dtype so that half-precision models stay in one dtype.
+        cos_y, sin_y, cos_x, sin_x = (t.to(x.dtype) for t in tables)
         y, xx = x.chunk(2, dim=-1)
         return torch.cat([_rope1d(y, cos_y, sin_y), _rope1d(xx, cos_x, sin_x)], dim=-1)
 
@@ -478,19 +481,11 @@ register_pretrained(PretrainedCfg(
 
 def _build(cfg_name: str, overrides: Mapping[str, Any], pretrained: str | None, device: Any) -> VGGTAggregator:
     cfg = {**VGGT_CFGS[cfg_name], **overrides}
-    with torch.device(device) if device is not None else _nullctx():
+    with torch.device(device) if device is not None else contextlib.nullcontext():
         model = VGGTAggregator(**cfg)
     if pretrained is not None:
         load_pretrained(model, pretrained)
     return model
-
-
-class _nullctx:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: Any) -> None:
-        return None
 
 
 @BACKBONES.register("vggt", test_config=dict(VGGT_CFGS["vggt_tiny"], img_size=28, depth=2, out_layers=(0, 0, 1, 1)))
