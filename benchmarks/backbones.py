@@ -9,7 +9,8 @@ outputs [5, 7, 9, 11]), one clip of 4 views at 224 x 224, float32, eval, no grad
 models see the same already-normalized images and the same weights (ours are loaded from
 the reference's state dict, so the run also checks that the outputs agree). Runs are
 interleaved (ours, reference, reference, ours, ...) after a warm-up; the figure is the
-median of 5 runs each.
+median of 5 runs each (the minimum is printed too: on a shared machine it is
+the figure least disturbed by other processes).
 
     python benchmarks/backbones.py [--quick] [--json PATH] [--threads N]
 """
@@ -109,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
 
     med_ours, med_ref = statistics.median(t_ours), statistics.median(t_ref)
     ratio = med_ours / med_ref
+    # The minimum is the figure least disturbed by other processes on a shared machine.
+    ratio_min = min(t_ours) / min(t_ref)
     res = {
         "benchmark": "da3_vit forward, CPU",
         "config": {"variant": "da3_small", "embed_dim": 384, "depth": 12, "batch": 1, "views": views,
@@ -121,16 +124,17 @@ def main(argv: list[str] | None = None) -> int:
         "ours_median_s": med_ours,
         "reference_median_s": med_ref,
         "ratio_ours_over_reference": ratio,
+        "ratio_ours_over_reference_min": ratio_min,
         "max_abs_diff": max_diff,
         "reference": "depth-anything-3 0.1.1 DinoVisionTransformer.get_intermediate_layers",
     }
     print(f"DA3-Small encoder, 1 x {views} views at {size} x {size}, float32, {torch.get_num_threads()} threads, "
           f"median of {reps} interleaved runs")
     print()
-    print("| model | median forward (ms) | ratio ours/reference |")
-    print("|---|---:|---:|")
-    print(f"| uq4r da3_vit (da3_small) | {med_ours * 1e3:.1f} | {ratio:.3f} |")
-    print(f"| reference DA3 0.1.1 | {med_ref * 1e3:.1f} | 1.000 |")
+    print("| model | median forward (ms) | min forward (ms) | ratio ours/reference (median) | ratio (min) |")
+    print("|---|---:|---:|---:|---:|")
+    print(f"| uq4r da3_vit (da3_small) | {med_ours * 1e3:.1f} | {min(t_ours) * 1e3:.1f} | {ratio:.3f} | {ratio_min:.3f} |")
+    print(f"| reference DA3 0.1.1 | {med_ref * 1e3:.1f} | {min(t_ref) * 1e3:.1f} | 1.000 | 1.000 |")
     print()
     print(f"max |ours - reference| over all outputs: {max_diff:.2e}")
     if args.json:

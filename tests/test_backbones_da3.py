@@ -342,3 +342,18 @@ def test_rope_scores_depend_only_on_relative_position():
     assert not torch.allclose(score((3, 5), (1, 2)), score((3, 5), (2, 1)))
     cos, sin = da3.rope_2d_tables(torch.zeros(1, 2, dtype=torch.long), hd)
     torch.testing.assert_close(da3.apply_rope_2d(q, cos, sin), q)  # position (0, 0) is the identity
+
+
+def test_bfloat16_autocast_and_bfloat16_weights_run_close_to_float32():
+    m = da3.da3_tiny().eval()
+    x = torch.rand(1, 3, 3, 28, 42)
+    with torch.no_grad():
+        ref = m(x).layers[-1]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            auto = m(x).layers[-1]
+        low = da3.da3_tiny().eval().to(torch.bfloat16)
+        low.load_state_dict(m.state_dict())
+        half = low(x.to(torch.bfloat16)).layers[-1]
+    scale = ref.abs().max()
+    assert (auto.float() - ref).abs().max() < 0.05 * scale
+    assert half.dtype == torch.bfloat16 and (half.float() - ref).abs().max() < 0.05 * scale

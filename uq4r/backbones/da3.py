@@ -172,8 +172,10 @@ class DA3Attention(nn.Module):
         q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if self.use_rope and rope is not None:
-            q = apply_rope_2d(q, *rope)
-            k = apply_rope_2d(k, *rope)
+            # Under autocast q/k come out of the linear in low precision; match them.
+            cos, sin = rope[0].to(q.dtype), rope[1].to(q.dtype)
+            q = apply_rope_2d(q, cos, sin)
+            k = apply_rope_2d(k, cos, sin)
         x = F.scaled_dot_product_attention(q, k, v)
         return self.proj(x.transpose(1, 2).reshape(B, L, C))
 
@@ -419,7 +421,9 @@ class DA3ViT(Backbone):
             raise ValueError(f"position embedding resampled to {tuple(grid.shape[-2:])}, expected {(h, w)}")
         return torch.cat((pe[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h * w, -1)), dim=1).to(dtype)
 
-    def _rope_tables(self, h: int, w: int, T: int, device: torch.device, dtype: torch.dtype):
+    def _rope_tables(
+        self, h: int, w: int, T: int, device: torch.device, dtype: torch.dtype
+    ) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor] | None]:
         """(local, global) rope tables, each 2 x (L, head_dim), or (None, None) without RoPE."""
         if self.rope_start >= self.depth:
             return None, None
@@ -433,7 +437,7 @@ class DA3ViT(Backbone):
         cos_g, sin_g = rope_2d_tables(global_pos, hd, self.rope_freq, dtype)
         return local, (cos_g.repeat(T, 1), sin_g.repeat(T, 1))
 
-    def _run_block(self, blk: DA3Block, x: Tensor, rope) -> Tensor:
+    def _run_block(self, blk: DA3Block, x: Tensor, rope: tuple[Tensor, Tensor] | None) -> Tensor:
         if self.grad_checkpointing and torch.is_grad_enabled():
             return torch.utils.checkpoint.checkpoint(blk, x, rope, use_reentrant=False)
         return blk(x, rope)
