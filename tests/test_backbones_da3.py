@@ -100,18 +100,27 @@ def test_run_fixture_other_size_batch_and_shape_built_from_our_module():
     assert got_s["ref_view_index"].shape == (2,)
 
 
-def test_parity_against_reference_package_batch2_nonsquare_mlp():
-    """Our module vs the installed DA3 encoder on a config/shape the shipped fixture does not cover."""
+_REF_CASES = {
+    # odd alt_start, qk-norm starting later than alternation, MLP FFN, concatenated tokens
+    "mlp_cat": (dict(ffn_layer="mlp", alt_start=3, qknorm_start=4, rope_start=3, cat_token=True), [3, 4, 5, 6]),
+    # even alt_start, an output before alternation (camera token = cls), SwiGLU, no concat
+    "swiglu_nocat": (dict(ffn_layer="swiglufused", alt_start=2, qknorm_start=2, rope_start=3, cat_token=False),
+                     [1, 2, 4, 6]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_REF_CASES))
+def test_parity_against_reference_package_batch2_nonsquare(case):
+    """Our module vs the installed DA3 encoder on configs/shapes the shipped fixture does not cover."""
     vt = pytest.importorskip("depth_anything_3.model.dinov2.vision_transformer",
                              reason="depth-anything-3 (benchmark-only extra) not installed")
     from depth_anything_3.utils.logger import logger as da3_logger
 
     da3_logger.level = 1
     torch.manual_seed(2)
-    cfg = dict(img_size=70, patch_size=14, embed_dim=32, depth=7, num_heads=2, mlp_ratio=4, ffn_layer="mlp",
-               alt_start=3, qknorm_start=4, rope_start=3, rope_freq=100, init_values=1.0, cat_token=True,
-               interpolate_offset=0.1, interpolate_antialias=False)
-    out_layers = [3, 4, 5, 6]
+    extra, out_layers = _REF_CASES[case]
+    cfg = dict(img_size=70, patch_size=14, embed_dim=32, depth=7, num_heads=2, mlp_ratio=4, rope_freq=100,
+               init_values=1.0, interpolate_offset=0.1, interpolate_antialias=False, **extra)
     ref = vt.DinoVisionTransformer(**cfg).eval()
     with torch.no_grad():
         for p in ref.parameters():
@@ -122,7 +131,10 @@ def test_parity_against_reference_package_batch2_nonsquare_mlp():
         with torch.no_grad():
             expect = ref.get_intermediate_layers(images.clone(), out_layers, ref_view_strategy=strategy)[0]
         got = da3.run_fixture(fx, variant)
+        if strategy != "first":
+            assert (got["ref_view_index"] != 0).any()  # the reordering path really runs
         for k, (feat, cam) in enumerate(expect):
+            assert got[f"feats.{k}"].shape == feat.shape
             assert (got[f"feats.{k}"] - feat).abs().max() <= 1e-4
             assert (got[f"camera_tokens.{k}"] - cam).abs().max() <= 1e-4
 

@@ -24,7 +24,8 @@ default. DA3's automatic selection (``"saddle_balanced"``, also ``"middle"``,
 ``"saddle_sim_range"``) is an option: the views are reordered so the chosen one comes first
 before block ``alt_start - 1`` (chosen from the cls tokens entering that block), and every
 output is put back in the caller's view order. As in DA3, selection only runs for clips of
-at least 3 views (``ref_select_min_views``).
+at least 3 views (``ref_select_min_views``) and ``alt_start >= 1``. ``ref_view`` in the
+outputs is the chosen index in the caller's order (0 when nothing was reordered).
 
 Checkpoints: DA3 releases prefix keys with ``model.``; the encoder sits under
 ``model.backbone.pretrained.``. ``checkpoint_filter_fn`` maps that layout (and DA3's legacy
@@ -461,8 +462,10 @@ class DA3ViT(Backbone):
         x = (tok + self.interpolate_pos_embed(h, w)).view(B, T, N, C)
         rope_local, rope_global = self._rope_tables(h, w, T, x.device, x.dtype)
 
-        reorder = strategy != "first" and T >= self.ref_select_min_views
-        select_at = max(self.alt_start - 1, 0)
+        # As in DA3, the choice is made on the tokens entering block alt_start - 1, so a
+        # model that alternates from block 0 never reorders.
+        reorder = strategy != "first" and T >= self.ref_select_min_views and self.alt_start >= 1
+        select_at = self.alt_start - 1
         ref_view = torch.zeros(B, dtype=torch.long, device=x.device)
         order = inverse = None
         local_x = x
