@@ -1,0 +1,135 @@
+"""Camera loss L_pi: relative-pose L1 averaged over reference views, every refinement step.
+
+Following the relative-pose principle of pi^3 (paper, supplementary "Camera Head" and loss
+table): for every reference view r and every other view i the world-to-camera pose of i
+is re-expressed with r as the world, ``E_i E_r^-1``, for prediction and ground truth alike;
+translation (weight 1) and quaternion ``(x, y, z, w)`` canonicalized to ``w >= 0`` (weight 10)
+of those relative poses get an L1 loss, FoV (vertical, horizontal; weight 0.5) gets one per
+view. The refinement steps are weighted ``0.6^(n-1-k)`` (0.6^3, 0.6^2, 0.6, 1 for n = 4) and
+averaged. The result is invariant to any global rigid transform of the predicted cameras.
+
+Choices where the paper is silent:
+- L1 is the mean absolute difference over components (3 for translation, 4 for the
+  quaternion, 2 for FoV), then the mean over ordered pairs ``r != i`` (FoV: over views).
+  Pairs ``r = i`` are identities on both sides and are left out; a one-view clip only has FoV.
+- Predicted quaternions are normalized, and relative rotations are composed as quaternions
+  (``q_i (x) conj(q_r)``) so no matrix-to-quaternion conversion sits in the gradient path.
+- Ground-truth FoV comes from the intrinsics as ``2 atan((H/2) / f)`` (geometry's encoding).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor
+
+from uq4r.geometry import extrinsics_intrinsics_to_encoding, quaternion_xyzw_to_matrix
+from uq4r.losses.base import LossTerm, LossValue, image_size, masked_mean, require
+from uq4r.registry import LOSSES
+
+__all__ = ["CameraLoss", "quaternion_multiply_xyzw", "relative_poses", "camera_step_loss"]
+
+
+def quaternion_multiply_xyzw(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a (x) b of scalar-last quaternions (..., 4) -> (..., 4); R(a (x) b) = R(a) R(b)."""
+    if a.shape[-1] != 4 or b.shape[-1] != 4:
+        raise ValueError(f"quaternions must be (..., 4), got {tuple(a.shape)} and {tuple(b.shape)}")
+    x1, y1, z1, w1 = a.unbind(-1)
+    x2, y2, z2, w2 = b.unbind(-1)
+    return torch.stack(
+        [
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        ],
+        dim=-1,
+    )
+
+
+def _canonical(q: Tensor) -> Tensor:
+    """Flip quaternions (..., 4) to w >= 0."""
+    return torch.where(q[..., 3:] < 0, -q, q)
+
+
+def relative_poses(t: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+    """World-to-camera t (B, T, 3), unit q (B, T, 4) -> relative (t (B, R, T, 3), canonical q (B, R, T, 4)).
+
+    Entry [b, r, i] is view i's world-to-camera pose with view r's camera as the world.
+    """
+    if t.ndim != 3 or t.shape[-1] != 3 or q.shape != (*t.shape[:2], 4):
+        raise ValueError(f"t must be (B, T, 3) and q (B, T, 4), got {tuple(t.shape)}, {tuple(q.shape)}")
+    conj = q * q.new_tensor([-1.0, -1.0, -1.0, 1.0])
+    q_rel = quaternion_multiply_xyzw(q[:, None, :, :], conj[:, :, None, :])  # [b, r, i] = q_i (x) q_r^-1
+    R_rel = quaternion_xyzw_to_matrix(q_rel)  # (B, R, T, 3, 3)
+    t_rel = t[:, None, :, :] - (R_rel @ t[:, :, None, :, None]).squeeze(-1)
+    return t_rel, _canonical(q_rel)
+
+
+def camera_step_loss(
+    pred: Tensor,
+    gt_t: Tensor,
+    gt_q: Tensor,
+    gt_fov: Tensor,
+    weights: tuple[float, float, float] = (1.0, 10.0, 0.5),
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """pred (B, T, 9) encodings; gt_t (B, T, 3), gt_q (B, T, 4) unit, gt_fov (B, T, 2) -> (loss (B,), parts (B,) each)."""
+    if pred.ndim != 3 or pred.shape[-1] != 9:
+        raise ValueError(f"predicted cameras must be (B, T, 9), got {tuple(pred.shape)}")
+    B, T = pred.shape[:2]
+    q = pred[..., 3:7]
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    pt, pq = relative_poses(pred[..., :3], q)
+    gt_t_rel, gt_q_rel = relative_poses(gt_t, gt_q)
+    pairs = ~torch.eye(T, dtype=torch.bool, device=pred.device)[None].expand(B, T, T)
+    l_t = masked_mean((pt - gt_t_rel).abs().mean(-1), pairs, dim=(1, 2)) if T > 1 else pred.new_zeros(B)
+    l_q = masked_mean((pq - gt_q_rel).abs().mean(-1), pairs, dim=(1, 2)) if T > 1 else pred.new_zeros(B)
+    l_f = (pred[..., 7:9] - gt_fov).abs().mean(dim=(1, 2))
+    loss = weights[0] * l_t + weights[1] * l_q + weights[2] * l_f
+    return loss, {"translation": l_t, "rotation": l_q, "fov": l_f}
+
+
+@LOSSES.register("camera", test_config={})
+class CameraLoss(LossTerm):
+    """L_pi: pi^3-style relative-pose L1 on translation / quaternion / FoV over refinement steps (weight 1, outer 10)."""
+
+    default_weight = 1.0
+
+    def __init__(
+        self,
+        weight: float | None = None,
+        overrides: Mapping[str, float] | None = None,
+        translation_weight: float = 1.0,
+        rotation_weight: float = 10.0,
+        fov_weight: float = 0.5,
+        step_gamma: float = 0.6,
+    ) -> None:
+        super().__init__(weight, overrides)
+        self.part_weights = (float(translation_weight), float(rotation_weight), float(fov_weight))
+        self.step_gamma = float(step_gamma)
+
+    def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
+        """enc.cameras: n x (B, T, 9); batch extrinsics (B, T, 4, 4) w2c, intrinsics (B, T, 3, 3) -> LossValue."""
+        cameras = list(getattr(enc, "cameras", None) or [])
+        if not cameras:
+            raise KeyError("camera loss needs enc.cameras, but the model has no camera head (drop the term with null)")
+        B, T = cameras[0].shape[:2]
+        ext = require(batch, "extrinsics", (B, T, 4, 4)).float()
+        K = require(batch, "intrinsics", (B, T, 3, 3)).float()
+        H, W = image_size(enc, batch)
+        with torch.no_grad():
+            gt = extrinsics_intrinsics_to_encoding(ext, K, H, W)
+        gt_t, gt_q, gt_fov = gt[..., :3], gt[..., 3:7], gt[..., 7:9]
+        n = len(cameras)
+        total = ext.new_zeros(B)
+        parts_last: dict[str, Tensor] = {}
+        for k, cam in enumerate(cameras):  # n refinement steps (4), not a loop over data
+            if cam.shape != (B, T, 9):
+                raise ValueError(f"camera step {k} must be (B, T, 9) = ({B}, {T}, 9), got {tuple(cam.shape)}")
+            loss_k, parts = camera_step_loss(cam.float(), gt_t, gt_q, gt_fov, self.part_weights)
+            total = total + self.step_gamma ** (n - 1 - k) * loss_k
+            parts_last = parts
+        per_sample = total / n
+        logs = {f"{name}_last": v.detach().mean() for name, v in parts_last.items()}
+        return LossValue(per_sample, torch.ones(B, dtype=torch.bool, device=per_sample.device), logs)
+
