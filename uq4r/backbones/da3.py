@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import difflib
 import inspect
-import math
 import re
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
@@ -326,6 +325,10 @@ class DA3ViT(Backbone):
             raise ValueError(f"unknown ref_view_strategy {ref_view_strategy!r}; choose one of {REF_VIEW_STRATEGIES}")
         if img_size % patch_size:
             raise ValueError(f"img_size {img_size} must be a multiple of patch_size {patch_size}")
+        if embed_dim % num_heads:
+            raise ValueError(f"embed_dim {embed_dim} is not divisible by num_heads {num_heads}")
+        if rope_freq > 0 and (embed_dim // num_heads) % 4:
+            raise ValueError(f"2D RoPE needs head_dim divisible by 4, got {embed_dim // num_heads}")
         qknorm_start = alt_start if qknorm_start is None else qknorm_start
         rope_start = alt_start if rope_start is None else rope_start
         self.embed_dim = embed_dim
