@@ -8,7 +8,12 @@ import pytest
 import torch
 
 import uq4r
-from uq4r.geometry import extrinsics_intrinsics_to_encoding, invert_extrinsics, quaternion_xyzw_to_matrix
+from uq4r.geometry import (
+    encoding_to_extrinsics_intrinsics,
+    extrinsics_intrinsics_to_encoding,
+    invert_extrinsics,
+    quaternion_xyzw_to_matrix,
+)
 from uq4r.losses.base import PAPER_LOSS_OUTER, PAPER_LOSS_TERMS, LossValue, TotalLoss, confidence_weighted, discard_outliers
 from uq4r.losses.camera import CameraLoss, quaternion_multiply_xyzw
 from uq4r.losses.confidence_l1 import DepthLoss, PointLoss, gather_source_depth
@@ -281,8 +286,6 @@ def test_camera_loss_zero_for_perfect_and_rigid_invariant():
     G[:, 0, :3, 3] = torch.randn(B, 3)
     moved = []
     for cam in enc.cameras:
-        from uq4r.geometry import encoding_to_extrinsics_intrinsics
-
         E, K = encoding_to_extrinsics_intrinsics(cam, H, W)
         enc_new = extrinsics_intrinsics_to_encoding(E @ invert_extrinsics(G), K, H, W)
         # keep the predicted quaternion scale (loss normalizes it) and the predicted FoVs exactly
