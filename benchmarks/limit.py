@@ -1,0 +1,198 @@
+"""Distance to the machine's limit: decoder FLOP/s against measured dense matmul FLOP/s.
+
+The decoder's FLOPs for one ``query`` call (one chunk of Q queries, one (s, t) pair) are
+counted by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, attention, convolutions;
+element-wise ops, LayerNorm and ``grid_sample`` count zero, so the ratio is the share of
+the matmul limit that the counted work reaches). Its time is the median of
+``--repeats`` runs. The machine's limit is the best median FLOP/s of square ``torch.mm``
+at the same dtype over a few sizes. ``decoder_flops_ratio[Q] = decoder FLOP/s / matmul
+FLOP/s``. With ``--profile`` (on by default) the ops that dominate the decoder's time
+at the largest Q are listed from ``torch.profiler`` (self time, calls, FLOP share).
+
+    python benchmarks/limit.py [--quick | --smoke] [--q-list 4096,30000] [--dtype fp32]
+                               [--json PATH] [--markdown PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import torch  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+import _common as C  # noqa: E402
+
+TARGET_RATIO = 0.40
+
+
+def matmul_gflops(device: torch.device, dtype: torch.dtype, sizes: list[int], warmup: int, repeats: int) -> dict[str, Any]:
+    """Dense square matmul throughput -> {best_gflops, per_size: {n: gflops}} (median time per size)."""
+    per = {}
+    for n in sizes:
+        a = torch.randn(n, n, device=device).to(dtype)
+        b = torch.randn(n, n, device=device).to(dtype)
+        ms = statistics.median(C.time_ms(lambda: torch.mm(a, b), device, warmup, repeats))
+        per[n] = 2 * n**3 / (ms * 1e-3) / 1e9
+    return {"best_gflops": max(per.values()), "per_size": per}
+
+
+def count_flops(fn) -> tuple[int, dict[str, int]]:
+    """FLOPs of one ``fn()`` call -> (total, per aten op) from FlopCounterMode."""
+    with FlopCounterMode(display=False) as fc:
+        fn()
+    per_op: dict[str, int] = {}
+    for ops in fc.get_flop_counts().values():
+        for op, n in ops.items():
+            name = str(op)
+            per_op[name] = max(per_op.get(name, 0), int(n))  # the Global entry holds the totals
+    return int(fc.get_total_flops()), per_op
+
+
+def profile_top(fn, k: int = 12) -> list[dict[str, Any]]:
+    """Top-``k`` aten ops of one ``fn()`` call by self time (CPU or CUDA)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+    fn()
+    with profile(activities=acts, record_shapes=False) as prof:
+        fn()
+    cuda = torch.cuda.is_available()
+    rows = []
+    for e in prof.key_averages():
+        self_us = e.self_device_time_total if cuda else e.self_cpu_time_total
+        rows.append({"op": e.key, "self_ms": self_us / 1e3, "calls": e.count})
+    total = sum(r["self_ms"] for r in rows) or 1.0
+    rows.sort(key=lambda r: -r["self_ms"])
+    for r in rows:
+        r["share"] = r["self_ms"] / total
+    return rows[:k]
+
+
+def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    gpu = device.type == "cuda"
+    if args.smoke:
+        s = dict(views=2, size=28, q_list=[256, 1024], mm_sizes=[128, 256], warmup=0, repeats=2)
+    elif args.quick:
+        s = dict(views=8, size=224 if not gpu else 504, q_list=[4096, 30000], mm_sizes=[1024, 2048], warmup=1, repeats=3)
+    else:
+        s = dict(views=8, size=224 if not gpu else 504, q_list=[4096, 30000],
+                 mm_sizes=[1024, 2048, 3072] if not gpu else [4096, 8192], warmup=3, repeats=10)
+    for key in ("views", "size", "warmup", "repeats"):
+        if getattr(args, key) is not None:
+            s[key] = getattr(args, key)
+    if args.q_list:
+        s["q_list"] = [int(x) for x in args.q_list.split(",")]
+    if args.mm_sizes:
+        s["mm_sizes"] = [int(x) for x in args.mm_sizes.split(",")]
+    return s
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Measure matmul and decoder FLOP/s -> result dict."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = C.resolve_device(args.device)
+    dtype = C.resolve_dtype(args.dtype)
+    config = args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")
+    st = _settings(args, device)
+    torch.manual_seed(0)
+    model = C.build_model(config, device, dtype, args.override)
+    T, S = st["views"], st["size"]
+    with torch.inference_mode():
+        mm = matmul_gflops(device, dtype, st["mm_sizes"], st["warmup"], st["repeats"])
+        enc = model.encode(C.random_clip(T, S, S, device, dtype))
+        rows = []
+        for Q in st["q_list"]:
+            uv, s, t = C.random_queries(Q, T, device)
+            uv = uv.to(dtype)
+
+            def fn() -> Any:
+                return model.query(enc, uv, s, t, chunk_size=Q)  # one chunk: the decoder's own cost
+
+            flops, per_op = count_flops(fn)
+            ms = statistics.median(C.time_ms(fn, device, st["warmup"], st["repeats"]))
+            gf = flops / (ms * 1e-3) / 1e9
+            rows.append({"Q": Q, "gflop": flops / 1e9, "ms": ms, "decoder_gflops": gf, "ratio": gf / mm["best_gflops"],
+                         "flops_per_query": flops / Q, "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])}})
+        top = None
+        if args.profile:
+            Q = st["q_list"][-1]
+            uv, s, t = C.random_queries(Q, T, device)
+            top = profile_top(lambda: model.query(enc, uv.to(dtype), s, t, chunk_size=Q))
+    ratios = {str(r["Q"]): r["ratio"] for r in rows}
+    last = rows[-1]
+    return {
+        "config": config,
+        "dtype": args.dtype,
+        "settings": st,
+        "machine": C.machine_info(device),
+        "matmul_gflops": mm["best_gflops"],
+        "matmul_gflops_per_size": mm["per_size"],
+        "decoder_gflops": {str(r["Q"]): r["decoder_gflops"] for r in rows},
+        "decoder_flops_ratio": ratios,
+        "rows": rows,
+        "profile_top": top,
+        "targets": {f"decoder_flops_ratio at Q={last['Q']} >= {TARGET_RATIO:g}": last["ratio"] >= TARGET_RATIO},
+    }
+
+
+def to_markdown(res: dict[str, Any]) -> str:
+    """Result dict -> markdown tables (FLOP/s per Q; dominant ops)."""
+    m, st = res["machine"], res["settings"]
+    head = (f"### limit.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
+            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}; "
+            f"load avg {m['load_average_1_5_15']}); T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
+            f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (best of n = {st['mm_sizes']})")
+    t1 = C.markdown_table(
+        ["Q", "GFLOP (counted)", "FLOP/query", "decode ms", "decoder GFLOP/s", "ratio to matmul"],
+        [[r["Q"], r["gflop"], f"{r['flops_per_query']:,.0f}", r["ms"], r["decoder_gflops"], f"{100 * r['ratio']:.1f} %"] for r in res["rows"]],
+    )
+    share = res["rows"][-1]["flop_share_per_op"]
+    t2 = C.markdown_table(["aten op", f"share of counted FLOPs (Q={res['rows'][-1]['Q']})"], [[k, f"{100 * v:.1f} %"] for k, v in share.items()])
+    parts = [head, t1, t2]
+    if res["profile_top"]:
+        parts.append(C.markdown_table(["op (torch.profiler)", "self ms", "calls", "share of self time"],
+                                      [[r["op"], r["self_ms"], r["calls"], f"{100 * r['share']:.1f} %"] for r in res["profile_top"]]))
+    parts.append("Targets: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items()))
+    return "\n\n".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns the exit code."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true")
+    mode.add_argument("--smoke", action="store_true", help="tiniest run, for the test suite")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--dtype", default="fp32", choices=sorted(C.DTYPES))
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--views", type=int, default=None)
+    ap.add_argument("--size", type=int, default=None)
+    ap.add_argument("--q-list", dest="q_list", default=None)
+    ap.add_argument("--mm-sizes", dest="mm_sizes", default=None)
+    ap.add_argument("--warmup", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--no-profile", dest="profile", action="store_false", help="skip the torch.profiler op table")
+    ap.add_argument("--json", metavar="PATH")
+    ap.add_argument("--markdown", metavar="PATH")
+    args = ap.parse_args(argv)
+    res = run(args)
+    md = to_markdown(res)
+    print(md)
+    if args.json:
+        C.write_json(args.json, res)
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,191 @@
+"""Encode-once reuse: every ordered (source, target) pair of an N-view clip from one encoding.
+
+UniQuery4R encodes the N-view clip once and answers all N(N-1) ordered pairs from that
+encoding (one ``query`` call with mixed (s, t)). The pairwise design the paper contrasts
+with re-encodes a 2-view clip [source, target] for every pair and decodes s=0 -> t=1.
+Both jobs decode the same number of queries per pair (default 1024, same uv).
+
+Reported: the speed-up of the encoding work (sum of the pairwise encodes / the one
+N-view encode) and of the whole job (encode + decode). A job is repeated ``--repeats``
+times after ``--warmup`` untimed jobs; figures are medians over the repeats. With
+``--pair-batch K`` the pairwise baseline encodes K pairs per call as a batch (a fairer
+throughput baseline on a GPU); the default 1 re-encodes pair by pair.
+
+    python benchmarks/reuse.py [--quick | --smoke] [--views 8] [--queries-per-pair 1024]
+                               [--json PATH] [--markdown PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import torch  # noqa: E402
+
+import _common as C  # noqa: E402
+
+TARGET_ENCODE_SPEEDUP = 10.0
+
+
+def ordered_pairs(n: int) -> torch.Tensor:
+    """All N(N-1) ordered (source, target) pairs with source != target -> (N(N-1), 2) long."""
+    if n < 2:
+        raise ValueError(f"need at least 2 views for a pair, got {n}")
+    s, t = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+    keep = s != t
+    return torch.stack([s[keep], t[keep]], dim=1)
+
+
+def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    gpu = device.type == "cuda"
+    if args.smoke:
+        s = dict(views=3, size=28, queries_per_pair=16, warmup=0, repeats=1)
+    elif args.quick:
+        s = dict(views=8, size=112 if not gpu else 504, queries_per_pair=1024, warmup=1, repeats=2)
+    else:
+        s = dict(views=8, size=224 if not gpu else 504, queries_per_pair=1024, warmup=1, repeats=5)
+    for key in ("views", "size", "queries_per_pair", "warmup", "repeats"):
+        if getattr(args, key) is not None:
+            s[key] = getattr(args, key)
+    s["pair_batch"] = args.pair_batch
+    return s
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Time both jobs -> result dict (speed-ups, per-job medians, machine, settings)."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = C.resolve_device(args.device)
+    dtype = C.resolve_dtype(args.dtype)
+    config = args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")
+    st = _settings(args, device)
+    if st["pair_batch"] < 1:
+        raise ValueError(f"--pair-batch must be >= 1, got {st['pair_batch']}")
+    torch.manual_seed(0)
+    model = C.build_model(config, device, dtype, args.override)
+    N, S, qpp = st["views"], st["size"], st["queries_per_pair"]
+    pairs = ordered_pairs(N)
+    P = pairs.shape[0]
+    clip = C.random_clip(N, S, S, device, dtype)
+    g = torch.Generator().manual_seed(0)
+    uv_pair = (torch.rand(1, qpp, 2, generator=g) * 2 - 1).to(device=device, dtype=dtype)
+    # one call answers every pair: queries laid out pair after pair, the same uv for each pair
+    uv_all = uv_pair.repeat(1, P, 1)
+    s_all = pairs[:, 0].repeat_interleave(qpp)[None].to(device)
+    t_all = pairs[:, 1].repeat_interleave(qpp)[None].to(device)
+    s_pair = torch.zeros(1, qpp, dtype=torch.long, device=device)
+    t_pair = torch.ones(1, qpp, dtype=torch.long, device=device)
+    K = st["pair_batch"]
+
+    def once() -> dict[str, float]:
+        enc, e = C.timed(lambda: model.encode(clip), device)
+        _, d = C.timed(lambda: model.query(enc, uv_all, s_all, t_all), device)
+        del enc
+        return {"encode": e, "decode": d}
+
+    def pairwise() -> dict[str, float]:
+        e_tot = d_tot = 0.0
+        for i in range(0, P, K):
+            idx = pairs[i : i + K].to(device)  # (k, 2)
+            k = idx.shape[0]
+            two = clip[0][idx]  # (k, 2, 3, H, W): [source, target] per pair
+            enc, e = C.timed(lambda: model.encode(two), device)
+            _, d = C.timed(lambda: model.query(enc, uv_pair.expand(k, -1, -1), s_pair.expand(k, -1), t_pair.expand(k, -1)), device)
+            e_tot += e
+            d_tot += d
+            del enc
+        return {"encode": e_tot, "decode": d_tot}
+
+    runs: dict[str, list[dict[str, float]]] = {"once": [], "pairwise": []}
+    with torch.inference_mode():
+        for i in range(st["warmup"] + st["repeats"]):
+            # alternate the two jobs so drifting machine load hits both alike
+            a, b = once(), pairwise()
+            if i >= st["warmup"]:
+                runs["once"].append(a)
+                runs["pairwise"].append(b)
+
+    def med(job: str, key: str) -> float:
+        if key == "total":
+            return statistics.median(r["encode"] + r["decode"] for r in runs[job])
+        return statistics.median(r[key] for r in runs[job])
+
+    fig = {job: {k: med(job, k) for k in ("encode", "decode", "total")} for job in runs}
+    enc_speedup = fig["pairwise"]["encode"] / fig["once"]["encode"]
+    return {
+        "config": config,
+        "dtype": args.dtype,
+        "settings": st,
+        "machine": C.machine_info(device),
+        "num_pairs": P,
+        "queries_total": P * qpp,
+        "encode_speedup": enc_speedup,
+        "end_to_end_speedup": fig["pairwise"]["total"] / fig["once"]["total"],
+        "decode_ratio": fig["pairwise"]["decode"] / fig["once"]["decode"],
+        "ideal_view_encode_ratio": 2 * P / N,
+        "median_ms": fig,
+        "runs_ms": runs,
+        "targets": {f"encode_speedup >= {TARGET_ENCODE_SPEEDUP:g}": enc_speedup >= TARGET_ENCODE_SPEEDUP},
+    }
+
+
+def to_markdown(res: dict[str, Any]) -> str:
+    """Result dict -> markdown table of both jobs and the speed-ups."""
+    m, st, f = res["machine"], res["settings"], res["median_ms"]
+    N, P = st["views"], res["num_pairs"]
+    head = (f"### reuse.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
+            f"{m['logical_cores']} logical cores, torch {m['torch']}; load avg {m['load_average_1_5_15']}); "
+            f"N = {N} views at {st['size']}x{st['size']}, {P} ordered pairs x {st['queries_per_pair']} queries; "
+            f"median of {st['repeats']} jobs after {st['warmup']} warm-up")
+    table = C.markdown_table(
+        ["job", "encodes", "encode ms", "decode ms", "total ms"],
+        [
+            [f"encode once ({N} views), one mixed-pair query call", 1, f["once"]["encode"], f["once"]["decode"], f["once"]["total"]],
+            [f"re-encode 2 views per pair (batch {st['pair_batch']})", -(-P // st["pair_batch"]), f["pairwise"]["encode"],
+             f["pairwise"]["decode"], f["pairwise"]["total"]],
+        ],
+    )
+    tail = (f"encoding speed-up **{res['encode_speedup']:.2f}x** (views encoded: {2 * P} vs {N}, "
+            f"ratio {res['ideal_view_encode_ratio']:.1f}); end-to-end speed-up **{res['end_to_end_speedup']:.2f}x**; "
+            f"decode time ratio {res['decode_ratio']:.2f}. Targets: "
+            + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items()))
+    return "\n\n".join([head, table, tail])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns the exit code."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="reduced run (112 px, 2 repeats)")
+    mode.add_argument("--smoke", action="store_true", help="tiniest run, for the test suite")
+    ap.add_argument("--config", default=None, help="model config (default uq4r_tiny on CPU, uq4r_paper on GPU)")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--dtype", default="fp32", choices=sorted(C.DTYPES))
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--views", type=int, default=None, help="N (default 8)")
+    ap.add_argument("--size", type=int, default=None, help="H = W")
+    ap.add_argument("--queries-per-pair", dest="queries_per_pair", type=int, default=None)
+    ap.add_argument("--pair-batch", dest="pair_batch", type=int, default=1, help="pairs per baseline encode call")
+    ap.add_argument("--warmup", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--json", metavar="PATH")
+    ap.add_argument("--markdown", metavar="PATH")
+    args = ap.parse_args(argv)
+    res = run(args)
+    md = to_markdown(res)
+    print(md)
+    if args.json:
+        C.write_json(args.json, res)
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,285 @@
+"""Runtime and memory scaling of UniQuery4R (the supplementary's runtime table), on any device.
+
+Sweeps (paper protocol: warm-up 5, repeats 20, CUDA synchronization around every run):
+
+1. encode time vs clip length T at a fixed resolution -> ms per view (linear fit, R^2);
+2. encode time vs resolution at fixed T -> ms per image megapixel (linear fit, R^2);
+3. sparse query sweep at fixed T and resolution, Q = 256 ... 120k decoded in chunks
+   (``--chunk-size``, paper 30k): each repeat times one ``encode`` and one ``query``
+   separately -> decode ms per 1k queries (fit, R^2) and the coefficient of variation
+   of the encode time across Q (encoding must not depend on Q);
+4. dense decoding (``query_dense``, stride 1) at several resolutions;
+5. peak memory of decoding at a large Q with and without chunking, against the peak of
+   one chunk alone, and the largest difference between chunked and unchunked outputs.
+
+Fits use the per-point median (robust on a shared machine); the tables also give mean
+and std. Peak memory is the tensor peak above the held encoding: on GPU
+``torch.cuda.max_memory_allocated``, on CPU the profiler's allocation trace (exact for
+everything allocated through PyTorch's CPU allocator); the CPU RSS high-water mark is
+shown beside it. Defaults: ``uq4r_tiny`` at 224 px on CPU, ``uq4r_paper`` at 504 px on
+GPU; ``--dtype`` casts the whole model.
+
+    python benchmarks/runtime.py [--quick | --smoke] [--config NAME] [--dtype fp32|bf16|fp16]
+                                 [--json PATH] [--markdown PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import torch  # noqa: E402
+
+import _common as C  # noqa: E402
+
+PAPER_A800_FP16 = {
+    "encode_ms_T8_504": 359.76,
+    "decode_ms_Q4096": 21.80,
+    "decode_ms_per_1k": 4.18,
+    "encode_ms_per_view": 45.70,
+    "encode_ms_per_mp": 1260.0,
+    "encode_cv_across_q": 0.0120,
+}
+
+TARGETS = {"decode_r2": 0.99, "encode_cv_across_q": 0.03, "chunk_peak_ratio": 1.25}
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    """Sweep settings from the mode (full / quick / smoke) and device, then explicit flags."""
+    gpu = device.type == "cuda"
+    if args.smoke:
+        s = dict(size=28, views=2, t_list=[1, 2], res_list=[28, 42], q_list=[16, 64, 256],
+                 dense_list=[28, 42], memory_q=600, chunk_size=200, warmup=0, repeats=2)
+    elif args.quick:
+        s = dict(size=112 if not gpu else 504, views=4 if not gpu else 8, t_list=[2, 4, 8],
+                 res_list=[56, 112, 168] if not gpu else [252, 364, 504],
+                 q_list=[256, 1024, 4096, 16384, 30000], dense_list=[56, 112] if not gpu else [252, 364],
+                 memory_q=60000, chunk_size=30000, warmup=1, repeats=3)
+    else:
+        s = dict(size=224 if not gpu else 504, views=8, t_list=[2, 4, 8, 12, 16],
+                 res_list=[112, 168, 224, 280] if not gpu else [252, 364, 504, 518],
+                 q_list=[256, 1024, 4096, 8192, 16384, 30000, 60000, 120000],
+                 dense_list=[112, 168, 224] if not gpu else [252, 364, 504],
+                 memory_q=120000, chunk_size=30000, warmup=5, repeats=20)
+    for key in ("size", "views", "memory_q", "chunk_size", "warmup", "repeats"):
+        if getattr(args, key) is not None:
+            s[key] = getattr(args, key)
+    for key in ("t_list", "res_list", "q_list", "dense_list"):
+        if getattr(args, key) is not None:
+            s[key] = _ints(getattr(args, key))
+    return s
+
+
+def _peak_mb(mem: dict[str, Any], key: str = "peak_bytes") -> float | None:
+    v = mem.get(key)
+    return None if v is None else v / 2**20
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Run every sweep -> the result dict (figures, fits, raw rows, machine, settings)."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = C.resolve_device(args.device)
+    dtype = C.resolve_dtype(args.dtype)
+    config = args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")
+    st = _settings(args, device)
+    warmup, repeats, chunk = st["warmup"], st["repeats"], st["chunk_size"]
+    torch.manual_seed(0)
+    model = C.build_model(config, device, dtype, args.override)
+    T0, S = st["views"], st["size"]
+    target = T0 // 2  # sparse queries: source view 0 -> the middle view (one pair)
+    res: dict[str, Any] = {"config": config, "dtype": args.dtype, "settings": st, "machine": C.machine_info(device)}
+
+    with torch.inference_mode():
+        # 1. encode vs T
+        rows_t = []
+        for T in st["t_list"]:
+            x = C.random_clip(T, S, S, device, dtype)
+            ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
+            rows_t.append({"T": T, "H": S, "W": S, **{f"encode_{k}": v for k, v in C.summarize(ms).items()}})
+        fit_t = C.linear_fit([r["T"] for r in rows_t], [r["encode_median"] for r in rows_t]) if len(rows_t) > 1 else None
+
+        # 2. encode vs resolution
+        rows_r = []
+        for H in st["res_list"]:
+            x = C.random_clip(T0, H, H, device, dtype)
+            ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
+            rows_r.append({"T": T0, "H": H, "W": H, "megapixels": H * H / 1e6,
+                           **{f"encode_{k}": v for k, v in C.summarize(ms).items()}})
+        fit_r = (C.linear_fit([r["megapixels"] for r in rows_r], [r["encode_median"] for r in rows_r])
+                 if len(rows_r) > 1 else None)
+
+        # 3. sparse query sweep: encode and decode timed separately in every repeat
+        x = C.random_clip(T0, S, S, device, dtype)
+        rows_q = []
+        for Q in st["q_list"]:
+            uv, s, t = C.random_queries(Q, T0, device)
+            uv = uv.to(dtype)
+            t = torch.full_like(t, target)
+            enc_ms, dec_ms = [], []
+            for i in range(warmup + repeats):
+                enc, e = C.timed(lambda: model.encode(x), device)
+                out, d = C.timed(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
+                if i >= warmup:
+                    enc_ms.append(e)
+                    dec_ms.append(d)
+                del enc, out
+            rows_q.append({"mode": "S", "Q": Q, "chunks": -(-Q // chunk), "H": S, "W": S,
+                           **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
+                           **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()}})
+        fit_q = C.linear_fit([r["Q"] / 1e3 for r in rows_q], [r["decode_median"] for r in rows_q])
+        enc_cv = C.coefficient_of_variation([r["encode_median"] for r in rows_q])
+
+        # 4. dense decoding at several resolutions
+        rows_d = []
+        for H in st["dense_list"]:
+            xd = C.random_clip(T0, H, H, device, dtype)
+            enc_ms = C.time_ms(lambda: model.encode(xd), device, warmup, repeats)
+            enc = model.encode(xd)
+            dec_ms = C.time_ms(lambda: model.query_dense(enc, 0, target, stride=1, chunk_size=chunk), device, warmup, repeats)
+            rows_d.append({"mode": f"D-{H}^2", "Q": H * H, "chunks": -(-H * H // chunk), "H": H, "W": H,
+                           **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
+                           **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()}})
+            del enc
+        fit_d = (C.linear_fit([r["Q"] / 1e3 for r in rows_d], [r["decode_median"] for r in rows_d])
+                 if len(rows_d) > 1 else None)
+
+        # 5. peak memory with and without chunking at a large Q (encoding held, not counted)
+        enc = model.encode(x)
+        Qm = st["memory_q"]
+        uv, s, t = C.random_queries(Qm, T0, device, seed=1)
+        uv, t = uv.to(dtype), torch.full_like(t, target)
+        _, mem_one = C.peak_memory(lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device)
+        out_c, mem_c = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
+        out_u, mem_u = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=Qm), device)
+        diffs = {k: (a.float() - b.float()).abs().max().item() for (k, a), (_, b) in zip(out_c.items(), out_u.items())}
+        memory = {
+            "Q": Qm, "chunk_size": chunk, "method": mem_c["method"],
+            "one_chunk_peak_mb": _peak_mb(mem_one), "chunked_peak_mb": _peak_mb(mem_c), "unchunked_peak_mb": _peak_mb(mem_u),
+            "one_chunk_rss_peak_mb": _peak_mb(mem_one, "rss_peak_bytes"),
+            "chunked_rss_peak_mb": _peak_mb(mem_c, "rss_peak_bytes"),
+            "unchunked_rss_peak_mb": _peak_mb(mem_u, "rss_peak_bytes"),
+            "max_abs_diff_per_output": diffs,
+        }
+        del out_c, out_u, enc
+
+    chunk_ratio = mem_c["peak_bytes"] / mem_one["peak_bytes"]
+    res.update({
+        "decode_ms_per_1k": fit_q["slope"],
+        "decode_intercept_ms": fit_q["intercept"],
+        "decode_r2": fit_q["r2"],
+        "encode_cv_across_q": enc_cv,
+        "chunk_peak_ratio": chunk_ratio,
+        "unchunked_peak_ratio": mem_u["peak_bytes"] / mem_one["peak_bytes"],
+        "chunk_max_abs_diff": max(diffs.values()),
+        "encode_ms_per_view": fit_t["slope"] if fit_t else None,
+        "encode_views_r2": fit_t["r2"] if fit_t else None,
+        "encode_ms_per_mp": fit_r["slope"] if fit_r else None,
+        "encode_resolution_r2": fit_r["r2"] if fit_r else None,
+        "dense_ms_per_1k": fit_d["slope"] if fit_d else None,
+        "dense_r2": fit_d["r2"] if fit_d else None,
+        "memory": memory,
+        "encode_vs_views": rows_t,
+        "encode_vs_resolution": rows_r,
+        "query_sweep": rows_q + rows_d,
+        "targets": {
+            "decode_r2 >= 0.99": fit_q["r2"] >= TARGETS["decode_r2"],
+            "encode_cv_across_q <= 0.03": enc_cv <= TARGETS["encode_cv_across_q"],
+            "chunk_peak_ratio <= 1.25": chunk_ratio <= TARGETS["chunk_peak_ratio"],
+        },
+        "paper_a800_fp16": PAPER_A800_FP16,
+    })
+    return res
+
+
+def _pm(r: dict[str, Any], key: str) -> str:
+    return f"{r[key + '_mean']:.2f} ± {r[key + '_std']:.2f} (med {r[key + '_median']:.2f})"
+
+
+def to_markdown(res: dict[str, Any]) -> str:
+    """The result dict -> markdown: the three sweeps, the fits and the memory table."""
+    m, st = res["machine"], res["settings"]
+    head = (f"### runtime.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
+            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}; "
+            f"load avg {m['load_average_1_5_15']}); warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}")
+    t1 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_views"]])
+    t2 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_resolution"]])
+    t3 = C.markdown_table(
+        ["mode", "Q (chunks)", "H x W", "encode ms", "query decode ms"],
+        [[r["mode"], f"{r['Q']:,} ({r['chunks']})", f"{r['H']}x{r['W']}", _pm(r, "encode"), _pm(r, "decode")] for r in res["query_sweep"]],
+    )
+
+    def f(v: Any, spec: str = ".3f") -> str:
+        return "n/a" if v is None else format(v, spec)
+
+    fits = C.markdown_table(
+        ["figure", "measured", "paper (A800 FP16, DA3-Giant)"],
+        [
+            ["encode ms per view", f"{f(res['encode_ms_per_view'], '.2f')} (R^2 {f(res['encode_views_r2'])})", "45.70 (R^2 0.995)"],
+            ["encode ms per image MP", f"{f(res['encode_ms_per_mp'], '.1f')} (R^2 {f(res['encode_resolution_r2'])})", "1260 (R^2 0.995)"],
+            ["decode ms per 1k queries", f"{res['decode_ms_per_1k']:.2f} (R^2 {res['decode_r2']:.4f})", "4.18 (R^2 1.000)"],
+            ["dense decode ms per 1k queries", f"{f(res['dense_ms_per_1k'], '.2f')} (R^2 {f(res['dense_r2'], '.4f')})", "R^2 0.999"],
+            ["encode CV across Q", f"{100 * res['encode_cv_across_q']:.2f} %", "1.20 %"],
+        ],
+    )
+    mem = res["memory"]
+    t4 = C.markdown_table(
+        ["decoding", "Q", "chunk", "tensor peak MB", "RSS peak MB"],
+        [
+            ["one chunk", min(mem["chunk_size"], mem["Q"]), mem["chunk_size"], mem["one_chunk_peak_mb"], mem["one_chunk_rss_peak_mb"]],
+            ["chunked", mem["Q"], mem["chunk_size"], mem["chunked_peak_mb"], mem["chunked_rss_peak_mb"]],
+            ["unchunked", mem["Q"], mem["Q"], mem["unchunked_peak_mb"], mem["unchunked_rss_peak_mb"]],
+        ],
+    )
+    ok = ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items())
+    tail = (f"chunked / one-chunk peak = **{res['chunk_peak_ratio']:.3f}** (unchunked / one-chunk "
+            f"{res['unchunked_peak_ratio']:.2f}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
+            f"Peak method: {mem['method']}.\n\nTargets: {ok}")
+    return "\n\n".join([head, "Encode vs clip length", t1, "Encode vs resolution", t2,
+                        "Encode / decode vs query count", t3, "Fits (medians)", fits, "Peak memory of decoding", t4, tail])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns the exit code."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="reduced sweep (about a minute on 2 CPU cores)")
+    mode.add_argument("--smoke", action="store_true", help="tiniest sweep, for the test suite (seconds)")
+    ap.add_argument("--config", default=None, help="model config (default uq4r_tiny on CPU, uq4r_paper on GPU)")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="config dotlist override (repeatable)")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--dtype", default="fp32", choices=sorted(C.DTYPES))
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    ap.add_argument("--warmup", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--size", type=int, default=None, help="H = W of the view/query sweeps")
+    ap.add_argument("--views", type=int, default=None, help="T of the resolution/query sweeps")
+    ap.add_argument("--chunk-size", dest="chunk_size", type=int, default=None)
+    ap.add_argument("--memory-q", dest="memory_q", type=int, default=None)
+    ap.add_argument("--t-list", dest="t_list", default=None, help="comma-separated clip lengths")
+    ap.add_argument("--res-list", dest="res_list", default=None, help="comma-separated resolutions")
+    ap.add_argument("--q-list", dest="q_list", default=None, help="comma-separated query counts")
+    ap.add_argument("--dense-list", dest="dense_list", default=None, help="comma-separated dense resolutions")
+    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    ap.add_argument("--markdown", metavar="PATH", help="write the markdown tables to a file too")
+    args = ap.parse_args(argv)
+    res = run(args)
+    md = to_markdown(res)
+    print(md)
+    if args.json:
+        C.write_json(args.json, res)
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

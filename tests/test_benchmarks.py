@@ -1,0 +1,156 @@
+"""Smoke runs of the benchmark scripts (``--smoke``) and checks of their shared helpers.
+
+Benchmarks measure; these tests only prove the scripts run end to end, write the JSON
+keys other runs are compared on, and that the helpers compute what they claim.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name: str):
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture
+def keep_threads():
+    """The scripts' --threads changes a process-wide setting; restore it for the other tests."""
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+# -- helpers --------------------------------------------------------------------------------
+def test_linear_fit_and_cv():
+    C = _load("_common")
+    fit = C.linear_fit([1, 2, 3, 4], [3, 5, 7, 9])
+    assert fit["slope"] == pytest.approx(2) and fit["intercept"] == pytest.approx(1) and fit["r2"] == pytest.approx(1)
+    noisy = C.linear_fit([1, 2, 3, 4], [1, 3, 2, 4])
+    assert 0 < noisy["r2"] < 1
+    assert C.coefficient_of_variation([2.0, 2.0, 2.0]) == 0
+    assert C.coefficient_of_variation([1.0, 3.0]) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="distinct"):
+        C.linear_fit([1, 1], [1, 2])
+    with pytest.raises(ValueError, match="paired"):
+        C.linear_fit([1], [1])
+
+
+def test_peak_memory_sees_a_known_allocation():
+    C = _load("_common")
+    n = 4 * 2**20  # 16 MiB of float32, freed before fn returns
+
+    def fn():
+        a = torch.ones(n)
+        b = a * 2  # two such buffers are live together
+        return float(b[0])
+
+    res, mem = C.peak_memory(fn, torch.device("cpu"))
+    assert res == 2.0
+    assert 2 * 4 * n <= mem["peak_bytes"] < 3 * 4 * n
+    _, small = C.peak_memory(lambda: torch.ones(16).sum(), torch.device("cpu"))
+    assert small["peak_bytes"] < 4096
+
+
+def test_markdown_and_dtype_checks(tmp_path):
+    C = _load("_common")
+    md = C.markdown_table(["a", "b"], [[1, 0.5], [2, 12345.678]])
+    assert md.splitlines()[0] == "| a | b |" and len(md.splitlines()) == 4
+    with pytest.raises(ValueError, match="cells"):
+        C.markdown_table(["a", "b"], [[1]])
+    with pytest.raises(KeyError, match="bf16"):
+        C.resolve_dtype("fp8")
+    C.write_json(tmp_path / "x" / "r.json", {"k": 1})
+    assert json.loads((tmp_path / "x" / "r.json").read_text()) == {"k": 1}
+
+
+def test_random_queries_split_pairs_evenly():
+    C = _load("_common")
+    pairs = torch.tensor([[0, 1], [1, 0], [2, 1]])
+    uv, s, t = C.random_queries(9, 3, torch.device("cpu"), pairs=pairs)
+    assert uv.shape == (1, 9, 2) and uv.abs().max() < 1
+    assert torch.equal(torch.stack([s[0], t[0]], 1), pairs.repeat_interleave(3, 0))
+
+
+def test_ordered_pairs():
+    R = _load("reuse")
+    p = R.ordered_pairs(4)
+    assert p.shape == (12, 2)
+    assert (p[:, 0] != p[:, 1]).all()
+    assert len({tuple(x) for x in p.tolist()}) == 12
+    with pytest.raises(ValueError):
+        R.ordered_pairs(1)
+
+
+# -- smoke runs -------------------------------------------------------------------------------
+def test_runtime_smoke(tmp_path, keep_threads, capsys):
+    R = _load("runtime")
+    path = tmp_path / "runtime.json"
+    assert R.main(["--smoke", "--threads", "1", "--json", str(path), "--markdown", str(tmp_path / "r.md")]) == 0
+    res = json.loads(path.read_text())
+    for key in ("decode_ms_per_1k", "decode_r2", "encode_cv_across_q", "chunk_peak_ratio", "chunk_max_abs_diff"):
+        assert isinstance(res[key], float) and math.isfinite(res[key]), key
+    # chunking must not change the outputs, and must bound memory far below the unchunked run
+    assert res["chunk_max_abs_diff"] < 1e-5
+    mem = res["memory"]
+    assert mem["Q"] == 3 * mem["chunk_size"]
+    assert res["chunk_peak_ratio"] < 1.25 < res["unchunked_peak_ratio"]
+    modes = [r["mode"] for r in res["query_sweep"]]
+    assert modes.count("S") == len(res["settings"]["q_list"]) and "D-28^2" in modes
+    assert all(r["decode_n"] == res["settings"]["repeats"] for r in res["query_sweep"])
+    assert res["machine"]["torch"] == torch.__version__ and res["machine"]["logical_cores"] >= 1
+    out = capsys.readouterr().out
+    assert "Encode vs clip length" in out and "| one chunk |" in out
+    assert (tmp_path / "r.md").read_text().strip() == out.strip()
+
+
+def test_reuse_smoke(tmp_path, keep_threads):
+    R = _load("reuse")
+    path = tmp_path / "reuse.json"
+    assert R.main(["--smoke", "--threads", "1", "--json", str(path)]) == 0
+    res = json.loads(path.read_text())
+    n = res["settings"]["views"]
+    assert res["num_pairs"] == n * (n - 1) and res["queries_total"] == n * (n - 1) * res["settings"]["queries_per_pair"]
+    assert res["encode_speedup"] > 0 and res["end_to_end_speedup"] > 0
+    once, pair = res["median_ms"]["once"], res["median_ms"]["pairwise"]
+    assert res["encode_speedup"] == pytest.approx(pair["encode"] / once["encode"])
+    assert once["total"] == pytest.approx(once["encode"] + once["decode"])
+
+
+def test_limit_smoke(tmp_path, keep_threads):
+    L = _load("limit")
+    path = tmp_path / "limit.json"
+    assert L.main(["--smoke", "--threads", "1", "--json", str(path)]) == 0
+    res = json.loads(path.read_text())
+    assert res["matmul_gflops"] > 0
+    qs = [str(q) for q in res["settings"]["q_list"]]
+    assert set(res["decoder_flops_ratio"]) == set(qs) == set(res["decoder_gflops"])
+    for q in qs:
+        assert 0 < res["decoder_flops_ratio"][q] < 5
+    # FLOPs are counted, not timed: per-query FLOPs barely move with Q (only the K/V projection is shared)
+    fpq = [r["flops_per_query"] for r in res["rows"]]
+    assert max(fpq) / min(fpq) < 1.1
+    assert res["rows"][0]["flop_share_per_op"]  # per-op split is reported
+    assert res["profile_top"] and res["profile_top"][0]["self_ms"] > 0
+
+
+def test_flop_count_matches_hand_count_for_a_linear():
+    L = _load("limit")
+    lin = torch.nn.Linear(32, 16)
+    x = torch.randn(10, 32)
+    total, per_op = L.count_flops(lambda: lin(x))
+    assert total == 2 * 10 * 32 * 16
+    assert sum(per_op.values()) == total
