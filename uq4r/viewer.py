@@ -1,0 +1,167 @@
+"""``uq4r view DIR``: a viser 3D viewer of a ``uq4r predict`` output folder (optional extra ``viewer``).
+
+Shows the fused static cloud, each frame's dynamic points, every camera as a frustum with
+its image, and the 3D tracks up to the current frame; a slider (or "play") moves through
+time. Everything is drawn in the frame of camera 0 with OpenCV axes (y down), so the
+viewer's up direction is set to -y. Install with ``pip install 'uq4r[viewer]'``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = ["require_viser", "build_scene", "serve", "main"]
+
+
+def require_viser():
+    """Import viser or raise ImportError telling how to install it."""
+    try:
+        import viser
+    except ImportError as err:
+        raise ImportError(
+            "the 3D viewer needs the optional package 'viser': pip install 'uq4r[viewer]' (or pip install viser)"
+        ) from err
+    return viser
+
+
+def _rot_to_wxyz(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) -> quaternions (N, 4) scalar first (viser's order)."""
+    import torch
+
+    from uq4r.geometry import matrix_to_quaternion_xyzw
+
+    q = matrix_to_quaternion_xyzw(torch.as_tensor(np.asarray(R, dtype=np.float64))).numpy()
+    return np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+
+
+def _subsample(n: int, k: int) -> np.ndarray:
+    return np.arange(n) if n <= k else np.linspace(0, n - 1, k).round().astype(np.int64)
+
+
+def build_scene(server: Any, out_dir: str | Path, max_points: int = 300_000, point_size: float | None = None) -> dict[str, Any]:
+    """Populate a viser server from a predict folder -> handles {"static", "dynamic": [T], "cameras": [T], "tracks": [T], "slider"}."""
+    from uq4r.export import load_predictions, read_ply
+
+    out_dir = Path(out_dir)
+    pred = load_predictions(out_dir)
+    E = pred["extrinsics_w2c"].astype(np.float64)
+    K = pred["intrinsics"].astype(np.float64)
+    T, H, W = pred["depth"].shape
+    R, t = E[:, :3, :3], E[:, :3, 3]
+    centres = -np.einsum("tji,tj->ti", R, t)
+    static_path = out_dir / "points" / "static_fused.ply"
+    static = read_ply(static_path) if static_path.is_file() else {"points": np.zeros((0, 3), np.float32)}
+    sp = static["points"]
+    colours = static.get("colors", np.full_like(sp, 200, dtype=np.uint8))
+    keep = _subsample(sp.shape[0], max_points)
+    pts_all = np.concatenate([sp, pred["tracks_3d"].reshape(-1, 3), centres.astype(np.float32)])
+    pts_all = pts_all[np.isfinite(pts_all).all(-1)]
+    extent = float(np.median(np.linalg.norm(pts_all, axis=-1))) if pts_all.size else 1.0
+    extent = extent if extent > 0 else 1.0
+    ps = point_size if point_size is not None else 0.004 * extent
+    server.scene.set_up_direction("-y")
+    handles: dict[str, Any] = {"extent": extent}
+    handles["static"] = server.scene.add_point_cloud("/static", sp[keep], colours[keep], point_size=ps)
+    handles["dynamic"], handles["cameras"], handles["tracks"] = [], [], []
+    fov_v = 2 * np.arctan2(H / 2.0, K[:, 1, 1])
+    c2w_R = np.transpose(R, (0, 2, 1))
+    wxyz = _rot_to_wxyz(c2w_R)
+    thumbs = pred["images"][:, :: max(1, H // 96), :: max(1, W // 96)]
+    from uq4r.viz import track_colors
+
+    tr = pred["tracks_3d"].astype(np.float32)  # (T, Q, 3)
+    vis = pred["track_visibility"]
+    tcol = track_colors(tr.shape[1])
+    per_frame = max(1, max_points // max(T, 1))
+    for i in range(T):  # one scene node per frame; the per-point work is vectorized inside
+        dyn_path = out_dir / "points" / f"dynamic_{i:04d}.ply"
+        dyn = read_ply(dyn_path) if dyn_path.is_file() else {"points": np.zeros((0, 3), np.float32)}
+        dp = dyn["points"]
+        dk = _subsample(dp.shape[0], per_frame)
+        dc = dyn.get("colors", np.full_like(dp, 255, dtype=np.uint8))
+        handles["dynamic"].append(
+            server.scene.add_point_cloud(f"/frames/{i:04d}/dynamic", dp[dk], dc[dk], point_size=ps, visible=i == 0)
+        )
+        handles["cameras"].append(
+            server.scene.add_camera_frustum(
+                f"/cameras/{i:04d}", fov=float(fov_v[i]), aspect=W / H, scale=0.08 * extent, image=thumbs[i],
+                wxyz=wxyz[i], position=centres[i], color=(255, 120, 0) if i == 0 else (60, 60, 60),
+            )
+        )
+        # tracks up to frame i: segments between consecutive frames where both ends are visible
+        if i > 0:
+            ok = vis[:i] & vis[1 : i + 1]
+            li, qi = np.nonzero(ok)
+            segs = np.stack([tr[li, qi], tr[li + 1, qi]], axis=1)
+            cols = np.repeat(tcol[qi][:, None], 2, axis=1)
+        else:
+            segs = np.zeros((0, 2, 3), np.float32)
+            cols = np.zeros((0, 2, 3), np.uint8)
+        handles["tracks"].append(
+            server.scene.add_line_segments(f"/frames/{i:04d}/tracks", segs, cols, thickness=0.002 * extent, visible=i == 0)
+        )
+    slider = server.gui.add_slider("frame", min=0, max=max(T - 1, 0), step=1, initial_value=0, disabled=T == 1)
+    playing = server.gui.add_checkbox("play", initial_value=False)
+
+    def show(i: int) -> None:
+        for j in range(T):
+            handles["dynamic"][j].visible = j == i
+            handles["tracks"][j].visible = j == i
+
+    @slider.on_update
+    def _(_event: Any) -> None:
+        show(int(slider.value))
+
+    handles["slider"], handles["play"], handles["show"] = slider, playing, show
+    return handles
+
+
+def serve(out_dir: str | Path, host: str = "0.0.0.0", port: int = 8080, max_points: int = 300_000, verbose: bool = True) -> tuple[Any, dict[str, Any]]:
+    """Start a viser server on host:port showing ``out_dir`` -> (server, handles); call ``server.stop()`` to end it."""
+    viser = require_viser()
+    server = viser.ViserServer(host=host, port=port, verbose=verbose)
+    try:
+        handles = build_scene(server, out_dir, max_points=max_points)
+    except BaseException:
+        server.stop()
+        raise
+    return server, handles
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``uq4r view DIR [--host H] [--port P] [--max-points N]``: serve until Ctrl-C; returns the exit code."""
+    p = argparse.ArgumentParser(prog="uq4r view", description="3D viewer (viser) of a `uq4r predict` output folder")
+    p.add_argument("dir", help="folder written by `uq4r predict` (holds predictions.npz)")
+    p.add_argument("--host", default="0.0.0.0")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--max-points", type=int, default=300_000)
+    p.add_argument("--fps", type=float, default=5.0, help="playback speed of the 'play' checkbox")
+    a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        require_viser()
+        if not (Path(a.dir) / "predictions.npz").is_file():
+            raise FileNotFoundError(f"{a.dir} has no predictions.npz: not a `uq4r predict` output folder")
+        server, h = serve(a.dir, a.host, a.port, a.max_points)
+    except (ImportError, OSError, ValueError, KeyError) as err:
+        print(f"uq4r view: error: {err}", file=sys.stderr)
+        return 1
+    print(f"uq4r view: serving {a.dir} at http://{a.host}:{a.port} (Ctrl-C to stop)")
+    try:
+        while True:
+            time.sleep(1.0 / a.fps)
+            if h["play"].value and h["slider"].max > 0:
+                h["slider"].value = (int(h["slider"].value) + 1) % (int(h["slider"].max) + 1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
