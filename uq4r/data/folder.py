@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from uq4r.data.exporters import resolve_root
 from uq4r.data.sampler import ClipDataset, RawClip
 from uq4r.data.video import list_images, read_image
 from uq4r.geometry import invert_extrinsics
@@ -65,8 +66,7 @@ def read_condition(path: Path, T: int, H: int, W: int) -> dict[str, Tensor | Non
     return out
 
 
-@DATASETS.register("folder", test_config={"root": "__shared__/data/room", "num_views": 2, "num_queries": 32,
-                                          "max_side": 56})
+@DATASETS.register("folder", test_config={"root": "synthetic", "num_views": 3, "num_queries": 32})
 class FolderDataset(ClipDataset):
     """Image folder(s) with optional condition.npz (poses c2w / extrinsics w2c, depths, intrinsics)."""
 
@@ -74,7 +74,7 @@ class FolderDataset(ClipDataset):
 
     def __init__(self, root: str, static_scene: bool = True, strict: bool = False, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        root_p = Path(root)
+        root_p = resolve_root(root, "folder")
         if not root_p.is_dir():
             raise ValueError(f"folder dataset root {root_p} is not a directory")
         self.static_scene = bool(static_scene)

@@ -94,6 +94,8 @@ class RawClip:
             self.track_valid = valid
             self.track_visible = valid if self.track_visible is None else self.track_visible.bool() & valid
             self.tracks_3d = torch.where(finite[..., None], self.tracks_3d, torch.zeros_like(self.tracks_3d))
+            if self.tracks_2d is not None:
+                self.tracks_2d = torch.nan_to_num(self.tracks_2d, nan=0.0, posinf=0.0, neginf=0.0)
 
     @property
     def num_frames(self) -> int:

@@ -1,0 +1,235 @@
+"""Write generator clips in the on-disk formats our readers read (tests, demos, conformance).
+
+``synthetic_raw_clip`` renders a procedural clip as a :class:`RawClip` with dense tracks; the
+``export_*`` functions write it as PointOdyssey, TAPVid-3D, CoTracker3-Kubric, Dynamic Replica,
+Sintel or plain-folder data. ``resolve_root(root, fmt)`` lets a reader's ``root`` be the string
+``"synthetic"``: a tiny clip is exported once into a cache folder under the system temp dir
+(this is how registered readers get a smallest test config without any downloaded data).
+"""
+from __future__ import annotations
+
+import gzip
+import json
+import struct
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from uq4r.data.sampler import RawClip
+from uq4r.data.synthetic import SyntheticScene
+from uq4r.geometry import invert_extrinsics, transform_points
+
+__all__ = [
+    "synthetic_raw_clip",
+    "write_png",
+    "export_pointodyssey",
+    "export_tapvid3d",
+    "export_kubric",
+    "export_dynamic_replica",
+    "export_sintel",
+    "export_folder",
+    "resolve_root",
+    "SINTEL_TAG",
+    "P3D_FLIP",
+]
+
+SINTEL_TAG = 202021.25
+P3D_FLIP = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # OpenCV <-> PyTorch3D camera axes
+
+
+def synthetic_raw_clip(seed: int = 0, num_views: int = 4, height: int = 32, width: int = 40,
+                       num_tracks: int = 64) -> RawClip:
+    """A procedural clip with depth and ``num_tracks`` dense 3-D tracks (world = view 0)."""
+    scene = SyntheticScene(seed, num_views, height, width)
+    c = scene.render()
+    tr = scene.tracks(num_tracks)
+    return RawClip(images=c.images, intrinsics=c.intrinsics, extrinsics=c.extrinsics, depth=c.depth,
+                   depth_valid=c.depth_valid, tracks_3d=tr["trajs_3d"], tracks_2d=tr["trajs_2d"],
+                   track_visible=tr["visibs"], track_valid=tr["valids"], name=f"synthetic_{seed:05d}")
+
+
+def _u8(img: Tensor) -> np.ndarray:
+    """(3,H,W) [0,1] -> (H,W,3) uint8 BGR for OpenCV."""
+    a = (img.clamp(0, 1).permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
+    return cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+
+
+def write_png(path: Path, img: Tensor) -> None:
+    """Write one RGB image (3,H,W) in [0,1] losslessly (8 bit)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), _u8(img)):
+        raise OSError(f"cannot write {path}")
+
+
+def _tracks_np(clip: RawClip) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    if clip.tracks_3d is None:
+        raise ValueError(f"{clip.name}: exporting this format needs tracks")
+    return (clip.tracks_3d.numpy().astype(np.float32), clip.tracks_2d.numpy().astype(np.float32),
+            clip.track_visible.numpy(), clip.track_valid.numpy())
+
+
+def export_pointodyssey(clip: RawClip, root: str | Path) -> Path:
+    """PointOdyssey layout: <root>/<name>/{rgbs/rgb_%05d.png, depths/depth_%05d.png, anno.npz}."""
+    seq = Path(root) / clip.name
+    t3, t2, vis, val = _tracks_np(clip)
+    for i in range(clip.num_frames):
+        write_png(seq / "rgbs" / f"rgb_{i:05d}.png", clip.images[i])
+        d16 = np.clip(clip.depth[i].numpy() / 1000.0 * 65535.0 + 0.5, 0, 65535).astype(np.uint16)
+        (seq / "depths").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(seq / "depths" / f"depth_{i:05d}.png"), d16)
+    np.savez(seq / "anno.npz", trajs_2d=t2, trajs_3d=t3, valids=val, visibs=vis,
+             intrinsics=clip.intrinsics.numpy(), extrinsics=clip.extrinsics.numpy())
+    return seq
+
+
+def export_tapvid3d(clip: RawClip, root: str | Path, with_depth: bool = True, jpeg_quality: int = 100) -> Path:
+    """TAPVid-3D npz (WorldTrack variant with depth_map and extrinsics_w2c): <root>/<name>.npz."""
+    t3, t2, vis, val = _tracks_np(clip)
+    cam = transform_points(clip.extrinsics, clip.tracks_3d).numpy()  # (T,N,3) each frame's camera
+    jpgs = np.empty(clip.num_frames, dtype=object)
+    for i in range(clip.num_frames):
+        ok, buf = cv2.imencode(".jpg", _u8(clip.images[i]), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        jpgs[i] = buf.tobytes()
+    first = np.argmax(vis, axis=0)  # query at the first visible frame
+    n = np.arange(t2.shape[1])
+    K = clip.intrinsics[0]
+    extra = {"depth_map": clip.depth.numpy().astype(np.float32)} if with_depth else {}
+    path = Path(root) / f"{clip.name}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, images_jpeg_bytes=jpgs, tracks_XYZ=cam.astype(np.float32), visibility=vis,
+             queries_xyt=np.stack([t2[first, n, 0], t2[first, n, 1], first.astype(np.float32)], -1).astype(np.float32),
+             fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=np.float32),
+             extrinsics_w2c=clip.extrinsics.numpy().astype(np.float32), **extra)
+    return path
+
+
+def export_kubric(clip: RawClip, root: str | Path) -> Path:
+    """CoTracker3-Kubric layout: <root>/<name>/{frames/%03d.png, <name>.npy}.
+
+    The npy dict holds CoTracker's ``coords`` (N,T,2) pixels and ``visibility`` (N,T) (True =
+    visible), plus the 4-D keys ``tracks_3d`` (T,N,3) world, ``depths`` (T,H,W) metres,
+    ``intrinsics`` (T,3,3), ``extrinsics`` (T,4,4) world-to-camera.
+    """
+    seq = Path(root) / clip.name
+    t3, t2, vis, val = _tracks_np(clip)
+    for i in range(clip.num_frames):
+        write_png(seq / "frames" / f"{i:03d}.png", clip.images[i])
+    ann = {"coords": np.transpose(t2, (1, 0, 2)), "visibility": np.transpose(vis & val), "tracks_3d": t3,
+           "depths": clip.depth.numpy().astype(np.float32), "intrinsics": clip.intrinsics.numpy(),
+           "extrinsics": clip.extrinsics.numpy()}
+    np.save(seq / f"{clip.name}.npy", ann, allow_pickle=True)
+    return seq
+
+
+def _write_float16_png(path: Path, depth: np.ndarray) -> None:
+    """Dynamic Replica / CO3D depth: float16 bits stored in a 16-bit PNG."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), depth.astype(np.float16).view(np.uint16))
+
+
+def export_dynamic_replica(clip: RawClip, root: str | Path, split: str = "train") -> Path:
+    """Dynamic Replica layout: frame_annotations_<split>.jgz + <name>/{images,depths,trajectories}/.
+
+    Cameras are written as PyTorch3D NDC-isotropic cameras (row-vector ``X_cam = X R + T``,
+    +x left, +y up), the inverse of the reader's conversion to OpenCV.
+    """
+    root = Path(root)
+    seq = root / clip.name
+    t3, t2, vis, val = _tracks_np(clip)
+    H, W = clip.images.shape[-2:]
+    s = min(H, W) / 2.0
+    frames = []
+    for i in range(clip.num_frames):
+        img_rel = f"{clip.name}/images/{clip.name}_left-{i:06d}.png"
+        dep_rel = f"{clip.name}/depths/{clip.name}_left-{i:06d}.geometric.png"
+        tr_rel = f"{clip.name}/trajectories/{i:06d}.pth"
+        write_png(root / img_rel, clip.images[i])
+        _write_float16_png(root / dep_rel, clip.depth[i].numpy())
+        (root / tr_rel).parent.mkdir(parents=True, exist_ok=True)
+        ok = vis[i] & val[i]
+        torch.save({"traj_3d_world": torch.from_numpy(t3[i]), "traj_2d": torch.from_numpy(t2[i]),
+                    "verts_inds_vis": torch.from_numpy(np.nonzero(ok)[0])}, root / tr_rel)
+        E = clip.extrinsics[i].double()
+        R_p3d = (P3D_FLIP.double() @ E[:3, :3]).T
+        T_p3d = P3D_FLIP.double() @ E[:3, 3]
+        K = clip.intrinsics[i].double()
+        pp = [-((K[0, 2] + 0.5) - W / 2.0) / s, -((K[1, 2] + 0.5) - H / 2.0) / s]
+        frames.append({
+            "sequence_name": clip.name, "camera_name": "left", "frame_number": i, "frame_timestamp": float(i),
+            "image": {"path": img_rel, "size": [H, W]},
+            "depth": {"path": dep_rel, "scale_adjustment": 1.0, "mask_path": None},
+            "trajectories": {"path": tr_rel},
+            "viewpoint": {"R": R_p3d.tolist(), "T": T_p3d.tolist(),
+                          "focal_length": [float(K[0, 0] / s), float(K[1, 1] / s)],
+                          "principal_point": [float(pp[0]), float(pp[1])], "intrinsics_format": "ndc_isotropic"},
+        })
+    path = root / f"frame_annotations_{split}.jgz"
+    old = []
+    if path.exists():
+        with gzip.open(path, "rt") as f:
+            old = [a for a in json.load(f) if a["sequence_name"] != clip.name]
+    with gzip.open(path, "wt") as f:
+        json.dump(old + frames, f)
+    return path
+
+
+def export_sintel(clip: RawClip, root: str | Path, pass_name: str = "final") -> Path:
+    """MPI-Sintel layout: training/{<pass>,depth,camdata_left}/<name>/frame_%04d.{png,dpt,cam}."""
+    tr = Path(root) / "training"
+    H, W = clip.images.shape[-2:]
+    for i in range(clip.num_frames):
+        stem = f"frame_{i + 1:04d}"
+        write_png(tr / pass_name / clip.name / f"{stem}.png", clip.images[i])
+        (tr / "depth" / clip.name).mkdir(parents=True, exist_ok=True)
+        with open(tr / "depth" / clip.name / f"{stem}.dpt", "wb") as f:
+            f.write(struct.pack("<fii", SINTEL_TAG, W, H))
+            f.write(clip.depth[i].numpy().astype("<f4").tobytes())
+        (tr / "camdata_left" / clip.name).mkdir(parents=True, exist_ok=True)
+        with open(tr / "camdata_left" / clip.name / f"{stem}.cam", "wb") as f:
+            f.write(struct.pack("<f", SINTEL_TAG))
+            f.write(clip.intrinsics[i].numpy().astype("<f8").tobytes())
+            f.write(clip.extrinsics[i, :3].numpy().astype("<f8").tobytes())
+    return tr
+
+
+def export_folder(clip: RawClip, root: str | Path) -> Path:
+    """Plain folder: <root>/<name>/rgb/%d.png + condition.npz (poses camera-to-world, depths, intrinsics)."""
+    seq = Path(root) / clip.name
+    for i in range(clip.num_frames):
+        write_png(seq / "rgb" / f"{i}.png", clip.images[i])
+    np.savez(seq / "condition.npz", poses=invert_extrinsics(clip.extrinsics).numpy(),
+             depths=clip.depth.numpy(), intrinsics=clip.intrinsics.numpy())
+    return seq
+
+
+_EXPORTERS = {
+    "pointodyssey": export_pointodyssey,
+    "tapvid3d": export_tapvid3d,
+    "kubric": export_kubric,
+    "dynamic_replica": export_dynamic_replica,
+    "sintel": export_sintel,
+    "folder": export_folder,
+}
+
+
+def resolve_root(root: str | Path, fmt: str) -> Path:
+    """``root`` as a Path; the string "synthetic" exports a tiny clip in format ``fmt`` to a cache dir."""
+    if str(root) != "synthetic":
+        return Path(root)
+    if fmt not in _EXPORTERS:
+        raise KeyError(f"no exporter for format '{fmt}'; known: {sorted(_EXPORTERS)}")
+    out = Path(tempfile.gettempdir()) / f"uq4r_synthetic_{fmt}_v1"
+    done = out / ".complete"
+    if not done.exists():
+        tmp = Path(tempfile.mkdtemp(prefix=f"uq4r_{fmt}_", dir=tempfile.gettempdir()))
+        _EXPORTERS[fmt](synthetic_raw_clip(seed=0, num_views=4, height=28, width=28, num_tracks=48), tmp)
+        (tmp / ".complete").write_text("ok")
+        try:
+            tmp.rename(out)
+        except OSError:  # another process won the race: use its copy
+            pass
+    return out
