@@ -82,7 +82,7 @@ __all__ = [
     "CAMERA_KEYS",
     "DEPTH_KEYS",
     "synthetic_eval_clips",
-    "load_folder_clip",
+    "load_folder_clips",
     "validate_eval_clip",
     "gt_trajectory_kind",
     "evaluate_clip",
@@ -150,17 +150,21 @@ def synthetic_eval_clips(
     return clips
 
 
-def _resize_clip_arrays(images: Tensor, depth: Tensor | None, K: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor | None, Tensor]:
-    """Resize images (T,3,H,W) (area / bilinear), depth (T,H,W) (nearest: no mixing with invalid 0) and K."""
+def _resize_to(images: Tensor, depth: Tensor | None, valid: Tensor | None, K: Tensor, size: tuple[int, int]
+               ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor]:
+    """Resize images (T,3,H,W) (antialiased bilinear), depth/valid (T,H,W) (nearest: no mixing with invalid) and K."""
+    import torch.nn.functional as F
+
     H, W = images.shape[-2:]
     h, w = int(size[0]), int(size[1])
+    if h < 1 or w < 1:
+        raise ValueError(f"size must be positive (H, W), got {size}")
     if (h, w) == (H, W):
-        return images, depth, K
-    mode = "area" if h < H and w < W else "bilinear"
-    img = torch.nn.functional.interpolate(images, size=(h, w), mode=mode, **({} if mode == "area" else {"align_corners": False}))
-    dep = None
+        return images, depth, valid, K
+    img = F.interpolate(images, size=(h, w), mode="bilinear", align_corners=False, antialias=True).clamp(0.0, 1.0)
     if depth is not None:
-        dep = torch.nn.functional.interpolate(depth[:, None], size=(h, w), mode="nearest-exact")[:, 0]
+        depth = F.interpolate(depth[:, None], size=(h, w), mode="nearest-exact")[:, 0]
+        valid = F.interpolate(valid[:, None].float(), size=(h, w), mode="nearest-exact")[:, 0] > 0.5
     sx, sy = w / W, h / H
     K = K.clone()
     # OpenCV pixel centres: x' + 0.5 = (x + 0.5) * sx.
@@ -168,78 +172,58 @@ def _resize_clip_arrays(images: Tensor, depth: Tensor | None, K: Tensor, size: t
     K[:, 1, 1] *= sy
     K[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
     K[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
-    return img.clamp(0.0, 1.0), dep, K
+    return img, depth, valid, K
 
 
-def load_folder_clip(
+def load_folder_clips(
     path: str | Path,
     num_views: int | None = None,
     size: tuple[int, int] | None = None,
+    max_side: int = 224,
+    multiple: int = 14,
     name: str | None = None,
-) -> dict[str, Any]:
-    """A folder ``rgb/*.png`` + ``condition.npz`` (poses (T,4,4) camera-to-world, depths (T,H,W) m, intrinsics) -> clip.
+) -> list[dict[str, Any]]:
+    """Scene folder(s) read by ``uq4r.data.folder`` (images + condition.npz) -> evaluation clips, one per scene.
 
-    The first ``num_views`` frames (all by default) in numeric filename order, resized to
-    ``size`` (H, W) if given; poses become world-to-camera with world = view 0. A folder
-    has no tracks, so only camera and depth metrics apply. This private reader stands in
-    until ``uq4r.data`` ships a folder reader.
+    The first ``num_views`` frames (all by default) of each scene, resized to ``size`` (H, W)
+    or else to ``max_side`` keeping the aspect (sides multiples of ``multiple``); the world
+    becomes view 0. Folders have no tracks, so only camera metrics (when condition.npz has
+    poses or extrinsics) and depth metrics (when it has depths) apply; a scene with neither
+    is an error. The dataset name is ``name`` or the folder's name.
     """
-    import cv2
+    from uq4r.data.folder import FolderDataset
+    from uq4r.data.sampler import resize_clip
 
     root = Path(path)
-    files = sorted((root / "rgb").glob("*.png"), key=lambda p: (int(p.stem) if p.stem.isdigit() else math.inf, p.name))
-    if not files:
-        raise FileNotFoundError(f"no rgb/*.png frames in {root}")
-    cond_path = root / "condition.npz"
-    if not cond_path.is_file():
-        raise FileNotFoundError(f"{cond_path} not found: a folder needs ground-truth poses/intrinsics to be evaluated")
-    cond = np.load(cond_path)
-    missing = [k for k in ("poses", "intrinsics") if k not in cond.files]
-    if missing:
-        raise KeyError(f"{cond_path} lacks {missing} (has {cond.files})")
-    n = len(files) if num_views is None else int(num_views)
-    if not 1 <= n <= len(files):
-        raise ValueError(f"num_views must be in 1..{len(files)} for {root}, got {num_views}")
-    files = files[:n]
-    imgs = []
-    for f in files:  # file IO, one frame at a time
-        im = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if im is None:
-            raise ValueError(f"could not read image {f}")
-        imgs.append(torch.from_numpy(cv2.cvtColor(im, cv2.COLOR_BGR2RGB)))
-    if len({tuple(i.shape) for i in imgs}) != 1:
-        raise ValueError(f"frames of {root} differ in size: {sorted({tuple(i.shape) for i in imgs})}")
-    images = torch.stack(imgs).permute(0, 3, 1, 2).float() / 255.0
-    c2w = torch.as_tensor(cond["poses"], dtype=torch.float64)
-    K = torch.as_tensor(cond["intrinsics"], dtype=torch.float64)
-    depth = torch.as_tensor(cond["depths"], dtype=torch.float32) if "depths" in cond.files else None
-    for key, x, shape in (("poses", c2w, (4, 4)), ("intrinsics", K, (3, 3))):
-        if x.ndim != 3 or tuple(x.shape[1:]) != shape or x.shape[0] < n:
-            raise ValueError(f"{cond_path}: {key} must be (>= {n}, {shape[0]}, {shape[1]}), got {tuple(x.shape)}")
-    c2w, K = c2w[:n], K[:n]
-    if depth is not None:
-        if depth.ndim != 3 or depth.shape[0] < n or tuple(depth.shape[1:]) != tuple(images.shape[-2:]):
-            raise ValueError(f"{cond_path}: depths must be (>= {n}, H, W) = {tuple(images.shape[-2:])}, got {tuple(depth.shape)}")
-        depth = depth[:n]
-    if not bool(torch.isfinite(c2w).all()):
-        raise ValueError(f"{cond_path}: poses contain non-finite values")
-    # w2c_i relative to view 0: X_cam_i = inv(c2w_i) @ c2w_0 @ X_view0.
-    w2c = invert_extrinsics(c2w) @ c2w[:1]
-    if size is not None:
-        images, depth, K = _resize_clip_arrays(images, depth, K, size)
-    clip: dict[str, Any] = {
-        "images": images.contiguous(),
-        "intrinsics": K.float(),
-        "extrinsics": w2c.float(),
-        "dataset": name or root.name,
-    }
-    if depth is not None:
-        valid = torch.isfinite(depth) & (depth > 0)
-        depth = torch.where(valid, depth, torch.zeros_like(depth))
-        clip.update(depth=depth, depth_valid=valid, scale=clip_scale(depth, valid, clip["intrinsics"], clip["extrinsics"]))
-    else:
-        clip["scale"] = torch.tensor(1.0)
-    return clip
+    ds = FolderDataset(str(root), strict=True, max_side=max_side, multiple=multiple)
+    clips = []
+    for i, (scene, files, cond) in enumerate(ds.sequences):  # one scene at a time (file IO)
+        n = len(files) if num_views is None else int(num_views)
+        if not 1 <= n <= len(files):
+            raise ValueError(f"num_views must be in 1..{len(files)} for {scene}, got {num_views}")
+        has_cameras = cond["extrinsics"] is not None and cond["intrinsics"] is not None
+        if not has_cameras and cond["depth"] is None:
+            raise ValueError(f"{scene}: condition.npz has neither cameras (poses/extrinsics + intrinsics) nor depths: "
+                             "nothing to evaluate")
+        raw = ds.load_frames(i, torch.arange(n))
+        if size is None:
+            raw = resize_clip(raw, max_side, multiple)
+            images, depth, valid, K = raw.images, raw.depth, raw.depth_valid, raw.intrinsics
+        else:
+            images, depth, valid, K = _resize_to(raw.images, raw.depth, raw.depth_valid, raw.intrinsics, size)
+        E = raw.extrinsics.double()
+        # World -> view-0 camera: E_i <- E_i inv(E_0).
+        w2c = (E @ invert_extrinsics(E[:1])).float()
+        clip: dict[str, Any] = {
+            "images": images.contiguous(), "intrinsics": K.float(), "extrinsics": w2c,
+            "dataset": name or root.name, "has_cameras": has_cameras, "scene": scene.name,
+        }
+        if depth is not None:
+            clip.update(depth=depth, depth_valid=valid, scale=clip_scale(depth, valid, clip["intrinsics"], w2c))
+        else:
+            clip["scale"] = torch.tensor(1.0)
+        clips.append(clip)
+    return clips
 
 
 def _clip_name(clip: dict[str, Any], index: int) -> str:
@@ -478,7 +462,9 @@ def evaluate_clip(
             pts = tracks_from_queries(q.point, T)[0].double().cpu()
             flw = tracks_from_queries(q.flow, T)[0].double().cpu()
             out.update(_track_metrics(pts, flw, clip, aligned=True, who=who))
-        if enc.cameras and T >= 2:
+        if not clip.get("has_cameras", True):
+            pass
+        elif enc.cameras and T >= 2:
             w2c, _ = enc.camera_matrices()
             out.update(_camera_metrics(w2c[0].cpu(), clip["extrinsics"], float(clip.get("scale", 1.0)), who))
         elif T < 2:
@@ -596,13 +582,6 @@ def _build_model(config: str | None, checkpoint: str | None, overrides: list[str
     return create_model(cfg).to(device), str(cfg.get("name", Path(config).stem))
 
 
-def _default_folder_size(images_hw: tuple[int, int], patch: int, long_side: int = 224) -> tuple[int, int]:
-    """(H, W) with the long side near ``long_side``, both rounded down to multiples of ``patch`` (>= patch)."""
-    H, W = images_hw
-    f = long_side / max(H, W)
-    return max(patch, int(round(H * f)) // patch * patch), max(patch, int(round(W * f)) // patch * patch)
-
-
 def main(argv: list[str] | None = None) -> int:
     """``uq4r eval [CONFIG] [--checkpoint CKPT] --data synthetic|FOLDER ...``: print the tables, write md/csv/json."""
     p = argparse.ArgumentParser(prog="uq4r eval", description="Evaluate a model: WorldTrack points/flow, camera pose, video depth.")
@@ -613,7 +592,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-clips", type=int, default=8)
     p.add_argument("--views", type=int, default=None, help="frames per clip (synthetic default 8; folder default all)")
     p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="image size (synthetic default 112 112; folder default long side 224, patch multiples)")
+                   help="image size (synthetic default 112 112; folder default: --max-side)")
+    p.add_argument("--max-side", type=int, default=224, help="folder data without --size: longer side (patch multiples)")
     p.add_argument("--num-tracks", type=int, default=256)
     p.add_argument("--seed", type=int, default=EVAL_SEED)
     p.add_argument("--max-targets", type=int, default=64)
@@ -635,11 +615,7 @@ def main(argv: list[str] | None = None) -> int:
         if not folder.is_dir():
             print(f"uq4r eval: --data must be 'synthetic' or a folder, got {a.data!r}", file=sys.stderr)
             return 2
-        size = tuple(a.size) if a.size else None
-        if size is None:
-            probe = load_folder_clip(folder, num_views=1)
-            size = _default_folder_size(tuple(probe["images"].shape[-2:]), patch)
-        clips = [load_folder_clip(folder, a.views, size)]
+        clips = load_folder_clips(folder, a.views, tuple(a.size) if a.size else None, a.max_side, patch)
         tag = folder.name
     row = "trained" if a.checkpoint else "untrained"
     per_seq: list[dict[str, Any]] = []
