@@ -32,3 +32,43 @@ model:
     trunk_depth: 4
     num_heads: 16
     num_iterations: 4
+loss:
+  # Paper table (supplementary "Losses"): term weights, per-dataset overrides, camera outer x10.
+  outer: {camera: 10.0}
+  terms:
+    depth: {name: depth, weight: 1.0, overrides: {dl3dv: 0.0, waymo: 0.0, vkitti2: 0.0, stereo4d: 0.0}}
+    point: {name: point, weight: 10.0, overrides: {dl3dv: 0.1, waymo: 0.0, vkitti2: 0.0, stereo4d: 0.1}}
+    flow_displacement: {name: flow_displacement, weight: 50.0, overrides: {waymo: 30.0, vkitti2: 30.0, stereo4d: 30.0}}
+    flow_direction: {name: flow_direction, weight: 1.0}
+    correspondence: {name: correspondence, weight: 5.0, overrides: {pointodyssey: 0.0}}
+    camera: {name: camera, weight: 1.0}
+data:
+  batch_size: 1                 # per device (paper: 1 per GPU, 16 GPUs)
+  num_workers: 4
+  train:
+    datasets:
+      synthetic: {name: synthetic, num_clips: 100000, num_views: [4, 12], height: 504, width: 504, num_queries: 4096, seed: 0}
+    weights: {synthetic: 1.0}
+  val: {name: synthetic, num_clips: 4, num_views: 8, height: 504, width: 504, num_queries: 4096, seed: 900000}
+train:
+  max_steps: 150000
+  lr: 1.0e-4                    # new modules; backbone at lr * backbone_lr_mult
+  backbone_lr_mult: 0.1
+  betas: [0.9, 0.999]
+  eps: 1.0e-10
+  weight_decay: 1.0e-3
+  warmup_steps: 1000
+  min_lr: 1.0e-8
+  grad_clip: 1.0
+  precision: bf16-mixed
+  accelerator: auto
+  devices: 1
+  num_nodes: 1
+  strategy: auto                # ddp / fsdp for multi-GPU (Lightning's own)
+  checkpoint_every: 1000
+  log_every: 50
+  val_every: null
+  limit_val_batches: 1.0
+  time_budget_minutes: null
+  stop_at_step: null            # stop early as if interrupted (resume tests)
+  deterministic: false

@@ -1,0 +1,66 @@
+import os
+
+import pytest
+import torch
+
+from uq4r.checkpoint import load_model, read_checkpoint
+from uq4r.config import load_config
+from uq4r.lit.train import fit, prepare
+
+TINY = [
+    "model.dim=32",
+    "model.backbone.embed_dim=32",
+    "model.backbone.depth=4",
+    "model.backbone.out_layers=[0,1,2,3]",
+    "model.decoder.num_blocks=1",
+    "data.train.datasets.synthetic.height=56",
+    "data.train.datasets.synthetic.width=56",
+    "data.train.datasets.synthetic.num_views=3",
+    "data.train.datasets.synthetic.num_queries=128",
+    "train.checkpoint_every=2",
+    "train.log_every=1",
+    "train.warmup_steps=2",
+]
+
+
+def _cfg(*extra):
+    return load_config("uq4r_tiny", TINY + list(extra))
+
+
+def test_resume_continues_exactly(tmp_path):
+    full = fit(_cfg("train.max_steps=6"), tmp_path / "full", progress=False)
+    part_dir = tmp_path / "part"
+    fit(_cfg("train.max_steps=6", "train.stop_at_step=3"), part_dir, progress=False)
+    assert read_checkpoint(part_dir / "checkpoints" / "last.ckpt")["global_step"] == 3
+    resumed = fit(_cfg("train.max_steps=6"), part_dir, resume=True, progress=False)
+    a = load_model(full).state_dict()
+    b = load_model(resumed).state_dict()
+    assert read_checkpoint(resumed)["global_step"] == 6
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0, msg=k)
+
+
+def test_run_folder_holds_config_logs_and_atomic_checkpoint(tmp_path):
+    ckpt = fit(_cfg("train.max_steps=2"), tmp_path, progress=False)
+    assert (tmp_path / "config.yaml").is_file()
+    assert (tmp_path / "csv" / "version_0" / "metrics.csv").is_file()
+    assert any((tmp_path / "tb").iterdir())
+    assert not [p for p in os.listdir(ckpt.parent) if p.endswith(".tmp")]
+    saved = read_checkpoint(ckpt)
+    assert "model:" in saved["config_yaml"] and "optimizer_states" in saved
+    model = load_model(ckpt)
+    assert model.config.model.dim == 32
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("loss.terms.flow_direction.wieght=3", "wieght"),
+        ("loss.terms.point.name=pointt", "Unknown loss 'pointt'"),
+        ("data.train.datasets.synthetic.name=synthtic", "Did you mean 'synthetic'"),
+        ("train.max_stpes=3", "max_stpes"),
+    ],
+)
+def test_bad_config_fails_before_training(override, match):
+    with pytest.raises((KeyError, TypeError, ValueError), match=match):
+        prepare(_cfg(override))

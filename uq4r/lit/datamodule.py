@@ -1,0 +1,147 @@
+"""LightningDataModule: a weighted dataset mixture indexed by training step (exactly resumable).
+
+Sample ``i`` of training is a pure function of ``(seed, i)``: the dataset is drawn by the
+mixture weights and the clip inside it from a generator seeded with ``seed + i``, and any
+augmentation randomness runs under the same seed. After ``--resume`` the sampler starts
+at ``global_step * batch_size``, so an interrupted run sees the very batches an
+uninterrupted one would.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Iterator, Mapping
+
+import lightning.pytorch as pl
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from uq4r.registry import DATASETS
+
+__all__ = ["StepMixture", "StartAtSampler", "UQ4RDataModule", "build_datasets", "collate"]
+
+
+def build_datasets(nodes: Mapping[str, Any]) -> dict[str, Dataset]:
+    """{key: dataset config node} -> {key: built dataset} (null nodes are skipped)."""
+    out = {}
+    for key, node in nodes.items():
+        if node is None:
+            continue
+        node = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
+        out[key] = DATASETS.build(node)
+    if not out:
+        raise ValueError("no training dataset configured (data.train.datasets is empty)")
+    return out
+
+
+class StepMixture(Dataset):
+    """Item i = a clip drawn from the weighted mixture with a generator seeded by (seed + i)."""
+
+    def __init__(self, datasets: Mapping[str, Dataset], weights: Mapping[str, float] | None, length: int, seed: int) -> None:
+        self.names = list(datasets)
+        self.datasets = [datasets[n] for n in self.names]
+        w = [float((weights or {}).get(n, 1.0)) for n in self.names]
+        if any(x < 0 for x in w) or sum(w) <= 0:
+            raise ValueError(f"mixture weights must be >= 0 with a positive sum, got {dict(zip(self.names, w))}")
+        unknown = sorted(set(weights or {}) - set(self.names))
+        if unknown:
+            raise KeyError(f"mixture weights name unknown datasets {unknown}; datasets: {self.names}")
+        self.weights = torch.tensor(w, dtype=torch.float64)
+        self.length = int(length)
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        g = torch.Generator().manual_seed(self.seed + int(index))
+        d = int(torch.multinomial(self.weights, 1, generator=g))
+        ds = self.datasets[d]
+        j = int(torch.randint(0, len(ds), (1,), generator=g))
+        # augmentations inside the dataset draw from the global RNG: pin it to the index
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed + int(index))
+            return ds[j]
+
+
+class StartAtSampler(Sampler[int]):
+    """This rank's share of ``start, start+1, ...``: indices start + rank, start + rank + world, ...
+
+    ``start`` is an int or a callable read each time an iterator is made: Lightning may
+    re-create the loader iterator after a resume (once a batch has already been drawn), and
+    reading the live global step then keeps the sequence exact.
+    """
+
+    def __init__(self, length: int, start: int | Callable[[], int] = 0, rank: int = 0, world_size: int = 1) -> None:
+        self.length, self.rank, self.world = int(length), int(rank), int(world_size)
+        self._start = start
+
+    @property
+    def start(self) -> int:
+        """First global index of the next iterator."""
+        return int(self._start() if callable(self._start) else self._start)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.start + self.rank, self.length, self.world))
+
+    def __len__(self) -> int:
+        return len(range(self.start + self.rank, self.length, self.world))
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack samples of equal shapes; clips of different lengths need batch_size 1 or the data collate."""
+    try:
+        from uq4r.data.collate import collate as data_collate  # handles ragged clips when present
+    except ImportError:
+        data_collate = None
+    if data_collate is not None:
+        return data_collate(samples)
+    shapes = {tuple(s["images"].shape) for s in samples}
+    if len(shapes) > 1:
+        raise ValueError(f"cannot batch clips of different shapes {sorted(shapes)}; use batch_size 1")
+    return torch.utils.data.default_collate(samples)
+
+
+class UQ4RDataModule(pl.LightningDataModule):
+    """Builds the training mixture and the validation set from the ``data`` config section."""
+
+    def __init__(self, config: DictConfig, seed: int = 0) -> None:
+        super().__init__()
+        self.cfg = config
+        self.seed = int(seed)
+        self.train_set: StepMixture | None = None
+        self.val_set: Dataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        """Build datasets once (cheap for the procedural generator)."""
+        d = self.cfg.data
+        if self.train_set is None:
+            datasets = build_datasets(d.train.datasets)
+            steps = int(self.cfg.train.max_steps)
+            world = self.trainer.world_size if self.trainer is not None else 1
+            self.train_set = StepMixture(datasets, d.train.get("weights"), steps * int(d.batch_size) * world, self.seed)
+        if self.val_set is None and d.get("val"):
+            self.val_set = DATASETS.build(OmegaConf.to_container(d.val, resolve=True))
+
+    def train_dataloader(self) -> DataLoader:
+        """Step-indexed loader starting where the (restored) trainer left off."""
+        start: int | Callable[[], int] = 0
+        rank, world = 0, 1
+        if self.trainer is not None:
+            trainer, bs = self.trainer, int(self.cfg.data.batch_size)
+            rank, world = trainer.global_rank, trainer.world_size
+            start = lambda: int(trainer.global_step) * bs * world  # noqa: E731
+        sampler = StartAtSampler(len(self.train_set), start, rank, world)
+        return DataLoader(
+            self.train_set,
+            batch_size=int(self.cfg.data.batch_size),
+            sampler=sampler,
+            num_workers=int(self.cfg.data.num_workers),
+            collate_fn=collate,
+            persistent_workers=False,
+        )
+
+    def val_dataloader(self) -> DataLoader | list:
+        """Held-out clips (empty when no val set is configured)."""
+        if self.val_set is None:
+            return []
+        return DataLoader(self.val_set, batch_size=1, num_workers=0, collate_fn=collate)

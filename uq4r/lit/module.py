@@ -1,0 +1,88 @@
+"""LightningModule composed from a config: model + weighted loss terms + the paper's optimizer.
+
+Optimizer (supplementary table): AdamW (0.9, 0.999), eps 1e-10, weight decay 1e-3, the
+backbone at ``backbone_lr_mult`` (0.1) x the new modules' learning rate, linear warm-up
+then cosine decay to ``min_lr``. Gradient clipping (global norm 1) and precision are
+Trainer settings (see ``uq4r.lit.train.build_trainer``).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import lightning.pytorch as pl
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from uq4r.config import create_model
+
+__all__ = ["UQ4RModule", "warmup_cosine"]
+
+
+def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """LR multiplier: linear warm-up over ``warmup`` steps, cosine decay to ``min_ratio`` at ``total``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    if total <= warmup:
+        return 1.0
+    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+class UQ4RModule(pl.LightningModule):
+    """Training wrapper: ``training_step`` encodes the clip once and decodes every sampled query."""
+
+    def __init__(self, config: DictConfig | Mapping[str, Any]) -> None:
+        super().__init__()
+        cfg = config if isinstance(config, DictConfig) else OmegaConf.create(dict(config))
+        self.cfg = cfg
+        # hparams as plain YAML so Lightning's own checkpoint carries the resolved config too
+        self.save_hyperparameters({"config_yaml": OmegaConf.to_yaml(cfg, resolve=True)})
+        self.model = create_model(cfg)
+        from uq4r.losses.base import TotalLoss
+
+        loss_cfg = OmegaConf.to_container(cfg.loss, resolve=True) if "loss" in cfg else {}
+        self.loss = TotalLoss(**loss_cfg)
+
+    # -- steps ----------------------------------------------------------------------------
+    def _step(self, batch: dict, stage: str) -> torch.Tensor:
+        enc = self.model.encode(batch["images"])
+        out = self.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
+        total, logs = self.loss(out, enc, batch)
+        bs = batch["images"].shape[0]
+        self.log(f"{stage}/loss", total.detach(), prog_bar=True, batch_size=bs, sync_dist=stage != "train")
+        self.log_dict({f"{stage}/{k}": v.detach() for k, v in logs.items()}, batch_size=bs, sync_dist=stage != "train")
+        return total
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        """One optimization step on a collated batch -> total loss."""
+        return self._step(batch, "train")
+
+    def validation_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        """Validation loss on held-out clips."""
+        return self._step(batch, "val")
+
+    # -- optimizer ------------------------------------------------------------------------
+    def configure_optimizers(self):
+        """AdamW with a 0.1x backbone group and per-step warm-up + cosine schedule."""
+        t = self.cfg.train
+        lr = float(t.lr)
+        backbone = [p for p in self.model.backbone.parameters() if p.requires_grad]
+        ids = {id(p) for p in backbone}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in ids]
+        groups = [{"params": rest, "lr": lr, "name": "new"}]
+        if backbone:
+            groups.append({"params": backbone, "lr": lr * float(t.backbone_lr_mult), "name": "backbone"})
+        opt = torch.optim.AdamW(groups, betas=tuple(t.betas), eps=float(t.eps), weight_decay=float(t.weight_decay))
+        total = int(t.max_steps)
+        warm = int(t.warmup_steps)
+        min_ratio = float(t.min_lr) / lr if lr > 0 else 0.0
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, warm, total, min_ratio))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Keep the resolved config and version beside Lightning's state (uq4r.checkpoint format)."""
+        from uq4r import __version__
+
+        checkpoint["config_yaml"] = OmegaConf.to_yaml(self.cfg, resolve=True)
+        checkpoint["uq4r_version"] = __version__

@@ -1,0 +1,132 @@
+"""``uq4r quickstart``: train the tiny model on the synthetic generator, evaluate, draw pictures.
+
+The README's main job. It trains ``uq4r_tiny`` (with the tiny-scale loss balance, see
+``uq4r/configs/quickstart.yaml``) for a bounded wall-clock budget, evaluates on held-out
+synthetic clips (seeds never used in training) next to two reference rows -- the untrained
+model and the zero-motion predictor -- and writes ``metrics.json``, ``results.md`` and
+pictures into the run folder.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from uq4r.config import load_config
+
+__all__ = ["calibrate_steps", "run_quickstart", "main", "METRIC_KEYS"]
+
+METRIC_KEYS = (
+    "dyn_point_apd",
+    "dyn_point_epe",
+    "flow_tau",
+    "flow_epe",
+    "flow_epe_unaligned",
+    "flow_tau_t1",
+    "flow_epe_t1",
+    "depth_abs_rel",
+)
+
+
+def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: float = 0.85) -> tuple[int, float]:
+    """Time a few real optimizer steps -> (steps that fit in ``share`` of the budget, seconds per step)."""
+    from uq4r.lit.datamodule import UQ4RDataModule, collate
+    from uq4r.lit.module import UQ4RModule
+
+    module = UQ4RModule(cfg)
+    dm = UQ4RDataModule(cfg, seed=int(cfg.seed) + 12345)
+    dm.setup("fit")
+    opt = torch.optim.AdamW(module.parameters(), lr=1e-6)
+    times = []
+    for i in range(probe_steps + 1):
+        batch = collate([dm.train_set[i]])
+        t0 = time.perf_counter()
+        loss = _loss(module, batch)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        if i:  # the first step pays one-off costs
+            times.append(time.perf_counter() - t0)
+    # data time counts too, it runs in the training loop's process
+    t_data = time.perf_counter()
+    collate([dm.train_set[probe_steps + 1]])
+    per_step = sorted(times)[len(times) // 2] + (time.perf_counter() - t_data)
+    return max(10, int(share * budget_minutes * 60 / per_step)), per_step
+
+
+def _loss(module, batch) -> torch.Tensor:
+    enc = module.model.encode(batch["images"])
+    out = module.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
+    return module.loss(out, enc, batch)[0]
+
+
+def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: list[str] | None = None,
+                   eval_clips: int = 8, progress: bool = True, config: str = "quickstart") -> dict:
+    """Train, evaluate and draw; returns {"trained": {...}, "untrained": {...}, "zero_motion": {...}}."""
+    from uq4r.checkpoint import load_model
+    from uq4r.eval.protocols import evaluate, synthetic_eval_clips, write_report
+    from uq4r.lit.train import fit
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(config, overrides or [])
+    steps, per_step = calibrate_steps(cfg, budget_minutes)
+    cfg.train.max_steps = min(int(cfg.train.max_steps), steps) if cfg.train.get("cap_steps", False) else steps
+    cfg.train.warmup_steps = min(int(cfg.train.warmup_steps), max(1, steps // 10))
+    print(f"uq4r quickstart: {per_step:.2f} s/step -> {cfg.train.max_steps} steps in a {budget_minutes:g}-minute budget")
+
+    d = cfg.data.train.datasets.synthetic
+    clips = synthetic_eval_clips(num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width))
+    from uq4r.lit.module import UQ4RModule
+
+    untrained = UQ4RModule(cfg).model.eval()  # same seed -> same initial weights as the trained run
+    results = {"untrained": evaluate(untrained, clips), "zero_motion": evaluate(untrained, clips, predictor="zero_motion")}
+
+    t0 = time.perf_counter()
+    ckpt = fit(cfg, out_dir, budget_minutes=budget_minutes, progress=progress)
+    train_min = (time.perf_counter() - t0) / 60
+    model = load_model(ckpt).eval()
+    results["trained"] = evaluate(model, clips)
+    ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion")}
+    (out_dir / "metrics.json").write_text(json.dumps(ordered, indent=2))
+    report = write_report({"synthetic": ordered} if _report_takes_datasets() else ordered, out_dir)
+    print(report)
+    print(f"trained {cfg.train.max_steps} steps in {train_min:.1f} min; run folder {out_dir}")
+    _pictures(model, clips[0], out_dir)
+    return ordered
+
+
+def _report_takes_datasets() -> bool:
+    return False
+
+
+def _pictures(model, clip: dict, out_dir: Path) -> None:
+    """Tracks over frames, depth and motion mask of one held-out clip (skipped if viz is missing)."""
+    try:
+        from uq4r.predict import Predictor
+    except ImportError as err:  # pragma: no cover - predict ships with the package
+        print(f"(pictures skipped: {err})")
+        return
+    pred = Predictor(model)
+    res = pred.predict(clip["images"])
+    pred.save_pictures(res, clip["images"], out_dir / "pictures")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry: ``uq4r quickstart [--out DIR] [--budget-minutes M] [key=value ...]``."""
+    p = argparse.ArgumentParser(prog="uq4r quickstart", description=__doc__.splitlines()[0])
+    p.add_argument("overrides", nargs="*", help="key=value overrides of the quickstart config")
+    p.add_argument("--out", default="runs/quickstart")
+    p.add_argument("--budget-minutes", type=float, default=8.0)
+    p.add_argument("--eval-clips", type=int, default=8)
+    p.add_argument("--config", default="quickstart")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    run_quickstart(a.out, a.budget_minutes, a.overrides, a.eval_clips, not a.no_progress, a.config)
+    return 0
