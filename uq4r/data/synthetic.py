@@ -504,7 +504,8 @@ def _value_noise(p: Tensor, lattice: Tensor) -> Tensor:
 class SyntheticDataset(Dataset):
     """Map-style dataset of procedural dynamic clips; clip i is rendered from ``seed + i``.
 
-    Returns sample-contract dicts (normalized by the clip scale unless ``normalize=False``).
+    Returns sample-contract dicts (normalized by the clip scale unless ``normalize=False``;
+    ``augment`` = True or ClipAugment kwargs adds photometric/blur/JPEG augmentation).
     ``num_views`` may be an int or a (min, max) range drawn per clip.
     """
 
@@ -522,6 +523,7 @@ class SyntheticDataset(Dataset):
         self_pair_fraction: float = 0.25,
         subpixel: bool = False,
         normalize: bool = True,
+        augment: dict[str, Any] | bool | None = None,
         seed: int = 0,
     ) -> None:
         if num_clips < 1:
@@ -536,6 +538,11 @@ class SyntheticDataset(Dataset):
         self.dynamic_query_fraction, self.self_pair_fraction = float(dynamic_query_fraction), float(self_pair_fraction)
         self.subpixel, self.normalize, self.seed = bool(subpixel), bool(normalize), int(seed)
         SyntheticScene(self.seed, 1, 2, 2, num_objects, camera_motion, fov_deg)  # fail early on bad options
+        self.augment = None
+        if augment:
+            from uq4r.data.augment import ClipAugment
+
+            self.augment = ClipAugment(**(augment if isinstance(augment, dict) else {}))
 
     def __len__(self) -> int:
         return self.num_clips
@@ -552,6 +559,9 @@ class SyntheticDataset(Dataset):
                               self.camera_motion, self.fov_deg)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        """Sample-contract dict of clip ``index``."""
-        return self.scene(int(index)).sample(self.num_queries, self.dynamic_query_fraction, self.self_pair_fraction,
-                                             self.subpixel, self.normalize)
+        """Sample-contract dict of clip ``index`` (photometrically augmented if ``augment``)."""
+        s = self.scene(int(index)).sample(self.num_queries, self.dynamic_query_fraction, self.self_pair_fraction,
+                                          self.subpixel, self.normalize)
+        if self.augment is not None:
+            s["images"] = self.augment(s["images"], seed=self.seed + int(index))
+        return s
