@@ -12,7 +12,7 @@ interleaved (ours, reference, reference, ours, ...) after a warm-up; the figure 
 median of 5 runs each (the minimum is printed too: on a shared machine it is
 the figure least disturbed by other processes).
 
-    python benchmarks/backbones.py [--quick] [--json PATH] [--threads N]
+    python benchmarks/backbones.py [--quick] [--json PATH] [--threads N] [--reps N] [--clock wall|cpu]
 """
 from __future__ import annotations
 
@@ -50,12 +50,12 @@ def _reference_small():
     return ref, ""
 
 
-def _time(fn, reps: int) -> list[float]:
+def _time(fn, reps: int, clock=time.perf_counter) -> list[float]:
     out = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        out.append(time.perf_counter() - t0)
+        out.append(clock() - t0)
     return out
 
 
@@ -66,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON to PATH")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     ap.add_argument("--reps", type=int, default=0, help="timed runs per model (default 5, --quick 3)")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall: elapsed time (default); cpu: process CPU time, steadier on a shared machine "
+                    "(use with --threads 1, since idle-spinning threads count as CPU time)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -76,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     views, size, reps = (2, 112, 3) if args.quick else (4, 224, 5)
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     reps = args.reps or reps
     torch.manual_seed(0)
     with torch.no_grad():
@@ -106,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             # Alternate who goes first so drift (thermal, caches) hits both equally.
             pair = [(run_ours, t_ours), (run_ref, t_ref)]
             for fn, sink in pair if r % 2 == 0 else pair[::-1]:
-                sink.extend(_time(fn, 1))
+                sink.extend(_time(fn, 1, clock))
 
     med_ours, med_ref = statistics.median(t_ours), statistics.median(t_ref)
     ratio = med_ours / med_ref
@@ -115,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     res = {
         "benchmark": "da3_vit forward, CPU",
         "config": {"variant": "da3_small", "embed_dim": 384, "depth": 12, "batch": 1, "views": views,
-                   "height": size, "width": size, "dtype": "float32", "reps": reps, "quick": args.quick},
+                   "height": size, "width": size, "dtype": "float32", "reps": reps, "quick": args.quick,
+                   "clock": args.clock},
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(),
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "reference": "depth-anything-3 0.1.1 DinoVisionTransformer.get_intermediate_layers",
     }
     print(f"DA3-Small encoder, 1 x {views} views at {size} x {size}, float32, {torch.get_num_threads()} threads, "
-          f"median of {reps} interleaved runs")
+          f"median of {reps} interleaved runs, {args.clock} clock")
     print()
     print("| model | median forward (ms) | min forward (ms) | ratio ours/reference (median) | ratio (min) |")
     print("|---|---:|---:|---:|---:|")
