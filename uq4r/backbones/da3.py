@@ -454,6 +454,10 @@ class DA3ViT(Backbone):
         (default: the module's ``ref_view_strategy``).
         """
         check_images(x, self.patch_size)
+        return self._encode(x, ref_view_strategy)
+
+    def _encode(self, x: Tensor, ref_view_strategy: str | None) -> DA3Tokens:
+        """``forward_tokens`` without the input checks (callers have done them)."""
         strategy = self.ref_view_strategy if ref_view_strategy is None else ref_view_strategy
         if strategy not in REF_VIEW_STRATEGIES:
             raise ValueError(f"unknown ref_view_strategy {strategy!r}; choose one of {REF_VIEW_STRATEGIES}")
@@ -510,7 +514,7 @@ class DA3ViT(Backbone):
         check_images(images, self.patch_size)
         B, T, _, H, W = images.shape
         x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
-        out = self.forward_tokens(x, ref_view_strategy)
+        out = self._encode(x, ref_view_strategy)
         h, w = H // self.patch_size, W // self.patch_size
         layers = [f.reshape(B, T, h, w, f.shape[-1]) for f in out.feats]
         return BackboneOutput(layers=layers, camera=out.cameras[-1])
