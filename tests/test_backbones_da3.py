@@ -369,3 +369,14 @@ def test_bfloat16_autocast_and_bfloat16_weights_run_close_to_float32():
     scale = ref.abs().max()
     assert (auto.float() - ref).abs().max() < 0.05 * scale
     assert half.dtype == torch.bfloat16 and (half.float() - ref).abs().max() < 0.05 * scale
+
+
+def test_filter_refuses_ambiguous_nested_checkpoints(fixture):
+    sd = fixture["state_dict"]
+    nested = {f"model.{m}.backbone.pretrained.{k}": v for m in ("da3", "da3_metric") for k, v in sd.items()}
+    with pytest.raises(ValueError, match="2 DA3 encoders"):
+        da3.checkpoint_filter_fn(nested)
+    from uq4r.backbones.pretrained import strip_prefix
+
+    m = load_pretrained(da3.da3_tiny(), strip_prefix(nested, "model.da3."))
+    assert torch.equal(m.camera_token, sd["camera_token"])

@@ -521,20 +521,23 @@ class DA3ViT(Backbone):
 
 
 # ----------------------------------------------------------------------------- checkpoints
-_PREFIXES = ("model.backbone.pretrained.", "backbone.pretrained.", "pretrained.")
-
-
 def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Published DA3 state dict (any of its prefixings) -> DA3ViT keys; non-encoder keys are dropped.
 
     Handles the release layout (``model.backbone.pretrained.*``), the bare encoder and the
-    legacy training layout (``module.`` / ``.net.`` with ``camera_token_extra``).
+    legacy training layout (``module.`` / ``.net.`` with ``camera_token_extra``). A file
+    holding several encoders (DA3-Nested: ``model.da3.*`` and ``model.da3_metric.*``) is
+    ambiguous: strip the wanted one's prefix first (``pretrained.strip_prefix``).
     """
     sd = {re.sub(r"^module\.", "model.", k).replace(".net.", ".backbone."): v for k, v in sd.items()}
-    for prefix in _PREFIXES:
-        if any(k.startswith(prefix) for k in sd):
-            sd = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
-            break
+    # The encoder is wherever its position embedding is; its prefix locates everything else.
+    prefixes = sorted({k[: -len("pos_embed")] for k in sd if k.endswith("pos_embed")})
+    if len(prefixes) > 1:
+        raise ValueError(f"state dict holds {len(prefixes)} DA3 encoders under prefixes {prefixes}; "
+                         "strip the prefix of the one to load first")
+    if prefixes and prefixes[0]:
+        prefix = prefixes[0]
+        sd = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
     if "camera_token_extra" in sd:
         # Legacy checkpoints keep a stale ``camera_token`` next to the trained ``_extra`` one.
         sd["camera_token"] = sd.pop("camera_token_extra")
