@@ -117,8 +117,7 @@ class UQ4RDataModule(pl.LightningDataModule):
         if self.train_set is None:
             datasets = build_datasets(d.train.datasets)
             steps = int(self.cfg.train.max_steps)
-            world = self.trainer.world_size if self.trainer is not None else 1
-            self.train_set = StepMixture(datasets, d.train.get("weights"), steps * int(d.batch_size) * world, self.seed)
+            self.train_set = StepMixture(datasets, d.train.get("weights"), steps * int(d.batch_size), self.seed)
         if self.val_set is None and d.get("val"):
             self.val_set = DATASETS.build(OmegaConf.to_container(d.val, resolve=True))
 
@@ -130,6 +129,8 @@ class UQ4RDataModule(pl.LightningDataModule):
             trainer, bs = self.trainer, int(self.cfg.data.batch_size)
             rank, world = trainer.global_rank, trainer.world_size
             start = lambda: int(trainer.global_step) * bs * world  # noqa: E731
+            # every rank needs max_steps batches of its own (items are pure functions of the index)
+            self.train_set.length = int(self.cfg.train.max_steps) * bs * world
         sampler = StartAtSampler(len(self.train_set), start, rank, world)
         return DataLoader(
             self.train_set,
