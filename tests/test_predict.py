@@ -1,0 +1,274 @@
+"""`uq4r predict` end to end on the shared room frames, the Predictor API, checkpoints and bad inputs."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from uq4r import geometry
+from uq4r.export import NPZ_KEYS, load_predictions, read_ply
+from uq4r.predict import PredictOptions, Predictor, main, parse_frame_slice, read_input_frames
+
+ARGS = ["--config", "uq4r_tiny", "--max-side", "56", "--frames", "0:4", "--track-grid", "4", "--flow-stride", "2",
+        "--no-progress"]
+SMALL = ["--config", "uq4r_tiny", "--max-side", "28", "--frames", "0:2", "--track-grid", "2", "--flow-stride", "2",
+         "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def room(shared_dir) -> Path:
+    p = Path(shared_dir) / "data" / "room" / "rgb"
+    if not p.is_dir():
+        pytest.skip(f"room frames not found at {p}")
+    return p
+
+
+@pytest.fixture(scope="module")
+def predicted(room, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("pred") / "room"
+    assert main([str(room), "--out", str(out), *ARGS]) == 0
+    return out
+
+
+def test_cli_writes_every_documented_file(predicted):
+    T = 4
+    names = {p.relative_to(predicted).as_posix() for p in predicted.rglob("*") if p.is_file()}
+    expected = {"predictions.npz", "meta.json", "tracks.mp4", "trajectory.png", "overview.png", "points/static_fused.ply"}
+    expected |= {f"points/dynamic_{t:04d}.ply" for t in range(T)}
+    for sub in ("tracks", "depth", "motion"):
+        expected |= {f"{sub}/{sub}_{t:04d}.png" for t in range(T)}
+    assert names == expected
+    assert not list(predicted.parent.glob(".room.*")), "temp folder left behind"
+    meta = json.loads((predicted / "meta.json").read_text())
+    assert meta["frames"] == T and meta["image_size"] == [42, 56] and meta["config"] == "uq4r_tiny"
+
+
+def test_npz_keys_and_shapes_match_docs(predicted):
+    pred = load_predictions(predicted)  # checks against NPZ_KEYS
+    T, H, W, Q = 4, 42, 56, 16
+    assert set(pred) == set(NPZ_KEYS)
+    assert pred["extrinsics_w2c"].shape == (T, 4, 4) and pred["intrinsics"].shape == (T, 3, 3)
+    assert pred["depth"].shape == (T, H, W) and pred["depth_conf"].shape == (T, H, W)
+    assert pred["tracks_3d"].shape == (T, Q, 3) and pred["tracks_2d"].shape == (T, Q, 2)
+    assert pred["track_visibility"].shape == (T, Q) and pred["track_visibility"].dtype == bool
+    assert pred["flow"].shape == (T, H // 2, W // 2, 3) and pred["motion_mask"].shape == (T, H // 2, W // 2)
+    assert pred["frame_indices"].tolist() == [0, 1, 2, 3] and pred["original_size"].tolist() == [350, 434]
+    assert pred["flow_pairs"].tolist() == [[0, 1], [1, 2], [2, 3], [3, 2]]
+    np.testing.assert_allclose(pred["extrinsics_w2c"][:, 3], np.tile([0, 0, 0, 1], (T, 1)))
+    R = pred["extrinsics_w2c"][:, :3, :3].astype(np.float64)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.tile(np.eye(3), (T, 1, 1)), atol=1e-4)
+    assert (pred["depth_conf"] >= 1).all()
+    # the docs page lists every key
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "predict.md").read_text()
+    assert all(f"`{k}`" in doc for k in NPZ_KEYS)
+
+
+def test_ply_files_parse_and_match_npz(predicted):
+    pred = load_predictions(predicted)
+    static = read_ply(predicted / "points" / "static_fused.ply")
+    dyn = [read_ply(predicted / "points" / f"dynamic_{t:04d}.ply") for t in range(4)]
+    n_dyn = sum(d["points"].shape[0] for d in dyn)
+    meta = json.loads((predicted / "meta.json").read_text())
+    assert static["points"].shape[0] == meta["static_points"] and n_dyn == meta["dynamic_points"]
+    assert static["points"].shape[0] + n_dyn > 0
+    for d in [static, *dyn]:
+        assert d["points"].dtype == np.float32 and d["colors"].dtype == np.uint8 and np.isfinite(d["points"]).all()
+        assert d["colors"].shape == d["points"].shape and d["confidence"].shape == (d["points"].shape[0],)
+    # confidence filtering: nothing below the 30th percentile of depth confidence survives
+    thr = np.percentile(pred["depth_conf"], 30)
+    assert min(float(d["confidence"].min()) for d in [static, *dyn] if d["points"].size) >= thr - 1e-6
+
+
+def test_mp4_and_pictures_open(predicted):
+    cap = cv2.VideoCapture(str(predicted / "tracks.mp4"))
+    assert cap.isOpened()
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    assert len(frames) == 4 and frames[0].shape == (42, 56, 3)
+    img = cv2.imread(str(predicted / "depth" / "depth_0000.png"))
+    assert img is not None and img.shape == (42, 56, 3)
+    assert cv2.imread(str(predicted / "trajectory.png")) is not None
+
+
+def test_predictor_products_match_direct_queries(room):
+    frames, _, _ = read_input_frames(room, max_side=42, frames=slice(0, 3))
+    H, W = frames.shape[-2:]
+    assert (H, W) == (28, 42)
+    p = Predictor("uq4r_tiny", device="cpu", track_grid=2, flow_stride=3)
+    pred = p.predict(frames)
+    model = p.model
+    with torch.no_grad():
+        enc = model.encode(frames[None])
+        d1 = model.query_dense(enc, s=1, t=1)
+        w2c, K = enc.camera_matrices()
+        uv = geometry.pixel_to_normalized(torch.as_tensor(pred["track_queries"]), H, W)[None]
+        tr = model.query(enc, uv, 0, 2)
+        fl = model.query_dense(enc, s=2, t=1, stride=3)  # last frame: the reverse pair
+    np.testing.assert_allclose(pred["depth"][1], d1.depth[0].numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(pred["extrinsics_w2c"], w2c[0].numpy(), atol=1e-6)
+    np.testing.assert_allclose(pred["intrinsics"], K[0].numpy(), atol=1e-4)
+    np.testing.assert_allclose(pred["tracks_3d"][2], tr.point[0].numpy(), rtol=1e-4, atol=1e-5)
+    px = geometry.normalized_to_pixel(tr.corr[0], H, W).numpy()
+    np.testing.assert_allclose(pred["tracks_2d"][2], px, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(pred["flow"][2], fl.flow[0].numpy(), rtol=1e-4, atol=1e-5)
+    # grid queries sit at cell centres of a 2 x 2 partition
+    np.testing.assert_allclose(pred["track_queries"], [[10, 6.5], [31, 6.5], [10, 20.5], [31, 20.5]])
+    with pytest.raises(ValueError, match="multiple of the patch size"):
+        p.predict(torch.rand(2, 3, 40, 56))
+    with pytest.raises(ValueError, match="track_points"):
+        p.predict(frames, track_points=np.zeros((3, 3)))
+
+
+def test_chunking_respects_memory_budget(room):
+    """At the paper's scale (504 px, 32 frames) the chunk keeps estimate * chunk under the budget, and the
+    predictor never sends the model more queries than that chunk."""
+    p = Predictor("uq4r_tiny", device="cpu", memory_budget_mb=512)
+    per = p.bytes_per_query((378, 504))
+    enc_bytes = 32 * 64 * (108 * 144 + 54 * 72 + 27 * 36 * 2) * 4 + 32 * 27 * 36 * 64 * 4
+    c = p.chunk_size((378, 504), enc_bytes)
+    assert 1 <= c <= p.model.chunk_size and enc_bytes + c * per <= 512 * 2**20
+    assert c == min(p.model.chunk_size, (512 * 2**20 - enc_bytes) // per)
+    with pytest.raises(ValueError, match="memory budget"):
+        Predictor("uq4r_tiny", device="cpu", memory_budget_mb=150).chunk_size((378, 504), enc_bytes)
+    # the actual calls on a small clip with a tiny budget
+    frames, _, _ = read_input_frames(room, max_side=28, frames=slice(0, 2))
+    small = Predictor("uq4r_tiny", device="cpu", memory_budget_mb=1.5, track_grid=2, flow_stride=2)
+    sizes = []
+    orig = small.model.query
+
+    def spy(enc, uv, s, t, chunk_size=None):
+        sizes.append(uv.shape[1])
+        return orig(enc, uv, s, t, chunk_size=chunk_size)
+
+    small.model.query = spy
+    small.predict(frames)
+    enc = small.model.encode(frames[None])
+    eb = sum(x.numel() * 4 for x in enc.pyramid) + enc.targets.numel() * 4
+    limit = small.chunk_size(tuple(frames.shape[-2:]), eb)
+    assert max(sizes) <= limit < 2 * frames.shape[-2] * frames.shape[-1], (max(sizes), limit)
+    assert len(sizes) > 3  # depth and flow really were split
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
+    from uq4r.backbones.pretrained import CheckpointError
+    from uq4r.checkpoint import save_model_checkpoint
+    from uq4r.config import create_model
+
+    torch.manual_seed(1)
+    model = create_model("uq4r_tiny")
+    ckpt = save_model_checkpoint(model, tmp_path / "tiny.pt")
+    frames, _, _ = read_input_frames(room, max_side=28, frames=slice(0, 2))
+    pb = Predictor.from_checkpoint(ckpt, device="cpu", track_grid=2, flow_stride=2)
+    pc = Predictor(str(ckpt), device="cpu")  # a path is recognised as a checkpoint
+    for k, v in model.state_dict().items():
+        assert torch.equal(pb.model.state_dict()[k], v) and torch.equal(pc.model.state_dict()[k], v), k
+    a = Predictor(model, device="cpu", track_grid=2, flow_stride=2).predict(frames)
+    b = pb.predict(frames)
+    for k in ("depth", "tracks_3d", "extrinsics_w2c", "flow"):
+        np.testing.assert_array_equal(a[k], b[k])
+    # the same weights loaded into another config fail, naming the mismatched keys
+    with pytest.raises(CheckpointError, match=r"wrong shapes .*checkpoint \(") as err:
+        Predictor.from_checkpoint(ckpt, config=create_model("uq4r_tiny", dim=32).config)
+    assert "loaded into config" in str(err.value)
+    # a checkpoint whose weights come from another config than the one it records
+    other = create_model("uq4r_tiny", **{"decoder.num_blocks": 2})
+    torch.save({"state_dict": other.state_dict(), "config_yaml": _yaml(model)}, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="missing keys"):
+        Predictor.from_checkpoint(tmp_path / "bad.pt")
+
+
+def _yaml(model) -> str:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_yaml(model.config, resolve=True)
+
+
+def _run_fail(argv, capsys) -> str:
+    assert main(argv) == 1
+    return capsys.readouterr().err
+
+
+def test_bad_inputs_fail_clearly_and_leave_nothing(tmp_path, capsys, room):
+    out = tmp_path / "out"
+    base = ["--out", str(out), *ARGS]
+    err = _run_fail([str(tmp_path / "missing.mp4"), *base], capsys)
+    assert "input not found" in err and "missing.mp4" in err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no images here")
+    assert "no images" in _run_fail([str(empty), *base], capsys)
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    cv2.imwrite(str(mixed / "0.png"), np.zeros((28, 42, 3), np.uint8))
+    cv2.imwrite(str(mixed / "1.png"), np.zeros((30, 42, 3), np.uint8))
+    err = _run_fail([str(mixed), *base], capsys)
+    assert "differ in size" in err and "0.png" in err and "1.png" in err
+    bad_video = tmp_path / "corrupt.mp4"
+    bad_video.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 4)
+    err = _run_fail([str(bad_video), *base], capsys)
+    assert "corrupt.mp4" in err and ("cannot open video" in err or "could not decode" in err)
+    bad_img = tmp_path / "badimg"
+    bad_img.mkdir()
+    (bad_img / "0.png").write_bytes(b"not a png")
+    assert "0.png" in _run_fail([str(bad_img), *base], capsys)
+    err = _run_fail([str(room), "--out", str(out), "--checkpoint", str(tmp_path / "nope.pt"), "--no-progress"], capsys)
+    assert "checkpoint not found" in err
+    assert not out.exists() and not list(tmp_path.glob(".out.*"))
+
+
+def test_interrupted_write_leaves_no_complete_looking_output(tmp_path, room, monkeypatch, capsys):
+    import uq4r.predict as mod
+
+    real = mod.write_outputs
+
+    def broken(pred, out_dir, options, progress=None):
+        real(pred, out_dir, options, progress)
+        raise OSError("disk full (simulated)")
+
+    monkeypatch.setattr(mod, "write_outputs", broken)
+    out = tmp_path / "res"
+    err = _run_fail([str(room), "--out", str(out), *SMALL], capsys)
+    assert "disk full" in err
+    assert not out.exists() and not list(tmp_path.glob(".res.*"))
+    # an existing folder is kept unless --overwrite, and survives a failed overwrite
+    out.mkdir()
+    (out / "keep.txt").write_text("old")
+    assert main([str(room), "--out", str(out), *SMALL]) == 2
+    assert _run_fail([str(room), "--out", str(out), "--overwrite", *SMALL], capsys)
+    assert (out / "keep.txt").read_text() == "old"
+
+
+def test_frame_slice_and_options():
+    assert parse_frame_slice("2:10:3") == slice(2, 10, 3)
+    assert parse_frame_slice("::2") == slice(None, None, 2)
+    assert parse_frame_slice(None) == slice(None)
+    for bad in ("5", "a:b", "1:2:0", "-1:"):
+        with pytest.raises(ValueError, match="--frames"):
+            parse_frame_slice(bad)
+    with pytest.raises(KeyError, match="unknown predict option 'grid'"):
+        PredictOptions.merged({"grid": 3})
+    with pytest.raises(ValueError, match="window_overlap"):
+        PredictOptions(window=4, window_overlap=4)
+
+
+def test_read_input_frames_video_and_selection(tmp_path, room):
+    from uq4r.viz import write_video
+
+    frames = [np.full((50, 60, 3), 20 * i, np.uint8) for i in range(6)]
+    write_video(tmp_path / "v.mp4", frames, fps=5)
+    x, idx, orig = read_input_frames(tmp_path / "v.mp4", max_side=504, frames=slice(1, 6, 2))
+    assert idx.tolist() == [1, 3, 5] and orig == (50, 60) and tuple(x.shape) == (3, 3, 56, 56)
+    assert x[0].mean() < x[2].mean()  # frames kept in order
+    x, idx, orig = read_input_frames(room, max_side=112, frames=slice(6, None))
+    assert idx.tolist() == [6, 7] and tuple(x.shape[-2:]) == (84, 112)
+    with pytest.raises(ValueError, match="selects none"):
+        read_input_frames(room, frames=slice(20, 30))
