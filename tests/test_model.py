@@ -169,3 +169,18 @@ def test_empty_query_set_returns_empty_outputs(model, clip):
 def test_parameter_counts():
     tiny = uq4r.create_model("uq4r_tiny")
     assert 1e5 < tiny.num_parameters() < 5e6
+
+
+@torch.no_grad()
+def test_head_selection_skips_decoder_for_source_heads(model, clip, monkeypatch):
+    enc = model.encode(clip)
+    uv = torch.rand(2, 30, 2) * 2 - 1
+    full = model.query(enc, uv, 1, 2)
+    calls = []
+    monkeypatch.setattr(model.decoder, "forward", lambda *a, **k: calls.append(1))
+    only = model.query(enc, uv, 1, 2, heads=["depth"])
+    assert not calls, "depth reads q_s: the cross-attention decoder must not run"
+    assert only.point is None and only.flow is None
+    torch.testing.assert_close(only.depth, full.depth)
+    with pytest.raises(KeyError, match="this model's heads"):
+        model.query(enc, uv, 1, 2, heads=["normals"])

@@ -15,7 +15,7 @@ from __future__ import annotations
 import inspect
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -196,22 +196,26 @@ class UniQuery4R(nn.Module):
         s: Tensor | int,
         t: Tensor | int,
         chunk_size: int | None = None,
+        heads: Sequence[str] | None = None,
     ) -> QueryOutput:
         """uv (B, Q, 2) normalized source coords, s/t (B, Q) view indices (or ints) -> QueryOutput.
 
         Queries may mix (s, t) pairs. They are decoded in chunks of ``chunk_size`` (default
         the model's) to bound peak memory; chunking does not change the results.
+        ``heads`` restricts decoding to the named heads; when none of them reads ``q_c``
+        (e.g. ``heads=["depth"]``) the cross-attention decoder is skipped entirely.
         """
         uv, s, t = self._check_query(enc, uv, s, t)
+        heads = self._check_heads(heads)
         Q = uv.shape[1]
         if Q == 0:
             # run one dummy query so every head reports its keys, then keep none
-            out = self._query_chunk(enc, uv.new_zeros(uv.shape[0], 1, 2), s.new_zeros(s.shape[0], 1), t.new_zeros(t.shape[0], 1))
+            out = self._query_chunk(enc, uv.new_zeros(uv.shape[0], 1, 2), s.new_zeros(s.shape[0], 1), t.new_zeros(t.shape[0], 1), heads)
             return out.map(lambda x: x[:, :0])
         chunk = int(chunk_size or self.chunk_size)
         if chunk < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk}")
-        outs = [self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk]) for i in range(0, Q, chunk)]
+        outs = [self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk], heads) for i in range(0, Q, chunk)]
         return QueryOutput.cat(outs)
 
     def query_dense(
@@ -221,6 +225,7 @@ class UniQuery4R(nn.Module):
         t: Tensor | int,
         stride: int = 1,
         chunk_size: int | None = None,
+        heads: Sequence[str] | None = None,
     ) -> QueryOutput:
         """Dense grid of pixel-centre queries every ``stride`` pixels -> tensors (B, Hs, Ws, ...)."""
         if stride < 1:
@@ -232,7 +237,7 @@ class UniQuery4R(nn.Module):
         Q = uv.shape[1]
         s = self._expand_index(s, B, Q, device, "s")
         t = self._expand_index(t, B, Q, device, "t")
-        out = self.query(enc, uv, s, t, chunk_size)
+        out = self.query(enc, uv, s, t, chunk_size, heads)
         hs, ws = math.ceil(H / stride), math.ceil(W / stride)
         return out.map(lambda x: x.reshape(B, hs, ws, *x.shape[2:]))
 
@@ -241,14 +246,24 @@ class UniQuery4R(nn.Module):
         enc = self.encode(images)
         return enc, self.query(enc, uv, s, t)
 
-    def _query_chunk(self, enc: EncodedClip, uv: Tensor, s: Tensor, t: Tensor) -> QueryOutput:
+    def _check_heads(self, heads: Sequence[str] | None) -> list[str]:
+        if heads is None:
+            return list(self.heads)
+        unknown = [h for h in heads if h not in self.heads]
+        if unknown:
+            raise KeyError(f"unknown head(s) {unknown}; this model's heads: {list(self.heads)}")
+        return list(heads)
+
+    def _query_chunk(self, enc: EncodedClip, uv: Tensor, s: Tensor, t: Tensor, heads: list[str]) -> QueryOutput:
         feats = [sample_views(level, uv, s) for level in enc.pyramid]
         q_s = self.fusion(feats)
         if self.query_position:
             q_s = q_s + self.position(uv.to(q_s.dtype))
-        q_c = self.decoder(q_s, t, enc.targets)
+        needs_qc = any(self.head_inputs[h] == "qc" for h in heads)
+        q_c = self.decoder(q_s, t, enc.targets) if needs_qc else None
         results: dict[str, Tensor] = {}
-        for name, head in self.heads.items():
+        for name in heads:
+            head = self.heads[name]
             out = head(q_c if self.head_inputs[name] == "qc" else q_s)
             if isinstance(out, Tensor):
                 out = {name: out}

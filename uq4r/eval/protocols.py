@@ -474,8 +474,9 @@ def evaluate_clip(
             grid = pixel_grid(H, W, int(depth_stride), device=device)
             hw = grid.shape[0]
             views = torch.arange(T, device=device).repeat_interleave(hw)[None]
-            # One call with mixed (s = t = view) queries: chunked inside, no loop over views.
-            d = model.query(enc, grid.repeat(T, 1)[None], views, views, chunk_size).depth
+            # One call with mixed (s = t = view) queries: chunked inside, no loop over views;
+            # depth reads q_s only, so the cross-attention decoder is skipped.
+            d = model.query(enc, grid.repeat(T, 1)[None], views, views, chunk_size, heads=["depth"]).depth
             hs, ws = math.ceil(H / depth_stride), math.ceil(W / depth_stride)
             pred_d = d.reshape(T, hs, ws).double().cpu()
             gt_d = clip["depth"][:, ::depth_stride, ::depth_stride]
