@@ -1,13 +1,17 @@
 """Distance to the machine's limit: decoder FLOP/s against measured dense matmul FLOP/s.
 
 The decoder's FLOPs for one ``query`` call (one chunk of Q queries, one (s, t) pair) are
-counted by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, attention, convolutions;
+counted by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, attention -- the CPU fused
+attention kernel is mapped to torch's own SDPA formula --, convolutions;
 element-wise ops, LayerNorm and ``grid_sample`` count zero, so the ratio is the share of
 the matmul limit that the counted work reaches). Its time is the median of
 ``--repeats`` runs. The machine's limit is the best median FLOP/s of square ``torch.mm``
 at the same dtype over a few sizes. ``decoder_flops_ratio[Q] = decoder FLOP/s / matmul
-FLOP/s``. With ``--profile`` (on by default) the ops that dominate the decoder's time
-at the largest Q are listed from ``torch.profiler`` (self time, calls, FLOP share).
+FLOP/s``, where the matmul figure (at the best size) is timed interleaved with the
+decoder runs, run for run, so that both see the same load on a shared machine
+(``ratio_min_times`` uses the least disturbed run of each instead). Unless
+``--no-profile``, the ops that dominate the decoder's time at the largest Q are listed
+from ``torch.profiler`` (self time, calls, share).
 
     python benchmarks/limit.py [--quick | --smoke] [--q-list 4096,30000] [--dtype fp32]
                                [--json PATH] [--markdown PATH]
@@ -23,7 +27,7 @@ from typing import Any
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count  # noqa: E402
 
 import _common as C  # noqa: E402
 
@@ -41,9 +45,21 @@ def matmul_gflops(device: torch.device, dtype: torch.dtype, sizes: list[int], wa
     return {"best_gflops": max(per.values()), "per_size": per}
 
 
+def _cpu_flash_attention_flop(query, key, value, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of the CPU fused attention kernel from shapes (B, H, Q, d), (B, H, N, d): torch's own SDPA formula."""
+    return sdpa_flop_count(query, key, value)
+
+
+# FlopCounterMode knows the CUDA attention kernels but not the CPU one that SDPA dispatches
+# to, which would leave attention uncounted on CPU; teach it with torch's own formula.
+_CUSTOM_FLOPS = {}
+if hasattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu"):
+    _CUSTOM_FLOPS[torch.ops.aten._scaled_dot_product_flash_attention_for_cpu] = _cpu_flash_attention_flop
+
+
 def count_flops(fn) -> tuple[int, dict[str, int]]:
     """FLOPs of one ``fn()`` call -> (total, per aten op) from FlopCounterMode."""
-    with FlopCounterMode(display=False) as fc:
+    with FlopCounterMode(display=False, custom_mapping=_CUSTOM_FLOPS) as fc:
         fn()
     per_op: dict[str, int] = {}
     for ops in fc.get_flop_counts().values():
@@ -105,6 +121,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     T, S = st["views"], st["size"]
     with torch.inference_mode():
         mm = matmul_gflops(device, dtype, st["mm_sizes"], st["warmup"], st["repeats"])
+        n_best = max(mm["per_size"], key=mm["per_size"].get)
         enc = model.encode(C.random_clip(T, S, S, device, dtype))
         rows = []
         for Q in st["q_list"]:
@@ -115,10 +132,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 return model.query(enc, uv, s, t, chunk_size=Q)  # one chunk: the decoder's own cost
 
             flops, per_op = count_flops(fn)
-            ms = statistics.median(C.time_ms(fn, device, st["warmup"], st["repeats"]))
+            # interleave decoder and matmul runs so both see the same machine load
+            a = torch.randn(n_best, n_best, device=device).to(dtype)
+            for _ in range(st["warmup"]):
+                fn(), torch.mm(a, a)
+            dec_ms, mm_ms = [], []
+            for _ in range(st["repeats"]):
+                dec_ms.append(C.timed(fn, device)[1])
+                mm_ms.append(C.timed(lambda: torch.mm(a, a), device)[1])
+            ms = statistics.median(dec_ms)
             gf = flops / (ms * 1e-3) / 1e9
-            rows.append({"Q": Q, "gflop": flops / 1e9, "ms": ms, "decoder_gflops": gf, "ratio": gf / mm["best_gflops"],
-                         "flops_per_query": flops / Q, "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])}})
+            mm_gf = 2 * n_best**3 / (statistics.median(mm_ms) * 1e-3) / 1e9
+            best = flops / (min(dec_ms) * 1e-3) / 1e9 / (2 * n_best**3 / (min(mm_ms) * 1e-3) / 1e9)
+            rows.append({"Q": Q, "gflop": flops / 1e9, "ms": ms, "decoder_gflops": gf, "matmul_gflops": mm_gf,
+                         "ratio": gf / mm_gf, "ratio_min_times": best, "flops_per_query": flops / Q,
+                         "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])}})
         top = None
         if args.profile:
             Q = st["q_list"][-1]
@@ -131,7 +159,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "dtype": args.dtype,
         "settings": st,
         "machine": C.machine_info(device),
-        "matmul_gflops": mm["best_gflops"],
+        "matmul_gflops": max([mm["best_gflops"]] + [r["matmul_gflops"] for r in rows]),
+        "matmul_size": n_best,
         "matmul_gflops_per_size": mm["per_size"],
         "decoder_gflops": {str(r["Q"]): r["decoder_gflops"] for r in rows},
         "decoder_flops_ratio": ratios,
@@ -147,10 +176,12 @@ def to_markdown(res: dict[str, Any]) -> str:
     head = (f"### limit.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
             f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}; "
             f"load avg {m['load_average_1_5_15']}); T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
-            f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (best of n = {st['mm_sizes']})")
+            f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (square n = {res['matmul_size']}, best of {st['mm_sizes']})")
     t1 = C.markdown_table(
-        ["Q", "GFLOP (counted)", "FLOP/query", "decode ms", "decoder GFLOP/s", "ratio to matmul"],
-        [[r["Q"], r["gflop"], f"{r['flops_per_query']:,.0f}", r["ms"], r["decoder_gflops"], f"{100 * r['ratio']:.1f} %"] for r in res["rows"]],
+        ["Q", "GFLOP (counted)", "FLOP/query", "decode ms", "decoder GFLOP/s", "matmul GFLOP/s (interleaved)",
+         "ratio", "ratio (fastest runs)"],
+        [[r["Q"], r["gflop"], f"{r['flops_per_query']:,.0f}", r["ms"], r["decoder_gflops"], r["matmul_gflops"],
+          f"{100 * r['ratio']:.1f} %", f"{100 * r['ratio_min_times']:.1f} %"] for r in res["rows"]],
     )
     share = res["rows"][-1]["flop_share_per_op"]
     t2 = C.markdown_table(["aten op", f"share of counted FLOPs (Q={res['rows'][-1]['Q']})"], [[k, f"{100 * v:.1f} %"] for k, v in share.items()])

@@ -154,3 +154,11 @@ def test_flop_count_matches_hand_count_for_a_linear():
     total, per_op = L.count_flops(lambda: lin(x))
     assert total == 2 * 10 * 32 * 16
     assert sum(per_op.values()) == total
+
+
+def test_flop_count_includes_attention():
+    L = _load("limit")
+    q, k, v = torch.randn(2, 4, 100, 16), torch.randn(2, 4, 50, 16), torch.randn(2, 4, 50, 16)
+    with torch.inference_mode():
+        total, _ = L.count_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v))
+    assert total == 2 * (2 * 2 * 4 * 100 * 50 * 16)  # QK^T and AV

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Reproduce the committed CPU results (run from the repository root). The runtime sweep uses
+# 2 warm-ups and 5 repeats instead of the paper's 5 / 20 to fit a shared 2-core machine.
+set -euo pipefail
+out=benchmarks/results
+python benchmarks/runtime.py --warmup 2 --repeats 5 --json $out/runtime_cpu.json --markdown $out/runtime_cpu.md
+python benchmarks/reuse.py --json $out/reuse_cpu.json --markdown $out/reuse_cpu.md
+python benchmarks/limit.py --json $out/limit_cpu.json --markdown $out/limit_cpu.md
+# the paper's decoder width (256, 8 heads) on the tiny backbone: the decoder's FLOP/s depends on its width
+python benchmarks/limit.py --override model.dim=256 --override model.decoder.num_heads=8 \
+    --json $out/limit_cpu_dim256.json --markdown $out/limit_cpu_dim256.md
