@@ -380,3 +380,17 @@ def test_filter_refuses_ambiguous_nested_checkpoints(fixture):
 
     m = load_pretrained(da3.da3_tiny(), strip_prefix(nested, "model.da3."))
     assert torch.equal(m.camera_token, sd["camera_token"])
+
+
+def test_blocks_after_the_last_output_layer_are_skipped(fixture):
+    full = _tiny_from_fixture(fixture)
+    short = _tiny_from_fixture(fixture)
+    short.out_layers = (3, 5, 6, 7)
+    calls = []
+    for i, blk in enumerate(short.blocks):
+        blk.register_forward_hook(lambda *_, i=i: calls.append(i))
+    x = torch.randn(1, 3, 3, 28, 28)
+    with torch.no_grad():
+        a, b = full.forward_tokens(x), short.forward_tokens(x)
+    assert max(calls) == 7
+    torch.testing.assert_close(b.feats[1], a.feats[0])  # block 5 output either way

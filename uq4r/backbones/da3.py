@@ -478,7 +478,8 @@ class DA3ViT(Backbone):
         local_x = x
         feats: list[Tensor] = []
         cams: list[Tensor] = []
-        for i, blk in enumerate(self.blocks):
+        # Blocks after the last output layer cannot change any output: skip them.
+        for i, blk in enumerate(self.blocks[: self.out_layers[-1] + 1]):
             if reorder and i == select_at:
                 ref_view = select_reference_view(x, strategy)
                 order = reference_view_order(ref_view, T)
