@@ -357,13 +357,13 @@ def test_rope_scores_depend_only_on_relative_position():
 
 
 def test_bfloat16_autocast_and_bfloat16_weights_run_close_to_float32():
-    m = da3.da3_tiny().eval()
-    x = torch.rand(1, 3, 3, 28, 42)
+    m = da3.da3_vit(**da3._SMALLEST).eval()
+    x = torch.rand(1, 3, 3, 28, 28)
     with torch.no_grad():
         ref = m(x).layers[-1]
         with torch.autocast("cpu", dtype=torch.bfloat16):
             auto = m(x).layers[-1]
-        low = da3.da3_tiny().eval().to(torch.bfloat16)
+        low = da3.da3_vit(**da3._SMALLEST).eval().to(torch.bfloat16)
         low.load_state_dict(m.state_dict())
         half = low(x.to(torch.bfloat16)).layers[-1]
     scale = ref.abs().max()
