@@ -28,7 +28,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -411,6 +411,17 @@ def _frame_mask_full(mask: np.ndarray, stride: int, H: int, W: int) -> np.ndarra
     return mask[:, np.arange(H) // stride][:, :, np.arange(W) // stride]
 
 
+def _letterbox(img: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Fit an RGB image (h, w, 3) into (H, W, 3) keeping its aspect, padded with white."""
+    h, w = img.shape[:2]
+    f = min(H / h, W / w)
+    nh, nw = max(1, int(round(h * f))), max(1, int(round(w * f)))
+    out = np.full((H, W, 3), 255, np.uint8)
+    y, x = (H - nh) // 2, (W - nw) // 2
+    out[y : y + nh, x : x + nw] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out
+
+
 def write_outputs(pred: Mapping[str, np.ndarray], out_dir: str | os.PathLike, options: PredictOptions,
                   progress: ProgressFn | None = None) -> dict[str, Any]:
     """Write predictions.npz, PLY clouds and pictures into ``out_dir`` (must exist) -> summary of written files."""
@@ -469,7 +480,7 @@ def write_outputs(pred: Mapping[str, np.ndarray], out_dir: str | os.PathLike, op
         ("depth", depth_imgs[mid]),
         ("tracks", track_frames[mid]),
         ("motion mask", viz.overlay_mask(images[mid], pred["motion_mask"][mid])),
-        ("cameras (top-down)", cv2.resize(traj, (W, H), interpolation=cv2.INTER_AREA)),
+        ("cameras (top-down)", _letterbox(traj, H, W)),
     ]
     viz.write_png(out / "overview.png", viz.overview(panels, columns=min(5, len(panels))))
     if progress is not None:
