@@ -15,6 +15,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from uq4r.data.collate import collate_samples
+from uq4r.data.mixture import MixtureDataset
 from uq4r.registry import DATASETS
 
 __all__ = ["StepMixture", "StartAtSampler", "UQ4RDataModule", "build_datasets", "collate"]
@@ -33,34 +35,34 @@ def build_datasets(nodes: Mapping[str, Any]) -> dict[str, Dataset]:
     return out
 
 
-class StepMixture(Dataset):
-    """Item i = a clip drawn from the weighted mixture with a generator seeded by (seed + i)."""
+class StepMixture(MixtureDataset):
+    """The data package's weighted mixture, with any augmentation RNG pinned to the index.
+
+    Item i depends only on ``(seed, i)``; ``length`` (mutable) is the number of items.
+    """
 
     def __init__(self, datasets: Mapping[str, Dataset], weights: Mapping[str, float] | None, length: int, seed: int) -> None:
         self.names = list(datasets)
-        self.datasets = [datasets[n] for n in self.names]
-        w = [float((weights or {}).get(n, 1.0)) for n in self.names]
-        if any(x < 0 for x in w) or sum(w) <= 0:
-            raise ValueError(f"mixture weights must be >= 0 with a positive sum, got {dict(zip(self.names, w))}")
         unknown = sorted(set(weights or {}) - set(self.names))
         if unknown:
             raise KeyError(f"mixture weights name unknown datasets {unknown}; datasets: {self.names}")
-        self.weights = torch.tensor(w, dtype=torch.float64)
-        self.length = int(length)
-        self.seed = int(seed)
+        w = [float((weights or {}).get(n, 1.0)) for n in self.names]
+        super().__init__([datasets[n] for n in self.names], w, num_samples=int(length), seed=int(seed))
 
-    def __len__(self) -> int:
-        return self.length
+    @property
+    def length(self) -> int:
+        """Number of items."""
+        return self.num_samples
+
+    @length.setter
+    def length(self, value: int) -> None:
+        self.num_samples = int(value)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        g = torch.Generator().manual_seed(self.seed + int(index))
-        d = int(torch.multinomial(self.weights, 1, generator=g))
-        ds = self.datasets[d]
-        j = int(torch.randint(0, len(ds), (1,), generator=g))
-        # augmentations inside the dataset draw from the global RNG: pin it to the index
+        # augmentations inside the datasets draw from the global RNG: pin it to the index
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed + int(index))
-            return ds[j]
+            return super().__getitem__(index)
 
 
 class StartAtSampler(Sampler[int]):
@@ -88,17 +90,8 @@ class StartAtSampler(Sampler[int]):
 
 
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack samples of equal shapes; clips of different lengths need batch_size 1 or the data collate."""
-    try:
-        from uq4r.data.collate import collate as data_collate  # handles ragged clips when present
-    except ImportError:
-        data_collate = None
-    if data_collate is not None:
-        return data_collate(samples)
-    shapes = {tuple(s["images"].shape) for s in samples}
-    if len(shapes) > 1:
-        raise ValueError(f"cannot batch clips of different shapes {sorted(shapes)}; use batch_size 1")
-    return torch.utils.data.default_collate(samples)
+    """Batch samples with the data package's collate (pads views/queries of ragged clips)."""
+    return collate_samples(samples)
 
 
 class UQ4RDataModule(pl.LightningDataModule):

@@ -85,24 +85,21 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     from uq4r.lit.module import UQ4RModule
 
     untrained = UQ4RModule(cfg).model.eval()  # same seed -> same initial weights as the trained run
-    results = {"untrained": evaluate(untrained, clips), "zero_motion": evaluate(untrained, clips, predictor="zero_motion")}
+    ev = dict(depth_stride=2)  # dense depth at every other pixel keeps CPU evaluation short
+    results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion")}
 
     t0 = time.perf_counter()
     ckpt = fit(cfg, out_dir, budget_minutes=budget_minutes, progress=progress)
     train_min = (time.perf_counter() - t0) / 60
     model = load_model(ckpt).eval()
-    results["trained"] = evaluate(model, clips)
+    results["trained"] = evaluate(model, clips, **ev)
     ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion")}
     (out_dir / "metrics.json").write_text(json.dumps(ordered, indent=2))
-    report = write_report({"synthetic": ordered} if _report_takes_datasets() else ordered, out_dir)
+    report = write_report(ordered, out_dir)
     print(report)
     print(f"trained {cfg.train.max_steps} steps in {train_min:.1f} min; run folder {out_dir}")
     _pictures(model, clips[0], out_dir)
     return ordered
-
-
-def _report_takes_datasets() -> bool:
-    return False
 
 
 def _pictures(model, clip: dict, out_dir: Path) -> None:
