@@ -19,6 +19,7 @@ from uq4r import backbones, decoders, heads  # noqa: F401,E402
 from uq4r import losses, data, eval  # noqa: F401,E402
 from uq4r.config import create_model, list_configs, load_config  # noqa: E402
 from uq4r.model import EncodedClip, QueryOutput, UniQuery4R  # noqa: E402
+from uq4r.predict import Predictor  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -29,6 +30,7 @@ __all__ = [
     "UniQuery4R",
     "EncodedClip",
     "QueryOutput",
+    "Predictor",
     "BACKBONES",
     "DECODERS",
     "HEADS",

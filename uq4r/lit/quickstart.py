@@ -103,15 +103,15 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
 
 
 def _pictures(model, clip: dict, out_dir: Path) -> None:
-    """Tracks over frames, depth and motion mask of one held-out clip (skipped if viz is missing)."""
-    try:
-        from uq4r.predict import Predictor
-    except ImportError as err:  # pragma: no cover - predict ships with the package
-        print(f"(pictures skipped: {err})")
-        return
-    pred = Predictor(model)
-    res = pred.predict(clip["images"])
-    pred.save_pictures(res, clip["images"], out_dir / "pictures")
+    """Tracks over frames, depth, motion masks and point clouds of one held-out clip (``pictures/``)."""
+    from uq4r.predict import Predictor, write_outputs
+
+    pred_dir = out_dir / "pictures"
+    pred_dir.mkdir(parents=True, exist_ok=True)
+    predictor = Predictor(model, track_grid=12, flow_stride=2)
+    with torch.no_grad():
+        pred = predictor.predict(clip["images"])
+    write_outputs(pred, pred_dir, predictor.options)
 
 
 def main(argv: list[str] | None = None) -> int:
