@@ -1,0 +1,26 @@
+"""Every backbone family runs inside a full UniQuery4R model (tiny sizes) through encode/query."""
+import pytest
+import torch
+
+import uq4r
+
+
+@pytest.mark.parametrize("config", ["uq4r_tiny", "uq4r_vggt_tiny", "uq4r_da3_tiny"])
+@torch.no_grad()
+def test_family_in_full_model(config):
+    model = uq4r.create_model(config).eval()
+    images = torch.rand(1, 3, 3, 42, 56)
+    enc = model.encode(images)
+    out = model.query(enc, torch.rand(1, 9, 2) * 2 - 1, torch.randint(0, 3, (1, 9)), torch.randint(0, 3, (1, 9)))
+    assert out.point.shape == (1, 9, 3) and torch.isfinite(out.point).all()
+    assert enc.cameras[-1].shape == (1, 3, 9)
+    assert model.query_dense(enc, 0, 2, stride=7).depth.shape == (1, 6, 8)
+
+
+@pytest.mark.parametrize("config,backbone_params", [("uq4r_paper", 1_100_000_000), ("uq4r_vggt_1b", 900_000_000)])
+def test_paper_sized_configs_build_on_meta(config, backbone_params):
+    with torch.device("meta"):
+        model = uq4r.create_model(config)
+    n = sum(p.numel() for p in model.backbone.parameters())
+    assert n > backbone_params
+    assert model.pyramid.proj[0].in_features == model.backbone.layer_dims[0]
