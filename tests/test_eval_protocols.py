@@ -117,7 +117,7 @@ class OracleModel(nn.Module):
         return EncodedClip(pyramid=[], targets=torch.zeros(1, T, 1, 1), cameras=[cam], camera_tokens=torch.zeros(1, T, 1),
                            image_size=(H, W))
 
-    def query(self, enc, uv, s, t, chunk_size=None):
+    def query(self, enc, uv, s, t, chunk_size=None, heads=None):
         H, W = enc.image_size
         traj = self.clip["trajectories"]
         idx = torch.cdist(uv[0], self.clip["query_uv"][None].expand(1, -1, -1)[0]).argmin(-1)  # the matching track
@@ -168,7 +168,7 @@ def test_all_static_tracks_give_nan_dynamic_subset_with_warning():
 class BiasedFlowOracle(OracleModel):
     """The oracle with 1 cm added to every flow component: never a zero predicted flow."""
 
-    def query(self, enc, uv, s, t, chunk_size=None):
+    def query(self, enc, uv, s, t, chunk_size=None, heads=None):
         out = super().query(enc, uv, s, t, chunk_size)
         out.flow = out.flow + 0.01
         return out
