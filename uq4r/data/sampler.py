@@ -18,6 +18,7 @@ sample, optionally augments it, and skips a broken clip with a warning instead o
 """
 from __future__ import annotations
 
+import abc
 import warnings
 from dataclasses import dataclass, fields, replace
 from typing import Any, Sequence
@@ -264,7 +265,7 @@ def clip_to_sample(
     return normalize_sample(sample) if normalize else sample
 
 
-class ClipDataset(Dataset):
+class ClipDataset(Dataset, metaclass=abc.ABCMeta):
     """Base of all readers: frame sampling, resizing, query sampling, augmentation, error skipping.
 
     Subclasses fill ``self.sequences`` (any per-sequence handle) in ``__init__`` and implement
@@ -302,13 +303,13 @@ class ClipDataset(Dataset):
         self.sequences: list[Any] = []
 
     # -- subclass API --------------------------------------------------------------------
+    @abc.abstractmethod
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def load_frames(self, i: int, frames: Tensor) -> RawClip:
         """Load views ``frames`` (L,) of sequence i as a RawClip (its dataset's world frame)."""
-        raise NotImplementedError
 
     def load_sequence(self, i: int) -> RawClip:
         """All frames of sequence i."""

@@ -22,6 +22,7 @@ Units and conventions (chosen to match the published tables and reference code):
 """
 from __future__ import annotations
 
+import abc
 import math
 import warnings
 from typing import Any, Sequence
@@ -406,7 +407,7 @@ def depth_metrics(
 
 
 # ----------------------------------------------------------------------------- accumulation
-class AccumulatingMetric:
+class AccumulatingMetric(abc.ABC):
     """Base of the metric objects: declared states, ``update`` per sequence, DDP-synced ``compute``.
 
     ``add_state(name, "sum")`` keeps a float64 vector summed across ranks (all_reduce);
@@ -462,8 +463,9 @@ class AccumulatingMetric:
         """The final metric values over every sequence seen on every rank."""
         return self._compute(self.synced_states())
 
-    def _compute(self, states: dict[str, Tensor]) -> dict[str, float]:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _compute(self, states: dict[str, Tensor]) -> dict[str, float]:
+        """Metric values from the synced states."""
 
 
 def _all_gather_cat(v: Tensor) -> Tensor:

@@ -18,6 +18,7 @@ losses and gradients (casts back into the bf16 graph are handled by autograd).
 """
 from __future__ import annotations
 
+import abc
 import copy
 import re
 from dataclasses import dataclass, field
@@ -178,7 +179,7 @@ def image_size(enc: Any, batch: Mapping[str, Any]) -> tuple[int, int]:
 
 
 # -- the term contract -----------------------------------------------------------------------
-class LossTerm(nn.Module):
+class LossTerm(nn.Module, metaclass=abc.ABCMeta):
     """Base of every registered loss term: weight, per-dataset overrides, autocast-free float32 forward.
 
     Subclasses implement ``compute(out, enc, batch) -> LossValue``; ``forward`` runs it with
@@ -200,9 +201,9 @@ class LossTerm(nn.Module):
         w = [self.overrides.get(normalize_dataset_name(d), self.weight) for d in datasets]
         return torch.tensor(w, dtype=torch.float32, device=device)
 
-    def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:  # pragma: no cover - abstract
+    @abc.abstractmethod
+    def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """Subclass hook: (QueryOutput, EncodedClip, batch) -> LossValue."""
-        raise NotImplementedError
 
     def forward(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """(QueryOutput, EncodedClip, collated batch) -> LossValue with per_sample (B,) float32."""
