@@ -110,7 +110,12 @@ class UQ4RDataModule(pl.LightningDataModule):
         if self.train_set is None:
             datasets = build_datasets(d.train.datasets)
             steps = int(self.cfg.train.max_steps)
-            self.train_set = StepMixture(datasets, d.train.get("weights"), steps * int(d.batch_size), self.seed)
+            weights = dict(d.train.get("weights") or {})
+            unknown = sorted(set(weights) - set(d.train.datasets))
+            if unknown:
+                raise KeyError(f"data.train.weights name unknown datasets {unknown}; datasets: {list(d.train.datasets)}")
+            weights = {k: v for k, v in weights.items() if k in datasets}  # members switched off with null
+            self.train_set = StepMixture(datasets, weights, steps * int(d.batch_size), self.seed)
         if self.val_set is None and d.get("val"):
             self.val_set = DATASETS.build(OmegaConf.to_container(d.val, resolve=True))
 
