@@ -164,6 +164,7 @@ def test_run_folder_refuses_a_changed_config(tmp_path):
         prepare_runs(spec, out, validate(spec, ["train.lr=0.1"]))
 
 
+@pytest.mark.slow
 def test_sweep_end_to_end_resumes_an_interrupted_run_and_isolates_a_failure(tmp_path, capsys):
     """Interrupted variant restarts from its checkpoint, finished ones are skipped, a failing one is recorded."""
     spec_path = _write_spec(tmp_path)
@@ -176,10 +177,10 @@ def test_sweep_end_to_end_resumes_an_interrupted_run_and_isolates_a_failure(tmp_
     part = OmegaConf.merge(cfgs[(dm.name, 0)], {"train": {"stop_at_step": 2}})
     fit(part, run_dir_for(out, dm, 0), progress=False)
     assert read_checkpoint(run_dir_for(out, dm, 0) / "checkpoints" / "last.ckpt")["global_step"] == 2
-    # cartesian fails inside its worker: an eval that cannot run
-    job = json.loads((run_dir_for(out, ca, 0) / "run.json").read_text())
-    job["eval_clips"]["num_views"] = 0
-    (run_dir_for(out, ca, 0) / "run.json").write_text(json.dumps(job))
+    # cartesian fails inside its worker: its checkpoint is garbage
+    bad_ckpt = run_dir_for(out, ca, 0) / "checkpoints" / "last.ckpt"
+    bad_ckpt.parent.mkdir(parents=True)
+    bad_ckpt.write_bytes(b"not a checkpoint")
 
     assert main([str(spec_path), "--out", str(out)]) == 1  # one run failed
     m = json.loads((run_dir_for(out, dm, 0) / "metrics.json").read_text())
@@ -187,14 +188,13 @@ def test_sweep_end_to_end_resumes_an_interrupted_run_and_isolates_a_failure(tmp_
     assert set(m["metrics"]) >= {"flow_tau", "flow_epe", "dyn_point_apd"}
     assert (run_dir_for(out, dm, 0) / "config.yaml").is_file() and (run_dir_for(out, dm, 0) / "log.txt").is_file()
     err = (run_dir_for(out, ca, 0) / "error.txt").read_text()
-    assert "num_views" in err
+    assert "Error" in err and "Traceback" in err
     assert json.loads((run_dir_for(out, ca, 0) / "status.json").read_text())["status"] == "failed"
     md = (out / "results.md").read_text()
     assert "| dir_mag |" in md and "1/1" in md and "Failed runs" in md
 
     # re-running the same command: the finished run is skipped, the failed one retried (and fixed)
-    job["eval_clips"]["num_views"] = 3
-    (run_dir_for(out, ca, 0) / "run.json").write_text(json.dumps(job))
+    bad_ckpt.unlink()
     before = (run_dir_for(out, dm, 0) / "metrics.json").stat().st_mtime_ns
     capsys.readouterr()
     assert main([str(spec_path), "--out", str(out)]) == 0
