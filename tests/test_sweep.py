@@ -227,3 +227,37 @@ def test_shipped_specs_validate():
     assert set(names) == {"cartesian", "dir_mag"} and len(fp.seeds) >= 3
     assert validate(fp)[("cartesian", fp.seeds[0])].model.heads.flow.param.name == "cartesian"
     torch.manual_seed(0)
+
+
+@pytest.mark.slow
+def test_a_sweep_killed_mid_training_restarts_from_the_checkpoint(tmp_path):
+    """SIGTERM the driver while a run trains: the run stops; the same command resumes it from last.ckpt."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec_path = _write_spec(tmp_path, axes={"flow": {"dir_mag": []}}, overrides=TINY + ["train.max_steps=24"])
+    out = tmp_path / "out"
+    ckpt = out / "runs" / "dir_mag" / "seed_0" / "checkpoints" / "last.ckpt"
+    driver = subprocess.Popen([sys.executable, "-m", "uq4r.sweep", str(spec_path), "--out", str(out)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while not ckpt.is_file() and time.time() < deadline and driver.poll() is None:
+            time.sleep(0.2)
+        assert ckpt.is_file(), "no checkpoint appeared"
+        time.sleep(0.5)  # let the atomic rename settle; later saves keep it whole
+        driver.send_signal(signal.SIGTERM)
+        assert driver.wait(timeout=60) != 0
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert not (out / "runs" / "dir_mag" / "seed_0" / "metrics.json").exists()
+    step = read_checkpoint(ckpt)["global_step"]
+    assert 2 <= step < 24
+    assert main([str(spec_path), "--out", str(out)]) == 0
+    m = json.loads((out / "runs" / "dir_mag" / "seed_0" / "metrics.json").read_text())
+    assert m["resumed_from_step"] >= step and m["steps"] == 24
+    assert not [p for p in os.listdir(ckpt.parent) if p.endswith(".tmp")]

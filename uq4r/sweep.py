@@ -51,6 +51,7 @@ import json
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -70,10 +71,13 @@ __all__ = [
     "resolve_run_config",
     "validate",
     "prepare_runs",
+    "run_dir_for",
+    "is_finished",
     "run_worker",
     "run_local",
     "run_slurm",
     "collect",
+    "summarize",
     "write_results",
     "metric_higher_is_better",
     "main",
@@ -691,6 +695,10 @@ def _print_grid(spec: SweepSpec, cfgs: Mapping[tuple[str, int], DictConfig], cli
     print(f"  metrics: {', '.join(spec.metrics)}; eval {spec.eval}")
 
 
+def _raise_on_sigterm(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``uq4r sweep SPEC [key=value ...] [--out DIR] [--budget-minutes M] [--executor local|slurm] [--max-parallel N] [--dry-run]``."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -744,6 +752,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uq4r sweep: {skipped} finished run(s) skipped; {len(todo)} to run", flush=True)
     t0 = time.perf_counter()
     if a.executor == "local":
+        # a `kill` of the driver must not orphan its trainings: SIGTERM unwinds run_local's cleanup
+        signal.signal(signal.SIGTERM, _raise_on_sigterm)
         codes = run_local(todo, a.max_parallel)
     else:
         codes = run_slurm(todo, out_dir, spec.slurm, wait=not a.no_wait, cluster=a.submitit_cluster)

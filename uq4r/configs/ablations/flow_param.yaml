@@ -30,7 +30,7 @@ axes:
     dir_mag: []             # reference: base.yaml's dir_mag head
 # Training streams are a pure function of (seed + step): seeds 10k apart never share a sample.
 seeds: [2024, 12024, 22024]
-budget_minutes: 6           # cap per run; max_steps normally ends training first
+budget_minutes: 15          # safety cap per run: max_steps (~3.5 min on 2 idle cores) must end training, else variants differ in steps
 eval: {num_clips: 4, num_views: 4, height: 56, width: 56, num_tracks: 256, max_targets: 64}
 metrics: [flow_tau, flow_epe, flow_tau_t1, flow_epe_t1]  # tau@0.1 m (fraction), EPE in metres after median scale
 labels: {cartesian: "Cartesian vector (dx, dy, dz)", dir_mag: Direction + magnitude (ref.), flow_tau: Flow tau, flow_epe: Flow EPE, flow_tau_t1: Flow tau (t>=1), flow_epe_t1: Flow EPE (t>=1)}

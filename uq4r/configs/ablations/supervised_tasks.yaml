@@ -34,7 +34,7 @@ variants:
     label: + local depth (ref.)
     overrides: []
 seeds: [2024, 12024]
-budget_minutes: 6
+budget_minutes: 15          # safety cap per run: max_steps (~3.5 min on 2 idle cores) must end training, else variants differ in steps
 eval: {num_clips: 4, num_views: 4, height: 56, width: 56, num_tracks: 256, max_targets: 64}
 metrics: [dyn_point_apd, dyn_point_epe, point_apd, point_epe]
 labels: {dyn_point_apd: APD (dyn.), dyn_point_epe: Point EPE (dyn.), point_apd: APD (all), point_epe: Point EPE (all)}
