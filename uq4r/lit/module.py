@@ -8,6 +8,7 @@ Trainer settings (see ``uq4r.lit.train.build_trainer``).
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Mapping
 
 import lightning.pytorch as pl
@@ -19,13 +20,17 @@ from uq4r.config import create_model
 __all__ = ["UQ4RModule", "warmup_cosine"]
 
 
-def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float) -> float:
-    """LR multiplier: linear warm-up over ``warmup`` steps, cosine decay to ``min_ratio`` at ``total``."""
+def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float, time_fraction: float = 0.0) -> float:
+    """LR multiplier: linear warm-up over ``warmup`` steps, cosine decay to ``min_ratio`` at ``total``.
+
+    ``time_fraction`` (elapsed / wall-clock budget) advances the decay when a time budget,
+    not the step count, will end the run, so a slower machine still anneals.
+    """
     if warmup > 0 and step < warmup:
         return (step + 1) / warmup
-    if total <= warmup:
+    if total <= warmup and time_fraction <= 0:
         return 1.0
-    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    p = min(1.0, max((step - warmup) / max(1, total - warmup), time_fraction))
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
 
 
@@ -77,8 +82,20 @@ class UQ4RModule(pl.LightningModule):
         total = int(t.max_steps)
         warm = int(t.warmup_steps)
         min_ratio = float(t.min_lr) / lr if lr > 0 else 0.0
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, warm, total, min_ratio))
+        budget_s = float(t.time_budget_minutes) * 60 if t.get("time_budget_minutes") else None
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda s: warmup_cosine(s, warm, total, min_ratio, self._time_fraction(budget_s))
+        )
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def on_train_start(self) -> None:
+        """Start the wall clock that a time-budgeted schedule reads."""
+        self._t0 = time.monotonic()
+
+    def _time_fraction(self, budget_s: float | None) -> float:
+        if not budget_s or not hasattr(self, "_t0"):
+            return 0.0
+        return min(1.0, (time.monotonic() - self._t0) / budget_s)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Keep the resolved config and version beside Lightning's state (uq4r.checkpoint format)."""

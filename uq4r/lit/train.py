@@ -130,6 +130,8 @@ def fit(cfg: DictConfig, out_dir: str | os.PathLike, resume: bool = False, budge
     """Train (or resume) into ``out_dir``; returns the path of the final checkpoint."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if budget_minutes is not None:
+        cfg.train.time_budget_minutes = float(budget_minutes)  # the LR schedule anneals within it
     module, dm = prepare(cfg)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     trainer = build_trainer(cfg, out_dir, budget_minutes, progress)
