@@ -307,3 +307,14 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def emit(res: dict, md: str, json_path: str | None, markdown_path: str | None) -> int:
+    """Print the markdown tables and write the figures (--json) and tables (--markdown) -> exit code 0."""
+    print(md)
+    if json_path:
+        write_json(json_path, res)
+    if markdown_path:
+        Path(markdown_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(markdown_path).write_text(md + "\n")
+    return 0

@@ -271,14 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", metavar="PATH", help="write the markdown tables to a file too")
     args = ap.parse_args(argv)
     res = run(args)
-    md = to_markdown(res)
-    print(md)
-    if args.json:
-        C.write_json(args.json, res)
-    if args.markdown:
-        with open(args.markdown, "w") as fh:
-            fh.write(md + "\n")
-    return 0
+    return C.emit(res, to_markdown(res), args.json, args.markdown)
 
 
 if __name__ == "__main__":
