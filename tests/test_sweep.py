@@ -20,21 +20,9 @@ from uq4r.sweep import (
     write_results,
 )
 
-TINY = [
-    "model.dim=32",
-    "model.backbone.embed_dim=32",
-    "model.backbone.depth=4",
-    "model.backbone.out_layers=[0,1,2,3]",
-    "model.decoder.num_blocks=1",
-    "data.train.datasets.synthetic.height=56",
-    "data.train.datasets.synthetic.width=56",
-    "data.train.datasets.synthetic.num_views=3",
-    "data.train.datasets.synthetic.num_queries=128",
-    "train.checkpoint_every=2",
-    "train.log_every=1",
-    "train.warmup_steps=2",
-    "train.max_steps=4",
-]
+from test_lit_train import TINY as _TRAIN_TINY
+
+TINY = _TRAIN_TINY + ["train.max_steps=4"]
 
 
 def _spec(**kw):
