@@ -84,7 +84,10 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     clips = synthetic_eval_clips(num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width))
     from uq4r.lit.module import UQ4RModule
 
-    untrained = UQ4RModule(cfg).model.eval()  # same seed -> same initial weights as the trained run
+    import lightning.pytorch as pl
+
+    pl.seed_everything(int(cfg.seed), verbose=False)  # the same seed as fit(): the trained run's initial weights
+    untrained = UQ4RModule(cfg).model.eval()
     ev = dict(depth_stride=2)  # dense depth at every other pixel keeps CPU evaluation short
     results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion")}
 
