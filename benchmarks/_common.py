@@ -318,3 +318,12 @@ def emit(res: dict, md: str, json_path: str | None, markdown_path: str | None) -
         Path(markdown_path).parent.mkdir(parents=True, exist_ok=True)
         Path(markdown_path).write_text(md + "\n")
     return 0
+
+
+def setup(args: Any) -> tuple[torch.device, torch.dtype, str]:
+    """Apply --threads and resolve --device, --dtype and --config (tiny on CPU, paper-sized on GPU)."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    dtype = resolve_dtype(args.dtype)
+    return device, dtype, args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")

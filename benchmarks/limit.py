@@ -110,11 +110,7 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure matmul and decoder FLOP/s -> result dict."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = C.resolve_device(args.device)
-    dtype = C.resolve_dtype(args.dtype)
-    config = args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")
+    device, dtype, config = C.setup(args)
     st = _settings(args, device)
     torch.manual_seed(0)
     model = C.build_model(config, device, dtype, args.override)

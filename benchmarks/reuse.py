@@ -57,11 +57,7 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Time both jobs -> result dict (speed-ups, per-job medians, machine, settings)."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = C.resolve_device(args.device)
-    dtype = C.resolve_dtype(args.dtype)
-    config = args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")
+    device, dtype, config = C.setup(args)
     st = _settings(args, device)
     if st["pair_batch"] < 1:
         raise ValueError(f"--pair-batch must be >= 1, got {st['pair_batch']}")

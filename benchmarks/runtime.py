@@ -84,11 +84,7 @@ def _peak_mb(mem: dict[str, Any], key: str = "peak_bytes") -> float | None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run every sweep -> the result dict (figures, fits, raw rows, machine, settings)."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = C.resolve_device(args.device)
-    dtype = C.resolve_dtype(args.dtype)
-    config = args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")
+    device, dtype, config = C.setup(args)
     st = _settings(args, device)
     warmup, repeats, chunk = st["warmup"], st["repeats"], st["chunk_size"]
     torch.manual_seed(0)
