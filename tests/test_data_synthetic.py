@@ -173,3 +173,16 @@ def test_bad_options_raise():
         SyntheticDataset(dynamic_query_fraction=2.0)
     with pytest.raises(ValueError, match="primitives"):
         SyntheticScene(0, 2, 8, 8, primitives=("torus",))
+
+
+def test_object_speed_scales_the_motion():
+    from uq4r.data.synthetic import SyntheticDataset
+
+    def max_flow(speed):
+        ds = SyntheticDataset(num_clips=1, num_views=3, height=28, width=28, num_queries=256,
+                              num_objects=2, object_speed=speed, normalize=False, seed=5)
+        s = ds[0]
+        moving = s["flow"].norm(dim=-1)[s["query_valid"]]
+        return moving.max().item()
+
+    assert max_flow((0.3, 0.3)) > 2 * max_flow((0.05, 0.05))

@@ -506,7 +506,9 @@ class SyntheticDataset(Dataset):
 
     Returns sample-contract dicts (normalized by the clip scale unless ``normalize=False``;
     ``augment`` = True or ClipAugment kwargs adds photometric/blur/JPEG augmentation).
-    ``num_views`` may be an int or a (min, max) range drawn per clip.
+    ``num_views`` may be an int or a (min, max) range drawn per clip. ``object_speed``
+    (metres per frame, (min, max)) sets how far objects move -- larger motion makes scene
+    flow easier to learn for small models.
     """
 
     def __init__(
@@ -519,6 +521,7 @@ class SyntheticDataset(Dataset):
         num_objects: int | Sequence[int] = (1, 4),
         camera_motion: str = "random",
         fov_deg: Sequence[float] = (45.0, 75.0),
+        object_speed: Sequence[float] = (0.04, 0.12),
         dynamic_query_fraction: float = 0.5,
         self_pair_fraction: float = 0.25,
         subpixel: bool = False,
@@ -535,9 +538,10 @@ class SyntheticDataset(Dataset):
         self.num_clips, self.num_views = int(num_clips), num_views
         self.height, self.width, self.num_queries = int(height), int(width), int(num_queries)
         self.num_objects, self.camera_motion, self.fov_deg = num_objects, camera_motion, tuple(fov_deg)
+        self.object_speed = tuple(object_speed)
         self.dynamic_query_fraction, self.self_pair_fraction = float(dynamic_query_fraction), float(self_pair_fraction)
         self.subpixel, self.normalize, self.seed = bool(subpixel), bool(normalize), int(seed)
-        SyntheticScene(self.seed, 1, 2, 2, num_objects, camera_motion, fov_deg)  # fail early on bad options
+        SyntheticScene(self.seed, 1, 2, 2, num_objects, camera_motion, fov_deg, self.object_speed)  # fail early on bad options
         self.augment = None
         if augment:
             from uq4r.data.augment import ClipAugment
@@ -556,7 +560,7 @@ class SyntheticDataset(Dataset):
             g = torch.Generator().manual_seed(10_000_019 * (self.seed + index) + 7)
             T = int(torch.randint(int(T[0]), int(T[1]) + 1, (1,), generator=g))
         return SyntheticScene(self.seed + index, T, self.height, self.width, self.num_objects,
-                              self.camera_motion, self.fov_deg)
+                              self.camera_motion, self.fov_deg, self.object_speed)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         """Sample-contract dict of clip ``index`` (photometrically augmented if ``augment``)."""
