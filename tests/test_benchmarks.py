@@ -162,3 +162,18 @@ def test_flop_count_includes_attention():
     with torch.inference_mode():
         total, _ = L.count_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v))
     assert total == 2 * (2 * 2 * 4 * 100 * 50 * 16)  # QK^T and AV
+
+
+def test_train_throughput_smoke(tmp_path, keep_threads):
+    from test_lit_train import TINY
+
+    T = _load("train")
+    path = tmp_path / "train.json"
+    argv = ["--quick", "--threads", "1", "--json", str(path)]
+    for o in TINY:
+        argv += ["--override", o]
+    assert T.main(argv) == 0
+    res = json.loads(path.read_text())
+    assert res["steps_per_s"] > 0 and 0 < res["data_share"] < 1
+    assert res["step_ms"]["n"] == 5
+    assert res["clip"]["height"] == 56
