@@ -81,7 +81,8 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     print(f"uq4r quickstart: {per_step:.2f} s/step -> {cfg.train.max_steps} steps in a {budget_minutes:g}-minute budget")
 
     d = cfg.data.train.datasets.synthetic
-    clips = synthetic_eval_clips(num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width))
+    scene = {"object_speed": tuple(d.object_speed)} if d.get("object_speed") else {}  # held-out clips move alike
+    clips = synthetic_eval_clips(num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width), **scene)
     from uq4r.lit.module import UQ4RModule
 
     import lightning.pytorch as pl
