@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["atomic_torch_save", "save_model_checkpoint", "read_checkpoint", "model_state_dict", "load_model", "checkpoint_config"]
+__all__ = ["load_torch_file", "atomic_torch_save", "save_model_checkpoint", "read_checkpoint", "model_state_dict", "load_model", "checkpoint_config"]
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
@@ -47,15 +47,21 @@ def save_model_checkpoint(model: torch.nn.Module, path: str | os.PathLike, confi
     return atomic_torch_save({"state_dict": model.state_dict(), "config_yaml": yaml, "uq4r_version": __version__}, path)
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Load a checkpoint file (CPU); clear errors for a missing, corrupt or foreign file."""
+def load_torch_file(path: str | os.PathLike, what: str = "checkpoint", weights_only: bool = True) -> Any:
+    """torch.load onto the CPU; FileNotFoundError / ValueError naming ``what`` and the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
-    except Exception as err:
-        raise ValueError(f"could not read checkpoint {path}: truncated or corrupt ({type(err).__name__}: {err})") from err
+        return torch.load(str(path), map_location="cpu", weights_only=weights_only)
+    except Exception as err:  # truncated / corrupt files surface as many exception types
+        raise ValueError(f"could not read {what} {path}: truncated or corrupt ({type(err).__name__}: {err})") from err
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Load a checkpoint file (CPU); clear errors for a missing, corrupt or foreign file."""
+    # training checkpoints hold Lightning's loop state, which is not weights-only
+    ckpt = load_torch_file(path, "checkpoint", weights_only=False)
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise KeyError(f"checkpoint {path} has no 'state_dict' key (keys: {list(ckpt)[:10] if isinstance(ckpt, dict) else type(ckpt).__name__})")
     if "config_yaml" not in ckpt:

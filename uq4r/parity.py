@@ -18,7 +18,6 @@ import argparse
 import math
 import os
 import sys
-from pathlib import Path
 from typing import Any, Mapping
 
 import torch
@@ -31,13 +30,9 @@ VGGT_OUTPUT_KEYS = ("aggregated_tokens", "patch_start_idx", "pose_enc_list", "ex
 
 def load_fixture(path: str | os.PathLike) -> dict[str, Any]:
     """Read a parity fixture (torch file, ``weights_only``) into a dict; clear errors for bad files."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"parity fixture not found: {path}")
-    try:
-        fixture = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated files raise many different exception types
-        raise ValueError(f"could not read parity fixture {path}: truncated or corrupt ({type(err).__name__}: {err})") from err
+    from uq4r.checkpoint import load_torch_file
+
+    fixture = load_torch_file(path, "parity fixture")
     if not isinstance(fixture, Mapping):
         raise ValueError(f"parity fixture {path} must hold a dict, got {type(fixture).__name__}")
     return dict(fixture)

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-import torch
 from torch import Tensor, nn
 
 __all__ = [
@@ -78,7 +77,9 @@ def read_state_dict(path: str | os.PathLike) -> StateDict:
 
             sd = load_file(str(path))
         elif suffix in (".pt", ".pth", ".bin", ".ckpt"):
-            sd = torch.load(str(path), map_location="cpu", weights_only=True)
+            from uq4r.checkpoint import load_torch_file
+
+            sd = load_torch_file(path, "checkpoint file")
         else:
             raise ValueError(f"unsupported checkpoint format '{suffix}' for {path} (use .safetensors, .pt or .pth)")
     except (ValueError, FileNotFoundError):

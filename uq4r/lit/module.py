@@ -50,10 +50,14 @@ class UQ4RModule(pl.LightningModule):
         self.loss = TotalLoss(**loss_cfg)
 
     # -- steps ----------------------------------------------------------------------------
-    def _step(self, batch: dict, stage: str) -> torch.Tensor:
+    def compute_loss(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Encode the clip once, decode every sampled query, weigh the loss terms -> (total, logs)."""
         enc = self.model.encode(batch["images"])
         out = self.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
-        total, logs = self.loss(out, enc, batch)
+        return self.loss(out, enc, batch)
+
+    def _step(self, batch: dict, stage: str) -> torch.Tensor:
+        total, logs = self.compute_loss(batch)
         bs = batch["images"].shape[0]
         self.log(f"{stage}/loss", total.detach(), prog_bar=True, batch_size=bs, sync_dist=stage != "train")
         self.log_dict({f"{stage}/{k}": v.detach() for k, v in logs.items()}, batch_size=bs, sync_dist=stage != "train")

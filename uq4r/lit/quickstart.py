@@ -9,13 +9,11 @@ pictures into the run folder.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import time
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from uq4r.config import load_config
 
@@ -46,7 +44,7 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
     for i in range(probe_steps + 1):
         batch = collate([dm.train_set[i]])
         t0 = time.perf_counter()
-        loss = _loss(module, batch)
+        loss = module.compute_loss(batch)[0]
         loss.backward()
         opt.step()
         opt.zero_grad()
@@ -57,12 +55,6 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
     collate([dm.train_set[probe_steps + 1]])
     per_step = sorted(times)[len(times) // 2] + (time.perf_counter() - t_data)
     return max(10, int(share * budget_minutes * 60 / per_step)), per_step
-
-
-def _loss(module, batch) -> torch.Tensor:
-    enc = module.model.encode(batch["images"])
-    out = module.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
-    return module.loss(out, enc, batch)[0]
 
 
 def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: list[str] | None = None,
