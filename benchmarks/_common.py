@@ -217,6 +217,15 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+_MALLOC = "default"
+
+
+def add_malloc_arg(ap: Any) -> None:
+    """Add ``--malloc {tuned,default}`` (CPU: glibc thresholds from ``uq4r.malloc``, or glibc's own)."""
+    ap.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
+                    help="CPU only: keep freed memory for reuse (uq4r.malloc.tune_cpu_malloc) or glibc's defaults")
+
+
 def machine_info(device: torch.device) -> dict[str, Any]:
     """Description of the machine a result came from (cores, threads, torch, GPU, load)."""
     info: dict[str, Any] = {
@@ -224,6 +233,7 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         "cpu": _cpu_model(),
         "logical_cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "malloc": _MALLOC,
         "torch": torch.__version__,
         "python": platform.python_version(),
         "platform": platform.platform(),
@@ -321,9 +331,15 @@ def emit(res: dict, md: str, json_path: str | None, markdown_path: str | None) -
 
 
 def setup(args: Any) -> tuple[torch.device, torch.dtype, str]:
-    """Apply --threads and resolve --device, --dtype and --config (tiny on CPU, paper-sized on GPU)."""
+    """Apply --threads and --malloc; resolve --device, --dtype and --config (tiny on CPU, paper-sized on GPU)."""
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
+    global _MALLOC
+    _MALLOC = "default"
+    if getattr(args, "malloc", "tuned") == "tuned" and device.type == "cpu":
+        from uq4r.malloc import tune_cpu_malloc
+
+        _MALLOC = "tuned (uq4r.malloc)" if tune_cpu_malloc() else "default (tuning unavailable)"
     dtype = resolve_dtype(args.dtype)
     return device, dtype, args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")

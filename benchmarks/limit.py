@@ -170,7 +170,7 @@ def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> markdown tables (FLOP/s per Q; dominant ops)."""
     m, st = res["machine"], res["settings"]
     head = (f"### limit.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}; "
+            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, malloc {m.get('malloc', 'default')}; "
             f"load avg {m['load_average_1_5_15']}); T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
             f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (square n = {res['matmul_size']}, best of {st['mm_sizes']})")
     t1 = C.markdown_table(
@@ -200,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dtype", default="fp32", choices=sorted(C.DTYPES))
     ap.add_argument("--threads", type=int, default=0)
+    C.add_malloc_arg(ap)
     ap.add_argument("--views", type=int, default=None)
     ap.add_argument("--size", type=int, default=None)
     ap.add_argument("--q-list", dest="q_list", default=None)

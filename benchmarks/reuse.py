@@ -134,7 +134,7 @@ def to_markdown(res: dict[str, Any]) -> str:
     m, st, f = res["machine"], res["settings"], res["median_ms"]
     N, P = st["views"], res["num_pairs"]
     head = (f"### reuse.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, torch {m['torch']}; load avg {m['load_average_1_5_15']}); "
+            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, malloc {m.get('malloc', 'default')}; load avg {m['load_average_1_5_15']}); "
             f"N = {N} views at {st['size']}x{st['size']}, {P} ordered pairs x {st['queries_per_pair']} queries; "
             f"median of {st['repeats']} jobs after {st['warmup']} warm-up")
     table = C.markdown_table(
@@ -163,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dtype", default="fp32", choices=sorted(C.DTYPES))
     ap.add_argument("--threads", type=int, default=0)
+    C.add_malloc_arg(ap)
     ap.add_argument("--views", type=int, default=None, help="N (default 8)")
     ap.add_argument("--size", type=int, default=None, help="H = W")
     ap.add_argument("--queries-per-pair", dest="queries_per_pair", type=int, default=None)

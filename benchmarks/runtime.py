@@ -6,8 +6,9 @@ Sweeps (paper protocol: warm-up 5, repeats 20, CUDA synchronization around every
 2. encode time vs resolution at fixed T -> ms per image megapixel (linear fit, R^2);
 3. sparse query sweep at fixed T and resolution, Q = 256 ... 120k decoded in chunks
    (``--chunk-size``, paper 30k): each repeat times one ``encode`` and one ``query``
-   separately -> decode ms per 1k queries (fit, R^2) and the coefficient of variation
-   of the encode time across Q (encoding must not depend on Q);
+   separately, the Q values interleaved round-robin -> decode ms per 1k queries (fit,
+   R^2) and the coefficient of variation of the encode time across Q (encoding must not
+   depend on Q);
 4. dense decoding (``query_dense``, stride 1) at several resolutions;
 5. peak memory of decoding at a large Q with and without chunking, against the peak of
    one chunk alone, and the largest difference between chunked and unchunked outputs.
@@ -112,24 +113,30 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         fit_r = (C.linear_fit([r["megapixels"] for r in rows_r], [r["encode_median"] for r in rows_r])
                  if len(rows_r) > 1 else None)
 
-        # 3. sparse query sweep: encode and decode timed separately in every repeat
+        # 3. sparse query sweep: encode and decode timed separately in every repeat. The Q
+        # values are interleaved round-robin (the order rotated every round), so slow drift
+        # of a shared machine, or the after-effects of one size's decode, spread over every
+        # Q instead of looking like a dependence of the encoding on Q.
         x = C.random_clip(T0, S, S, device, dtype)
-        rows_q = []
-        for Q in st["q_list"]:
+        qs = list(st["q_list"])
+        batches = {}
+        for Q in qs:
             uv, s, t = C.random_queries(Q, T0, device)
-            uv = uv.to(dtype)
-            t = torch.full_like(t, target)
-            enc_ms, dec_ms = [], []
-            for i in range(warmup + repeats):
+            batches[Q] = (uv.to(dtype), s, torch.full_like(t, target))
+        enc_ms: dict[int, list[float]] = {Q: [] for Q in qs}
+        dec_ms: dict[int, list[float]] = {Q: [] for Q in qs}
+        for i in range(warmup + repeats):
+            for Q in qs[i % len(qs):] + qs[: i % len(qs)]:
+                uv, s, t = batches[Q]
                 enc, e = C.timed(lambda: model.encode(x), device)
                 out, d = C.timed(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
                 if i >= warmup:
-                    enc_ms.append(e)
-                    dec_ms.append(d)
+                    enc_ms[Q].append(e)
+                    dec_ms[Q].append(d)
                 del enc, out
-            rows_q.append({"mode": "S", "Q": Q, "chunks": -(-Q // chunk), "H": S, "W": S,
-                           **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
-                           **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()}})
+        rows_q = [{"mode": "S", "Q": Q, "chunks": -(-Q // chunk), "H": S, "W": S,
+                   **{f"encode_{k}": v for k, v in C.summarize(enc_ms[Q]).items()},
+                   **{f"decode_{k}": v for k, v in C.summarize(dec_ms[Q]).items()}} for Q in qs]
         fit_q = C.linear_fit([r["Q"] / 1e3 for r in rows_q], [r["decode_median"] for r in rows_q])
         enc_cv = C.coefficient_of_variation([r["encode_median"] for r in rows_q])
 
@@ -203,7 +210,7 @@ def to_markdown(res: dict[str, Any]) -> str:
     """The result dict -> markdown: the three sweeps, the fits and the memory table."""
     m, st = res["machine"], res["settings"]
     head = (f"### runtime.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}; "
+            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, malloc {m.get('malloc', 'default')}; "
             f"load avg {m['load_average_1_5_15']}); warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}")
     t1 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_views"]])
     t2 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_resolution"]])
@@ -253,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dtype", default="fp32", choices=sorted(C.DTYPES))
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    C.add_malloc_arg(ap)
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--size", type=int, default=None, help="H = W of the view/query sweeps")

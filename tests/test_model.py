@@ -77,6 +77,24 @@ def test_chunked_equals_unchunked(model, clip):
 
 
 @torch.no_grad()
+def test_tile_size_does_not_change_results(clip):
+    """Cache tiles (per-query stages and the decoder's depth-first tiles) are invisible in the outputs."""
+    torch.manual_seed(0)
+    tiled = uq4r.create_model("uq4r_tiny", tile_size=23).eval()
+    enc = tiled.encode(clip)
+    uv = torch.rand(2, 300, 2) * 2 - 1
+    s = torch.randint(0, 3, (2, 300))
+    t = torch.randint(0, 3, (2, 300))
+    a = tiled.query(enc, uv, s, t)
+    tiled.tile_size = None
+    b = tiled.query(enc, uv, s, t)
+    for (k, x), (_, y) in zip(a.items(), b.items()):
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5, msg=k)
+    with pytest.raises(ValueError, match="tile_size"):
+        uq4r.create_model("uq4r_tiny", tile_size=0)
+
+
+@torch.no_grad()
 def test_dense_equals_sparse_grid(model, clip):
     enc = model.encode(clip)
     dense = model.query_dense(enc, s=1, t=2, stride=3)

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import torch
-from timm.layers import Mlp
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from uq4r.decoders.ffn import FFN
 from uq4r.registry import DECODERS
 
 __all__ = ["CrossAttentionBlock", "CrossAttentionDecoder", "group_by_key"]
@@ -25,18 +25,32 @@ class CrossAttentionBlock(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
         self.norm_ffn = nn.LayerNorm(dim)
-        self.ffn = Mlp(dim, int(dim * mlp_ratio), dim, act_layer=nn.GELU)
+        self.ffn = FFN(dim, int(dim * mlp_ratio), dim)
+
+    def keys_values(self, m: Tensor) -> tuple[Tensor, Tensor]:
+        """m (G, N, D) target tokens -> keys, values (G, h, N, D/h) (computed once per call, shared by all tiles)."""
+        G, N, D = m.shape
+        h = self.num_heads
+        k, v = self.kv(self.norm_kv(m)).reshape(G, N, 2, h, D // h).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def attend(self, x: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """x (G, Q, D) queries, k/v (G, h, N, D/h) -> (G, Q, D)."""
+        G, Q, D = x.shape
+        h = self.num_heads
+        q = self.q(self.norm_q(x)).reshape(G, Q, h, D // h).transpose(1, 2)
+        a = F.scaled_dot_product_attention(q, k, v)
+        # residuals added in place into the fresh outputs of proj / fc2 (autograd-safe: a
+        # matmul's backward keeps its inputs, not its output), saving two (Q, D) buffers
+        y = self.proj(a.transpose(1, 2).reshape(G, Q, D))
+        y += x
+        out = self.ffn(self.norm_ffn(y))
+        out += y
+        return out
 
     def forward(self, x: Tensor, m: Tensor) -> Tensor:
         """x (G, Q, D) queries, m (G, N, D) target tokens -> (G, Q, D)."""
-        G, Q, D = x.shape
-        N = m.shape[1]
-        h = self.num_heads
-        q = self.q(self.norm_q(x)).reshape(G, Q, h, D // h).transpose(1, 2)
-        k, v = self.kv(self.norm_kv(m)).reshape(G, N, 2, h, D // h).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(q, k, v)
-        x = x + self.proj(a.transpose(1, 2).reshape(G, Q, D))
-        return x + self.ffn(self.norm_ffn(x))
+        return self.attend(x, *self.keys_values(m))
 
 
 def group_by_key(key: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
@@ -75,16 +89,41 @@ class CrossAttentionDecoder(nn.Module):
             torch.randn(batch_size, 3, 6, self.dim),
         )
 
-    def forward(self, q_s: Tensor, t: Tensor, targets: Tensor) -> Tensor:
-        """q_s (B, Q, D), t (B, Q) long, targets (B, T, N, D) token maps -> q_c (B, Q, D)."""
+    def forward(self, q_s: Tensor, t: Tensor, targets: Tensor, tile_size: int | None = None) -> Tensor:
+        """q_s (B, Q, D), t (B, Q) long, targets (B, T, N, D) token maps -> q_c (B, Q, D).
+
+        ``tile_size`` (queries per tile, all groups together; None = one tile) runs the
+        block stack depth-first on tiles of the padded groups: keys/values are computed once
+        per call, each tile's activations stay cache-sized, and groups that have no queries
+        left in a tile are dropped from it, so unequal groups cost their real size rather
+        than the largest group's. Results do not depend on the tiling.
+        """
         B, Q, D = q_s.shape
         T, N = targets.shape[1], targets.shape[2]
         key = (torch.arange(B, device=t.device)[:, None] * T + t).reshape(-1)
         groups, inverse, rank, qmax = group_by_key(key)
-        x = q_s.new_zeros(groups.numel(), qmax, D)
+        G = groups.numel()
+        x = q_s.new_zeros(G, qmax, D)
         x[inverse, rank] = q_s.reshape(B * Q, D)
         m = targets.reshape(B * T, N, D)[groups]
-        for blk in self.blocks:
-            x = blk(x, m)
-        x = self.readout(self.norm(x))
-        return x[inverse, rank].reshape(B, Q, D)
+        kvs = [blk.keys_values(m) for blk in self.blocks]
+        rows = qmax if tile_size is None else max(1, int(tile_size) // G)
+        if rows >= qmax:
+            out = self._stack(x, kvs)
+        else:
+            counts = torch.bincount(inverse, minlength=G).tolist()
+            out = x.new_zeros(G, qmax, D)
+            for i in range(0, qmax, rows):
+                active = [g for g in range(G) if counts[g] > i]
+                if len(active) == G:
+                    out[:, i : i + rows] = self._stack(x[:, i : i + rows], kvs)
+                else:
+                    sel = torch.tensor(active, device=x.device)
+                    sub = [(k[sel], v[sel]) for k, v in kvs]
+                    out[sel, i : i + rows] = self._stack(x[sel, i : i + rows], sub)
+        return out[inverse, rank].reshape(B, Q, D)
+
+    def _stack(self, x: Tensor, kvs: list[tuple[Tensor, Tensor]]) -> Tensor:
+        for blk, (k, v) in zip(self.blocks, kvs):
+            x = blk.attend(x, k, v)
+        return self.readout(self.norm(x))

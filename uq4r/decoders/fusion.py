@@ -2,14 +2,22 @@
 from __future__ import annotations
 
 import torch
-from timm.layers import Mlp
 from torch import Tensor, nn
 
+from uq4r.decoders.ffn import FFN
 from uq4r.registry import DECODERS
 
 __all__ = ["GatedFusion", "SingleScaleFusion", "ConcatMLPFusion"]
 
 _TEST = {"in_dims": (16, 16, 16, 16), "dim": 16}
+
+
+def _linear_of_concat(lin: nn.Linear, a: Tensor, b: Tensor) -> Tensor:
+    """lin(cat([a, b], -1)) for a (..., Ca), b (..., Cb) as two accumulating matmuls (no concatenated copy)."""
+    ca = a.shape[-1]
+    out = torch.addmm(lin.bias, a.reshape(-1, ca), lin.weight[:, :ca].t())
+    out = torch.addmm(out, b.reshape(-1, b.shape[-1]), lin.weight[:, ca:].t())
+    return out.reshape(*a.shape[:-1], -1)
 
 
 def _example(in_dims, batch_size: int) -> tuple[list[Tensor]]:
@@ -33,7 +41,7 @@ class GatedFusion(nn.Module):
         self.w_g = nn.ModuleList(nn.Linear(2 * in_dims[k], in_dims[k]) for k in range(1, len(in_dims)))
         self.norms = nn.ModuleList(nn.LayerNorm(in_dims[k]) for k in range(1, len(in_dims)))
         self.ffns = nn.ModuleList(
-            Mlp(in_dims[k], int(in_dims[k] * mlp_ratio), in_dims[k]) for k in range(1, len(in_dims))
+            FFN(in_dims[k], int(in_dims[k] * mlp_ratio), in_dims[k]) for k in range(1, len(in_dims))
         )
         self.out = nn.Identity() if in_dims[-1] == dim else nn.Linear(in_dims[-1], dim)
 
@@ -48,8 +56,8 @@ class GatedFusion(nn.Module):
         h = feats[0]
         for k in range(1, len(feats)):
             h_t = self.w_h[k - 1](h)
-            g = torch.sigmoid(self.w_g[k - 1](torch.cat([h_t, feats[k]], dim=-1)))
-            z = g * h_t + (1 - g) * feats[k]
+            g = torch.sigmoid(_linear_of_concat(self.w_g[k - 1], h_t, feats[k]))
+            z = torch.lerp(feats[k], h_t, g)  # g * h_t + (1 - g) * f_k in one pass
             h = self.ffns[k - 1](self.norms[k - 1](z))
         return self.out(h)
 
@@ -64,7 +72,7 @@ class SingleScaleFusion(nn.Module):
         self.level = level
         c = self.in_dims[level]
         self.norm = nn.LayerNorm(c)
-        self.ffn = Mlp(c, int(c * mlp_ratio), dim)
+        self.ffn = FFN(c, int(c * mlp_ratio), dim)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[list[Tensor]]:
         """Random sampled features 4 x (batch_size, 5, D_l)."""
@@ -84,7 +92,7 @@ class ConcatMLPFusion(nn.Module):
         self.in_dims = tuple(in_dims)
         c = sum(self.in_dims)
         self.norm = nn.LayerNorm(c)
-        self.mlp = Mlp(c, int(dim * mlp_ratio), dim)
+        self.mlp = FFN(c, int(dim * mlp_ratio), dim)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[list[Tensor]]:
         """Random sampled features 4 x (batch_size, 5, D_l)."""

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torch.nn import functional as F
 
 from uq4r.registry import DECODERS
 
@@ -17,8 +16,11 @@ __all__ = ["PixelShufflePyramid"]
 class PixelShufflePyramid(nn.Module):
     """Backbone tokens 4 x (B, T, h, w, C_l) -> pyramid 4 x (B, dim, T, h*s_l, w*s_l).
 
-    The output layout (channels before views) lets one 3D ``grid_sample`` call per level
-    sample every query from its own source view (views on the depth axis).
+    Levels are laid out channels-last in memory (``torch.channels_last_3d``: the (B, T, H, W,
+    D) rows are contiguous), so ``sample_views`` gathers each query's taps from a
+    (B*T*H*W, D) view without a copy. The pixel shuffle is written as a reshape/permute of
+    the projection's channel axis, identical to ``F.pixel_shuffle`` (channel c*f*f + a*f + b
+    goes to sub-pixel (a, b) of channel c).
     """
 
     def __init__(self, in_dims: tuple[int, ...] | list[int], dim: int = 256, factors: tuple[int, ...] | list[int] = (4, 2, 1, 1)) -> None:
@@ -42,7 +44,8 @@ class PixelShufflePyramid(nn.Module):
         out = []
         for x, proj, f in zip(layers, self.proj, self.factors):
             B, T, h, w, _ = x.shape
-            y = proj(x).reshape(B * T, h, w, -1).permute(0, 3, 1, 2)
-            y = F.pixel_shuffle(y, f) if f > 1 else y  # (B*T, dim, h*f, w*f)
-            out.append(y.reshape(B, T, self.dim, h * f, w * f).transpose(1, 2))
+            y = proj(x)  # (B, T, h, w, dim*f*f)
+            if f > 1:
+                y = y.reshape(B, T, h, w, self.dim, f, f).permute(0, 1, 2, 5, 3, 6, 4).reshape(B, T, h * f, w * f, self.dim)
+            out.append(y.permute(0, 4, 1, 2, 3))  # (B, dim, T, H, W) view of channels-last rows
         return out
