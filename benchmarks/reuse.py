@@ -47,7 +47,7 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     elif args.quick:
         s = dict(views=8, size=112 if not gpu else 504, queries_per_pair=1024, warmup=1, repeats=2)
     else:
-        s = dict(views=8, size=224 if not gpu else 504, queries_per_pair=1024, warmup=1, repeats=5)
+        s = dict(views=8, size=224 if not gpu else 504, queries_per_pair=1024, warmup=2, repeats=15)
     for key in ("views", "size", "queries_per_pair", "warmup", "repeats"):
         if getattr(args, key) is not None:
             s[key] = getattr(args, key)

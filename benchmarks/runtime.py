@@ -12,6 +12,9 @@ Sweeps (paper protocol: warm-up 5, repeats 20, CUDA synchronization around every
 4. dense decoding (``query_dense``, stride 1) at several resolutions;
 5. peak memory of decoding at a large Q with and without chunking, against the peak of
    one chunk alone, and the largest difference between chunked and unchunked outputs.
+   ``chunk_peak_ratio`` compares working memory: each peak less the bytes of the outputs
+   that call returns (those grow with Q whatever the chunking; 120k tiny-model results
+   are ~10 MB); the ratio of whole peaks is ``chunk_peak_ratio_with_outputs``.
 
 Fits use the per-point median (robust on a shared machine); the tables also give mean
 and std. Peak memory is the tensor peak above the held encoding: on GPU
@@ -159,13 +162,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         Qm = st["memory_q"]
         uv, s, t = C.random_queries(Qm, T0, device, seed=1)
         uv, t = uv.to(dtype), torch.full_like(t, target)
-        _, mem_one = C.peak_memory(lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device)
+        out_one, mem_one = C.peak_memory(lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device)
         out_c, mem_c = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
         out_u, mem_u = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=Qm), device)
         diffs = {k: (a.float() - b.float()).abs().max().item() for (k, a), (_, b) in zip(out_c.items(), out_u.items())}
+        # the returned outputs grow with Q whatever the chunking (the caller asked for them);
+        # the working memory of decoding is the peak above them
+        for mem, out in ((mem_one, out_one), (mem_c, out_c), (mem_u, out_u)):
+            mem["output_bytes"] = sum(v.numel() * v.element_size() for _, v in out.items())
+            mem["working_bytes"] = mem["peak_bytes"] - mem["output_bytes"]
+        del out_one
         memory = {
             "Q": Qm, "chunk_size": chunk, "method": mem_c["method"],
             "one_chunk_peak_mb": _peak_mb(mem_one), "chunked_peak_mb": _peak_mb(mem_c), "unchunked_peak_mb": _peak_mb(mem_u),
+            "one_chunk_output_mb": _peak_mb(mem_one, "output_bytes"), "chunked_output_mb": _peak_mb(mem_c, "output_bytes"),
+            "unchunked_output_mb": _peak_mb(mem_u, "output_bytes"),
+            "one_chunk_working_mb": _peak_mb(mem_one, "working_bytes"), "chunked_working_mb": _peak_mb(mem_c, "working_bytes"),
+            "unchunked_working_mb": _peak_mb(mem_u, "working_bytes"),
             "one_chunk_rss_peak_mb": _peak_mb(mem_one, "rss_peak_bytes"),
             "chunked_rss_peak_mb": _peak_mb(mem_c, "rss_peak_bytes"),
             "unchunked_rss_peak_mb": _peak_mb(mem_u, "rss_peak_bytes"),
@@ -173,14 +186,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         }
         del out_c, out_u, enc
 
-    chunk_ratio = mem_c["peak_bytes"] / mem_one["peak_bytes"]
+    chunk_ratio = mem_c["working_bytes"] / mem_one["working_bytes"]
     res.update({
         "decode_ms_per_1k": fit_q["slope"],
         "decode_intercept_ms": fit_q["intercept"],
         "decode_r2": fit_q["r2"],
         "encode_cv_across_q": enc_cv,
         "chunk_peak_ratio": chunk_ratio,
-        "unchunked_peak_ratio": mem_u["peak_bytes"] / mem_one["peak_bytes"],
+        "unchunked_peak_ratio": mem_u["working_bytes"] / mem_one["working_bytes"],
+        "chunk_peak_ratio_with_outputs": mem_c["peak_bytes"] / mem_one["peak_bytes"],
         "chunk_max_abs_diff": max(diffs.values()),
         "encode_ms_per_view": fit_t["slope"] if fit_t else None,
         "encode_views_r2": fit_t["r2"] if fit_t else None,
@@ -234,16 +248,19 @@ def to_markdown(res: dict[str, Any]) -> str:
     )
     mem = res["memory"]
     t4 = C.markdown_table(
-        ["decoding", "Q", "chunk", "tensor peak MB", "RSS peak MB"],
+        ["decoding", "Q", "chunk", "tensor peak MB", "returned outputs MB", "working MB (peak - outputs)", "RSS peak MB"],
         [
-            ["one chunk", min(mem["chunk_size"], mem["Q"]), mem["chunk_size"], mem["one_chunk_peak_mb"], mem["one_chunk_rss_peak_mb"]],
-            ["chunked", mem["Q"], mem["chunk_size"], mem["chunked_peak_mb"], mem["chunked_rss_peak_mb"]],
-            ["unchunked", mem["Q"], mem["Q"], mem["unchunked_peak_mb"], mem["unchunked_rss_peak_mb"]],
+            [name, q, c, mem[f"{key}_peak_mb"], mem.get(f"{key}_output_mb"), mem.get(f"{key}_working_mb"), mem[f"{key}_rss_peak_mb"]]
+            for name, key, q, c in (("one chunk", "one_chunk", min(mem["chunk_size"], mem["Q"]), mem["chunk_size"]),
+                                    ("chunked", "chunked", mem["Q"], mem["chunk_size"]),
+                                    ("unchunked", "unchunked", mem["Q"], mem["Q"]))
         ],
     )
     ok = ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items())
-    tail = (f"chunked / one-chunk peak = **{res['chunk_peak_ratio']:.3f}** (unchunked / one-chunk "
-            f"{res['unchunked_peak_ratio']:.2f}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
+    with_out = res.get("chunk_peak_ratio_with_outputs")
+    tail = (f"chunked / one-chunk working memory = **{res['chunk_peak_ratio']:.3f}** (unchunked / one-chunk "
+            f"{res['unchunked_peak_ratio']:.2f}; whole peaks incl. the returned outputs: "
+            f"{'n/a' if with_out is None else f'{with_out:.3f}'}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
             f"Peak method: {mem['method']}.\n\nTargets: {ok}")
     return "\n\n".join([head, "Encode vs clip length", t1, "Encode vs resolution", t2,
                         "Encode / decode vs query count", t3, "Fits (medians)", fits, "Peak memory of decoding", t4, tail])

@@ -220,6 +220,8 @@ class UniQuery4R(nn.Module):
         chunk = int(chunk_size or self.chunk_size)
         if chunk < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk}")
+        # peak = the earlier chunks' outputs + one chunk's working set (or the outputs twice
+        # while concatenating); measured lower than writing into full-size buffers up front
         outs = [self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk], heads) for i in range(0, Q, chunk)]
         return QueryOutput.cat(outs)
 

@@ -38,7 +38,9 @@ def sample_views(volume: Tensor, uv: Tensor, view: Tensor) -> Tensor:
     rows of the volume seen as a (B*T*H*W, D) table and ``embedding_bag`` sums them with
     the bilinear weights in one fused kernel (4-8x faster than a 3D ``grid_sample`` on CPU,
     no (Q, 4, D) intermediate). Channels-last volumes (``torch.channels_last_3d``, what the
-    pyramid produces) are read in place; others are copied once per call.
+    pyramid produces) are read in place; others are copied once per call. Gradients reach
+    the volume and, through the weights, ``uv`` (bf16 weight gradients on CUDA need a torch
+    newer than mid-2026; training never asks for them, as query coordinates are data).
     """
     if volume.ndim != 5 or uv.ndim != 3 or uv.shape[-1] != 2 or view.shape != uv.shape[:2]:
         raise ValueError(f"expected volume (B, D, T, H, W), uv (B, Q, 2), view (B, Q); got "

@@ -12,7 +12,7 @@ __all__ = ["mlp2", "MLPHead", "DepthHead"]
 
 def mlp2(dim: int, hidden: int, out: int) -> nn.Sequential:
     """Linear(dim, hidden) -> ReLU -> Linear(hidden, out)."""
-    return nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=False), nn.Linear(hidden, out))
+    return nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, out))
 
 
 @HEADS.register("mlp", test_config={"dim": 16, "out_channels": 3, "key": "point", "activation": "inv_log"})
