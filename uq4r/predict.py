@@ -556,6 +556,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             predictor = Predictor.from_checkpoint(a.checkpoint, device=a.device, **opts)
         else:
             predictor = Predictor(a.config, device=a.device, **opts)
+        if predictor.device.type == "cpu":
+            from uq4r.malloc import tune_cpu_malloc
+
+            tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
         frames, indices, orig = read_input_frames(a.input, a.max_side, frame_sel, predictor.patch_size)
         t1 = time.perf_counter()
         pred = predictor.predict_video(frames, progress=update)
