@@ -107,20 +107,22 @@ class CrossAttentionDecoder(nn.Module):
         x[inverse, rank] = q_s.reshape(B * Q, D)
         m = targets.reshape(B * T, N, D)[groups]
         kvs = [blk.keys_values(m) for blk in self.blocks]
-        rows = qmax if tile_size is None else max(1, int(tile_size) // G)
-        if rows >= qmax:
+        if tile_size is None or G * qmax <= int(tile_size):
             out = self._stack(x, kvs)
         else:
             counts = torch.bincount(inverse, minlength=G).tolist()
             out = x.new_zeros(G, qmax, D)
-            for i in range(0, qmax, rows):
+            i = 0
+            while i < qmax:
                 active = [g for g in range(G) if counts[g] > i]
+                rows = max(1, int(tile_size) // len(active))  # a tile keeps ~tile_size rows as groups drop out
                 if len(active) == G:
                     out[:, i : i + rows] = self._stack(x[:, i : i + rows], kvs)
                 else:
                     sel = torch.tensor(active, device=x.device)
                     sub = [(k[sel], v[sel]) for k, v in kvs]
                     out[sel, i : i + rows] = self._stack(x[sel, i : i + rows], sub)
+                i += rows
         return out[inverse, rank].reshape(B, Q, D)
 
     def _stack(self, x: Tensor, kvs: list[tuple[Tensor, Tensor]]) -> Tensor:
