@@ -220,10 +220,25 @@ def _cpu_model() -> str:
 _MALLOC = "default"
 
 
-def add_malloc_arg(ap: Any) -> None:
-    """Add ``--malloc {tuned,default}`` (CPU: glibc thresholds from ``uq4r.malloc``, or glibc's own)."""
+def add_common_args(ap: Any) -> None:
+    """The flags every model benchmark shares (what ``setup`` and ``emit`` read).
+
+    ``--quick`` / ``--smoke`` (reduced / tiniest sweep), ``--config``, ``--override``,
+    ``--device``, ``--dtype``, ``--threads``, ``--malloc`` and the ``--json`` / ``--markdown``
+    outputs.
+    """
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="reduced sweep (seconds to a minute on 2 CPU cores)")
+    mode.add_argument("--smoke", action="store_true", help="tiniest sweep, for the test suite")
+    ap.add_argument("--config", default=None, help="model config (default uq4r_tiny on CPU, uq4r_paper on GPU)")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--dtype", default="fp32", choices=sorted(DTYPES))
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     ap.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
                     help="CPU only: keep freed memory for reuse (uq4r.malloc.tune_cpu_malloc) or glibc's defaults")
+    ap.add_argument("--json", metavar="PATH")
+    ap.add_argument("--markdown", metavar="PATH")
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:
