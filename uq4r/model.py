@@ -262,18 +262,20 @@ class UniQuery4R(nn.Module):
         return list(heads)
 
     def _query_chunk(self, enc: EncodedClip, uv: Tensor, s: Tensor, t: Tensor, heads: list[str]) -> QueryOutput:
-        # Per-query stages run on tiles of ``tile_size`` queries: at Q = 30k their (Q, 4D)
-        # hidden activations are ~30 MB per op on a width-64 model, and cache-sized tiles
-        # decode 1.2-1.5x faster on CPU. Tiling never changes the results.
-        q_s = self._tiled(lambda u, v: self._source_query(enc, u, v), uv, s)
+        # On CPU the per-query stages run on tiles of ``tile_size`` queries: at Q = 30k their
+        # (Q, 4D) activations are ~30 MB per op on a width-64 model, and cache-sized tiles
+        # decode a 30k chunk ~1.35x faster. Accelerators take the chunk whole (small tiles
+        # would only add kernel launches there). Tiling never changes the results.
+        tile = self.tile_size if uv.device.type == "cpu" else None
+        q_s = self._tiled(tile, lambda u, v: self._source_query(enc, u, v), uv, s)
         needs_qc = any(self.head_inputs[h] == "qc" for h in heads)
         q_c = None
         if needs_qc:
-            extra = {"tile_size": self.tile_size} if self._decoder_tiles else {}
+            extra = {"tile_size": tile} if self._decoder_tiles else {}
             q_c = self.decoder(q_s, t, enc.targets, **extra)
         if q_c is None:
-            return self._tiled(lambda a: self._run_heads(a, a, heads), q_s)
-        return self._tiled(lambda a, c: self._run_heads(a, c, heads), q_s, q_c)
+            return self._tiled(tile, lambda a: self._run_heads(a, a, heads), q_s)
+        return self._tiled(tile, lambda a, c: self._run_heads(a, c, heads), q_s, q_c)
 
     def _source_query(self, enc: EncodedClip, uv: Tensor, s: Tensor) -> Tensor:
         """uv (B, Q, 2), s (B, Q) -> q_s (B, Q, D): pyramid samples of view s, fusion, position."""
@@ -289,10 +291,11 @@ class UniQuery4R(nn.Module):
             results.update({name: out} if isinstance(out, Tensor) else out)
         return QueryOutput.from_dict(results)
 
-    def _tiled(self, fn: Callable[..., Any], *xs: Tensor) -> Any:
-        """Apply ``fn`` to query-axis tiles of ``xs`` (each (B, Q, ...)) and concatenate the results."""
+    @staticmethod
+    def _tiled(tile: int | None, fn: Callable[..., Any], *xs: Tensor) -> Any:
+        """Apply ``fn`` to query-axis tiles of ~``tile`` queries of ``xs`` (each (B, Q, ...)); concatenate the results."""
         Q = xs[0].shape[1]
-        rows = Q if self.tile_size is None else max(1, self.tile_size // xs[0].shape[0])
+        rows = Q if tile is None else max(1, tile // xs[0].shape[0])
         if rows >= Q:
             return fn(*xs)
         outs = [fn(*(x[:, i : i + rows] for x in xs)) for i in range(0, Q, rows)]
