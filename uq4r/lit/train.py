@@ -50,7 +50,7 @@ class PeriodicCheckpoint(Callback):
     def _save(self, trainer: pl.Trainer) -> None:
         if trainer.global_step == self._last_saved:
             return
-        trainer.save_checkpoint(self.last_path)
+        trainer.save_checkpoint(self.last_path, weights_only=False)  # full state for --resume (and no per-save log line)
         self._last_saved = trainer.global_step
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
