@@ -60,17 +60,24 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
 def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: list[str] | None = None,
                    eval_clips: int = 8, progress: bool = True, config: str = "quickstart") -> dict:
     """Train, evaluate and draw; returns {"trained": {...}, "untrained": {...}, "zero_motion": {...}}."""
-    from uq4r.checkpoint import load_model
+    from uq4r.checkpoint import load_model, read_checkpoint
     from uq4r.eval.protocols import evaluate, synthetic_eval_clips, write_report
     from uq4r.lit.train import fit
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = load_config(config, overrides or [])
-    steps, per_step = calibrate_steps(cfg, budget_minutes)
-    cfg.train.max_steps = min(int(cfg.train.max_steps), steps) if cfg.train.get("cap_steps", False) else steps
+    share = 0.85  # of the budget for training; evaluation and pictures follow
+    steps, per_step = calibrate_steps(cfg, budget_minutes, share=share)
+    # The wall clock ends training (max_time) and the LR schedule anneals against it; the
+    # step cap is only a guard. A cap at the probe's estimate ended a 30-minute run after
+    # 20 minutes: the first steps, which the probe times, are slower than later ones.
+    cap = 2 * steps
+    cfg.train.max_steps = min(int(cfg.train.max_steps), cap) if cfg.train.get("cap_steps", False) else cap
     cfg.train.warmup_steps = min(int(cfg.train.warmup_steps), max(1, steps // 10))
-    print(f"uq4r quickstart: {per_step:.2f} s/step -> {cfg.train.max_steps} steps in a {budget_minutes:g}-minute budget")
+    train_minutes = share * budget_minutes
+    print(f"uq4r quickstart: {per_step:.2f} s/step (probe) -> about {steps} steps in {train_minutes:.1f} min "
+          f"of training, {share:.0%} of the {budget_minutes:g}-minute budget")
 
     d = cfg.data.train.datasets.synthetic
     scene = {"object_speed": tuple(d.object_speed)} if d.get("object_speed") else {}  # held-out clips move alike
@@ -85,15 +92,16 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion")}
 
     t0 = time.perf_counter()
-    ckpt = fit(cfg, out_dir, budget_minutes=budget_minutes, progress=progress)
+    ckpt = fit(cfg, out_dir, budget_minutes=train_minutes, progress=progress)
     train_min = (time.perf_counter() - t0) / 60
+    trained_steps = int(read_checkpoint(ckpt).get("global_step", -1))
     model = load_model(ckpt).eval()
     results["trained"] = evaluate(model, clips, **ev)
     ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion")}
     (out_dir / "metrics.json").write_text(json.dumps(ordered, indent=2))
     report = write_report(ordered, out_dir)
     print(report)
-    print(f"trained {cfg.train.max_steps} steps in {train_min:.1f} min; run folder {out_dir}")
+    print(f"trained {trained_steps} steps in {train_min:.1f} min; run folder {out_dir}")
     _pictures(model, clips[0], out_dir)
     return ordered
 
