@@ -217,7 +217,10 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-_MALLOC = "default"
+def _malloc_state() -> str:
+    from uq4r.malloc import tuned_settings
+
+    return "tuned (uq4r.malloc)" if tuned_settings() else "default"
 
 
 def add_common_args(ap: Any) -> None:
@@ -248,7 +251,7 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         "cpu": _cpu_model(),
         "logical_cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
-        "malloc": _MALLOC,
+        "malloc": _malloc_state(),
         "torch": torch.__version__,
         "python": platform.python_version(),
         "platform": platform.platform(),
@@ -262,6 +265,14 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         info["gpu"] = torch.cuda.get_device_name(device)
         info["cuda"] = torch.version.cuda
     return info
+
+
+def result_heading(script: str, res: dict[str, Any]) -> str:
+    """Markdown heading naming the script, config, dtype and the machine a result came from."""
+    m = res["machine"]
+    return (f"### {script}: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
+            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, "
+            f"malloc {m.get('malloc', 'default')}; load avg {m['load_average_1_5_15']})")
 
 
 def build_model(config: str, device: torch.device, dtype: torch.dtype, overrides: Sequence[str] = ()) -> torch.nn.Module:
@@ -350,11 +361,9 @@ def setup(args: Any) -> tuple[torch.device, torch.dtype, str]:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
-    global _MALLOC
-    _MALLOC = "default"
     if getattr(args, "malloc", "tuned") == "tuned" and device.type == "cpu":
         from uq4r.malloc import tune_cpu_malloc
 
-        _MALLOC = "tuned (uq4r.malloc)" if tune_cpu_malloc() else "default (tuning unavailable)"
+        tune_cpu_malloc()
     dtype = resolve_dtype(args.dtype)
     return device, dtype, args.config or ("uq4r_paper" if device.type == "cuda" else "uq4r_tiny")

@@ -168,10 +168,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> markdown tables (FLOP/s per Q; dominant ops)."""
-    m, st = res["machine"], res["settings"]
-    head = (f"### limit.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, malloc {m.get('malloc', 'default')}; "
-            f"load avg {m['load_average_1_5_15']}); T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
+    st = res["settings"]
+    head = (C.result_heading("limit.py", res) + f"; T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
             f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (square n = {res['matmul_size']}, best of {st['mm_sizes']})")
     t1 = C.markdown_table(
         ["Q", "GFLOP (counted)", "FLOP/query", "decode ms", "decoder GFLOP/s", "matmul GFLOP/s (interleaved)",

@@ -131,10 +131,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> markdown table of both jobs and the speed-ups."""
-    m, st, f = res["machine"], res["settings"], res["median_ms"]
+    st, f = res["settings"], res["median_ms"]
     N, P = st["views"], res["num_pairs"]
-    head = (f"### reuse.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, malloc {m.get('malloc', 'default')}; load avg {m['load_average_1_5_15']}); "
+    head = (C.result_heading("reuse.py", res) + "; "
             f"N = {N} views at {st['size']}x{st['size']}, {P} ordered pairs x {st['queries_per_pair']} queries; "
             f"median of {st['repeats']} jobs after {st['warmup']} warm-up")
     table = C.markdown_table(

@@ -222,10 +222,8 @@ def _pm(r: dict[str, Any], key: str) -> str:
 
 def to_markdown(res: dict[str, Any]) -> str:
     """The result dict -> markdown: the three sweeps, the fits and the memory table."""
-    m, st = res["machine"], res["settings"]
-    head = (f"### runtime.py: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, malloc {m.get('malloc', 'default')}; "
-            f"load avg {m['load_average_1_5_15']}); warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}")
+    st = res["settings"]
+    head = (C.result_heading("runtime.py", res) + f"; warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}")
     t1 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_views"]])
     t2 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_resolution"]])
     t3 = C.markdown_table(

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-CODE = "import uq4r.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b, a)"
+CODE = "import uq4r.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b == m.tuned_settings(), a)"
 
 
 def _run(env_extra: dict[str, str]) -> str:

@@ -15,7 +15,7 @@ import ctypes.util
 import os
 import sys
 
-__all__ = ["tune_cpu_malloc"]
+__all__ = ["tune_cpu_malloc", "tuned_settings"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -43,3 +43,8 @@ def tune_cpu_malloc(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 << 3
         return None
     _applied = {"mmap_threshold": int(mmap_threshold), "trim_threshold": int(trim_threshold)}
     return dict(_applied)
+
+
+def tuned_settings() -> dict[str, int] | None:
+    """The thresholds ``tune_cpu_malloc`` set in this process, or None if it has not applied any."""
+    return None if _applied is None else dict(_applied)
