@@ -31,7 +31,10 @@ where it is silent):
   ``point_epe_unaligned`` restore metres with the clip's recorded ``scale`` instead.
 - ``zero_motion`` predicts the GT frame-0 point for every t and zero flow. It is metric
   already, so it is scored *without* scale alignment (a zero flow has no median to align),
-  and has no camera or depth numbers (those keys are omitted).
+  and has no camera or depth numbers (those keys are omitted). ``constant_depth`` predicts
+  one depth everywhere (median-aligned: the clip's median depth) and has depth keys only.
+- Diagnostics (``uq4r.eval.diagnostics``, alignment-free): ``depth_pearson``,
+  ``corr_px_median``, ``flow_cos_t1``, ``flow_epe_t1_unaligned``.
 - Camera: AUC@5/@30 over all view pairs, ATE / RPE (delta 1 frame) after Sim(3) Umeyama
   alignment of the camera centres (camera-to-world). Video depth: median-aligned AbsRel and
   delta1 from dense source-depth queries ``(u, v, s=t=view)`` pooled over the clip's frames.
@@ -72,6 +75,7 @@ from uq4r.eval.metrics import (
     scene_flow_metrics,
     worldtrack_points,
 )
+from uq4r.eval.diagnostics import DIAGNOSTIC_KEYS, corr_px_errors, depth_pearson, flow_cos, gt_track_uv
 from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
 from uq4r.geometry import invert_extrinsics, pixel_grid
 
@@ -93,13 +97,13 @@ __all__ = [
 ]
 
 EVAL_SEED = 1_000_000
-PREDICTORS = ("model", "zero_motion")
+PREDICTORS = ("model", "zero_motion", "constant_depth")
 TRACK_KEYS = (
     "dyn_point_apd", "dyn_point_epe", "point_apd", "point_epe", "point_epe_unaligned",
     "flow_tau", "flow_epe", "flow_epe_unaligned", "flow_tau_t1", "flow_epe_t1",
 )
 CAMERA_KEYS = ("auc@5", "auc@30", "ate", "rpe_trans", "rpe_rot")
-DEPTH_KEYS = ("depth_abs_rel", "depth_delta1")
+DEPTH_KEYS = ("depth_abs_rel", "depth_delta1", "depth_pearson")
 _TRACK_FIELDS = ("query_uv", "trajectories", "track_valid")
 
 
@@ -373,6 +377,38 @@ def _track_metrics(pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], al
     return out
 
 
+def _diagnostics(pred_flow: Tensor, pred_corr: Tensor | None, clip: dict[str, Any], restore: float, who: str) -> dict[str, float]:
+    """Alignment-free diagnostics (``uq4r.eval.diagnostics``) of one clip's frame-0 tracks (T, N, ...)."""
+    gt = clip["trajectories"].double()
+    valid = clip["track_valid"].bool()
+    T = gt.shape[0]
+    t1 = valid & valid[:1] & (torch.arange(T)[:, None] >= 1)
+    dyn = dynamic_track_mask(gt, DYNAMIC_PATH_THRESHOLD_M, valid)[None].expand_as(valid) & t1
+    gt_flow = gt - gt[:1]
+    pred = pred_flow.double() * restore
+    out: dict[str, float] = {}
+
+    def flow_diag() -> dict[str, float]:
+        if not bool(dyn.any()):
+            raise ValueError("no dynamic track at t >= 1")
+        err = (pred - gt_flow).norm(dim=-1)[dyn]
+        return {"flow_cos_t1": flow_cos(pred, gt_flow, dyn), "flow_epe_t1_unaligned": float(err.mean())}
+
+    out.update(_guarded(flow_diag, ("flow_cos_t1", "flow_epe_t1_unaligned"), who, "flow diagnostics"))
+    if pred_corr is not None:
+        H, W = clip["images"].shape[-2:]
+        vis = clip.get("track_visible", valid).bool() & valid & (torch.arange(T)[:, None] >= 1)
+
+        def corr_diag() -> dict[str, float]:
+            if not bool(vis.any()):
+                raise ValueError("no visible track at t >= 1")
+            gt_uv = gt_track_uv(gt, clip["extrinsics"], clip["intrinsics"], H, W)
+            return {"corr_px_median": float(corr_px_errors(pred_corr, gt_uv, vis, H, W).median())}
+
+        out.update(_guarded(corr_diag, ("corr_px_median",), who, "correspondence diagnostics"))
+    return out
+
+
 def gt_trajectory_kind(gt_w2c: Tensor, scale: float = 1.0, rtol: float = 1e-5) -> str:
     """Classify GT camera centres of world-to-camera extrinsics (T, 4, 4): "static", "collinear" or "general".
 
@@ -449,7 +485,20 @@ def evaluate_clip(
             return {}
         gt = clip["trajectories"].double()
         pred = gt[:1].expand_as(gt)
-        return _track_metrics(pred, torch.zeros_like(gt), clip, aligned=False, who=who)
+        out = _track_metrics(pred, torch.zeros_like(gt), clip, aligned=False, who=who)
+        return {**out, **_diagnostics(torch.zeros_like(gt), None, clip, 1.0, who)}
+    if predictor == "constant_depth":
+        if "depth" not in clip:
+            return {}
+        gt_d = clip["depth"][:, :: int(depth_stride), :: int(depth_stride)]
+        m = clip["depth_valid"][:, :: int(depth_stride), :: int(depth_stride)]
+        const = torch.ones_like(gt_d, dtype=torch.float64)  # median alignment turns it into the clip's median depth
+
+        def const_depth() -> dict[str, float]:
+            r = depth_metrics(const, gt_d, m, align="median")
+            return {"depth_abs_rel": r["abs_rel"], "depth_delta1": r["delta1"], "depth_pearson": 0.0}
+
+        return _guarded(const_depth, DEPTH_KEYS, who, "depth metrics")
     if model is None:
         raise ValueError("predictor 'model' needs a model")
     device = next(model.parameters()).device
@@ -462,6 +511,8 @@ def evaluate_clip(
             pts = tracks_from_queries(q.point, T)[0].double().cpu()
             flw = tracks_from_queries(q.flow, T)[0].double().cpu()
             out.update(_track_metrics(pts, flw, clip, aligned=True, who=who))
+            crr = tracks_from_queries(q.corr, T)[0].double().cpu() if q.corr is not None else None
+            out.update(_diagnostics(flw, crr, clip, float(clip.get("scale", 1.0)), who))
         if not clip.get("has_cameras", True):
             pass
         elif enc.cameras and T >= 2:
@@ -484,7 +535,7 @@ def evaluate_clip(
 
             def depth() -> dict[str, float]:
                 r = depth_metrics(pred_d, gt_d, m, align="median")
-                return {"depth_abs_rel": r["abs_rel"], "depth_delta1": r["delta1"]}
+                return {"depth_abs_rel": r["abs_rel"], "depth_delta1": r["delta1"], "depth_pearson": depth_pearson(pred_d, gt_d.double(), m)}
 
             out.update(_guarded(depth, DEPTH_KEYS, who, "depth metrics"))
     return out
@@ -531,7 +582,7 @@ def evaluate(
     depth_stride: int = 1,
     per_sequence: list[dict[str, Any]] | None = None,
 ) -> dict[str, float]:
-    """Evaluate ``predictor`` ("model" or "zero_motion") on evaluation clips -> {metric: float} (see module docstring).
+    """Evaluate ``predictor`` ("model", "zero_motion" or "constant_depth") on evaluation clips -> {metric: float} (see module docstring).
 
     Every clip is validated before any model call, so bad input fails fast. With
     ``per_sequence`` (a list) each clip's numbers are appended as {"dataset", "index", **metrics}.
@@ -623,6 +674,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {row: evaluate(model, clips, "model", a.max_targets, a.chunk_size, a.depth_stride, per_sequence=per_seq)}
     if not a.no_baseline and any("trajectories" in c for c in clips):
         results["zero_motion"] = evaluate(None, clips, "zero_motion", a.max_targets)
+    if not a.no_baseline and any("depth" in c for c in clips):
+        results["constant_depth"] = evaluate(None, clips, "constant_depth", a.max_targets, depth_stride=a.depth_stride)
     out_dir = Path(a.out) if a.out else Path("runs") / "eval" / f"{model_name}-{tag}"
     md = write_report(results, out_dir)
     from uq4r.eval.report import jsonable

@@ -30,6 +30,9 @@ TABLES: dict[str, list[tuple[str, str, str]]] = {
         ("rpe_trans", "R_t", "{:.3f}"), ("rpe_rot", "R_r", "{:.3f}")],
     "Video depth (median scale; AbsRel, delta<1.25 fraction)": [
         ("depth_abs_rel", "Rel", "{:.4f}"), ("depth_delta1", "delta", "{:.4f}")],
+    "Learning diagnostics (alignment-free; depth Pearson r, 2D corr. px median s!=t, dynamic flow cos / EPE in m at t>=1)": [
+        ("depth_pearson", "depth_r", "{:.3f}"), ("corr_px_median", "corr_px", "{:.2f}"),
+        ("flow_cos_t1", "flow_cos_t1", "{:.3f}"), ("flow_epe_t1_unaligned", "EPE_t1_unal", "{:.4f}")],
 }
 MACRO = "Macro Avg."
 

@@ -28,6 +28,10 @@ METRIC_KEYS = (
     "flow_tau_t1",
     "flow_epe_t1",
     "depth_abs_rel",
+    "depth_pearson",
+    "corr_px_median",
+    "flow_cos_t1",
+    "flow_epe_t1_unaligned",
 )
 
 
@@ -89,7 +93,8 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     pl.seed_everything(int(cfg.seed), verbose=False)  # the same seed as fit(): the trained run's initial weights
     untrained = UQ4RModule(cfg).model.eval()
     ev = dict(depth_stride=2)  # dense depth at every other pixel keeps CPU evaluation short
-    results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion")}
+    results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion"),
+               "constant_depth": evaluate(None, clips, predictor="constant_depth", **ev)}
 
     t0 = time.perf_counter()
     ckpt = fit(cfg, out_dir, budget_minutes=train_minutes, progress=progress)
@@ -97,7 +102,7 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     trained_steps = int(read_checkpoint(ckpt).get("global_step", -1))
     model = load_model(ckpt).eval()
     results["trained"] = evaluate(model, clips, **ev)
-    ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion")}
+    ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion", "constant_depth")}
     (out_dir / "metrics.json").write_text(json.dumps(ordered, indent=2))
     report = write_report(ordered, out_dir)
     print(report)
