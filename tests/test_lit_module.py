@@ -32,3 +32,47 @@ def test_optimizer_groups_follow_the_paper():
     n_backbone = sum(p.numel() for p in groups["backbone"]["params"])
     assert n_backbone == sum(p.numel() for p in module.model.backbone.parameters())
     assert n_backbone + sum(p.numel() for p in groups["new"]["params"]) == sum(p.numel() for p in module.parameters())
+
+
+def test_uniform_depth_queries_cover_every_view_and_repeat_per_step():
+    module = UQ4RModule(_cfg("train.uniform_depth_queries=256", "loss.terms.depth_uniform={name: depth_silog, queries: uniform}"))
+    batch = {"images": torch.rand(1, 3, 3, 56, 56)}
+    uv, s = module.uniform_query_set(batch)
+    assert uv.shape == (1, 256, 2) and s.shape == (1, 256)
+    assert set(s.unique().tolist()) == {0, 1, 2} and uv.abs().max() < 1
+    uv2, s2 = module.uniform_query_set(batch)
+    assert torch.equal(uv, uv2) and torch.equal(s, s2)  # a function of (seed, step): exact resume
+
+
+def test_uniform_set_needs_its_queries():
+    with pytest.raises(ValueError, match="uniform_depth_queries"):
+        UQ4RModule(_cfg("loss.terms.depth_uniform={name: depth_silog, queries: uniform}"))
+
+
+def test_training_logs_carry_flow_and_gradient_diagnostics():
+    from uq4r.lit.datamodule import UQ4RDataModule, collate
+
+    cfg = _cfg("train.grad_norm_every=1")
+    module = UQ4RModule(cfg)
+    dm = UQ4RDataModule(cfg, seed=0)
+    dm.setup("fit")
+    batch = collate([dm.train_set[0]])
+    total, logs = module.compute_loss(batch)
+    assert {"diag/flow_mag_pred", "diag/flow_mag_true", "diag/flow_dir_raw_norm"} <= set(logs)
+    from uq4r.lit.diagnostics import term_grad_norms
+
+    norms = term_grad_norms(module.loss.last_weighted, module.model.backbone.parameters())
+    assert set(norms) == {f"diag/grad_norm/{k}" for k in module.loss.terms}
+    assert norms["diag/grad_norm/camera"] > 0 and all(torch.isfinite(v) for v in norms.values())
+
+
+def test_flow_collapse_monitor_warns_once_after_patience():
+    from uq4r.lit.diagnostics import FlowCollapseMonitor
+
+    mon = FlowCollapseMonitor(ratio=0.1, patience=3)
+    assert not mon.update(1, 0.001, 0.015) and not mon.update(2, 0.001, 0.015)
+    assert not mon.update(3, 0.01, 0.015)  # recovered: the count restarts
+    mon.update(4, 0.001, 0.015), mon.update(5, 0.001, 0.015)
+    with pytest.warns(RuntimeWarning, match="collapsing at step 6"):
+        assert mon.update(6, 0.001, 0.015)
+    assert not mon.update(7, 0.001, 0.015)  # once

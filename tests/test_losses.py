@@ -434,3 +434,35 @@ def test_zero_motion_gradients_finite(param):
     if param == "dir_mag":
         # m = softplus(0) > 0 on static points: the static-magnitude term still pulls the flow head
         assert last.bias.grad[3].abs() > 0
+
+
+# -- small-scale aids: scale-invariant log depth, extra query sets ------------------------------
+def test_depth_silog_hand_case():
+    from uq4r.losses.depth_silog import DepthSILogLoss
+
+    batch = fake_batch()
+    out = fake_output(batch)
+    gt, _ = gather_source_depth(batch["depth"], batch["depth_valid"], batch["query_uv"], batch["query_s"])
+    out.depth = gt * 2.0  # a pure scale error: g = log 2 everywhere
+    g = math.log(2.0)
+    assert torch.allclose(DepthSILogLoss(lam=1.0)(out, None, batch).per_sample, torch.zeros(B), atol=1e-6)
+    assert torch.allclose(DepthSILogLoss(lam=0.5)(out, None, batch).per_sample, torch.full((B,), 0.5 * g * g), atol=1e-5)
+    assert torch.allclose(DepthSILogLoss(lam=0.0)(out, None, batch).per_sample, torch.full((B,), g * g), atol=1e-5)
+    with pytest.raises(ValueError, match="lam"):
+        DepthSILogLoss(lam=2.0)
+
+
+def test_total_loss_routes_terms_to_their_query_set():
+    batch = fake_batch()
+    out = fake_output(batch)
+    other = fake_output(batch, noise=0.5)
+    total = TotalLoss({"depth": {"name": "depth"}, "depth_uniform": {"name": "depth_silog", "queries": "uniform"}})
+    assert total.query_sets() == {"uniform"}
+    with pytest.raises(KeyError, match="uniform"):
+        total(out, None, batch)
+    _, logs_a = total(out, None, batch, {"uniform": (out, batch)})
+    _, logs_b = total(out, None, batch, {"uniform": (other, batch)})
+    assert logs_a["loss/depth"] == logs_b["loss/depth"]  # the sampled-set term ignores the extra set
+    assert logs_a["loss/depth_uniform"] != logs_b["loss/depth_uniform"]
+    with pytest.raises(ValueError, match="queries"):
+        TotalLoss({"depth": {"name": "depth", "queries": ""}})

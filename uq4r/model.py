@@ -36,7 +36,7 @@ class EncodedClip:
     """One encoding of a clip, reusable for any number of ``query`` calls.
 
     pyramid: 4 x (B, D, T, H_l, W_l) source feature levels, finest first.
-    targets: (B, T, N, D) flattened deepest level with position embedding (keys/values of M_t).
+    targets: (B, T, N, D) flattened target level (default the deepest) with position embedding (keys/values of M_t).
     cameras: per refinement step (B, T, 9) camera encodings ``[t, q_xyzw, fov_v, fov_h]``
         of world(=view 0)-to-camera extrinsics; empty when the model has no camera head.
     camera_tokens: (B, T, C) backbone camera tokens.
@@ -140,6 +140,7 @@ class UniQuery4R(nn.Module):
         position_freqs: int = 8,
         chunk_size: int = 30000,
         tile_size: int | None = 2048,
+        target_level: int = -1,
     ) -> None:
         super().__init__()
         self.dim = dim
@@ -147,9 +148,12 @@ class UniQuery4R(nn.Module):
         if tile_size is not None and int(tile_size) < 1:
             raise ValueError(f"tile_size must be >= 1 or null, got {tile_size}")
         self.tile_size = None if tile_size is None else int(tile_size)
+        self.target_level = int(target_level)
         self.backbone = BACKBONES.build(backbone)
         self.pyramid = DECODERS.build(_with_defaults(DECODERS, pyramid, in_dims=tuple(self.backbone.layer_dims), dim=dim))
         self.fusion = DECODERS.build(_with_defaults(DECODERS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=dim))
+        if not -len(self.pyramid.out_dims) <= self.target_level < len(self.pyramid.out_dims):
+            raise ValueError(f"target_level {target_level} does not name one of the {len(self.pyramid.out_dims)} pyramid levels")
         self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=dim))
         self._decoder_tiles = _accepts(self.decoder.forward, "tile_size")
         self.position = FourierPosition(dim, position_freqs) if (query_position or target_position) else None
@@ -179,9 +183,10 @@ class UniQuery4R(nn.Module):
         """images (B, T, 3, H, W) in [0, 1] -> EncodedClip (independent of any query)."""
         feats: BackboneOutput = self.backbone(images)
         pyramid = self.pyramid(feats.layers)
-        deepest = pyramid[-1]  # (B, D, T, h, w)
-        B, D, T, h, w = deepest.shape
-        targets = deepest.permute(0, 2, 3, 4, 1).reshape(B, T, h * w, D)
+        # M_t: the deepest level (the paper's); tiny configs may attend to a finer one
+        level = pyramid[self.target_level]  # (B, D, T, h, w)
+        B, D, T, h, w = level.shape
+        targets = level.permute(0, 2, 3, 4, 1).reshape(B, T, h * w, D)
         if self.target_position:
             targets = targets + self.position(token_centres(h, w, targets.device, targets.dtype))
         cameras = self.camera_head(feats.camera) if self.camera_head is not None else []

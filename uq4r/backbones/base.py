@@ -2,9 +2,11 @@
 
 A backbone maps a clip ``images (B, T, 3, H, W)`` in [0, 1] to
 
-* ``layers``: a list of 4 tensors ``(B, T, h, w, C_l)`` -- patch tokens (special tokens
-  removed) from 4 chosen blocks, ``h = H // patch_size``, ``w = W // patch_size``;
-  ordered shallow -> deep;
+* ``layers``: a list of 4 tensors ``(B, T, h_l, w_l, C_l)`` ordered shallow/fine -> deep --
+  for the ViT families patch tokens (special tokens removed) from 4 chosen blocks, all at
+  ``h = H // patch_size``, ``w = W // patch_size``; a hybrid backbone (``hybrid_vit``) may
+  return finer levels first (any resolution: the pyramid and the sampling work in
+  normalized coordinates);
 * ``camera``: per-view camera tokens ``(B, T, C_cam)`` read by the camera head.
 
 Each backbone normalizes the [0, 1] input itself (ImageNet mean/std for the DINOv2

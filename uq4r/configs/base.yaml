@@ -9,6 +9,7 @@ model:
   query_position: true          # add a Fourier embedding of (u, v) to q_s (paper silent; DESIGN.md)
   target_position: true         # add the same embedding to M_t's tokens (absolute position)
   position_freqs: 8
+  target_level: -1              # pyramid level that forms M_t (the paper: the deepest)
   backbone:
     name: da3_giant             # DA3-Giant ViT: blocks 19/27/33/39 -> 3072-D tokens
   pyramid:
@@ -61,6 +62,7 @@ train:
   warmup_steps: 1000
   min_lr: 1.0e-8
   grad_clip: 1.0
+  uniform_depth_queries: 0      # extra pixel-centre depth queries per clip for terms with `queries: uniform` (0 = the paper: off)
   precision: bf16-mixed
   accelerator: auto
   devices: 1
@@ -68,6 +70,7 @@ train:
   strategy: auto                # ddp / fsdp for multi-GPU (Lightning's own)
   checkpoint_every: 1000
   log_every: 50
+  grad_norm_every: 0            # log each loss term's gradient norm on the backbone every N steps (one backward per term; 0 = off)
   val_every: null
   limit_val_batches: 1.0
   time_budget_minutes: null

@@ -16,6 +16,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from uq4r.config import create_model
+from uq4r.lit.diagnostics import FlowCollapseMonitor, flow_stats, term_grad_norms
 
 __all__ = ["UQ4RModule", "warmup_cosine"]
 
@@ -48,17 +49,65 @@ class UQ4RModule(pl.LightningModule):
 
         loss_cfg = OmegaConf.to_container(cfg.loss, resolve=True) if "loss" in cfg else {}
         self.loss = TotalLoss(**loss_cfg)
+        self.uniform_queries = int(cfg.train.get("uniform_depth_queries", 0) or 0) if "train" in cfg else 0
+        if self.uniform_queries < 0:
+            raise ValueError(f"train.uniform_depth_queries must be >= 0, got {self.uniform_queries}")
+        wanted = self.loss.query_sets()
+        if "uniform" in wanted and self.uniform_queries == 0:
+            raise ValueError("a loss term reads the 'uniform' query set but train.uniform_depth_queries is 0; set it (e.g. 1024)")
+        unknown = sorted(wanted - {"uniform"})
+        if unknown:
+            raise ValueError(f"loss terms read unknown query set(s) {unknown}; known: 'sampled', 'uniform'")
+        self._uniform_heads = [h for h, src in self.model.head_inputs.items() if src == "qs"]
+        t = cfg.get("train", {})
+        self.grad_norm_every = int(t.get("grad_norm_every", 0) or 0)
+        self.collapse = FlowCollapseMonitor()
+        if self.uniform_queries and not self._uniform_heads:
+            raise ValueError("train.uniform_depth_queries needs a head that reads q_s (the depth head)")
 
     # -- steps ----------------------------------------------------------------------------
     def compute_loss(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Encode the clip once, decode every sampled query, weigh the loss terms -> (total, logs)."""
         enc = self.model.encode(batch["images"])
         out = self.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
-        return self.loss(out, enc, batch)
+        extra = {}
+        if self.uniform_queries and "uniform" in self.loss.query_sets():
+            uv, s = self.uniform_query_set(batch)
+            out_u = self.model.query(enc, uv, s, s, heads=self._uniform_heads)  # q_s heads only: no cross-attention
+            extra["uniform"] = (out_u, {**batch, "query_uv": uv, "query_s": s, "query_t": s})
+        total, logs = self.loss(out, enc, batch, extra)
+        logs.update(flow_stats(out, batch))
+        return total, logs
+
+    def uniform_query_set(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pixel-centre queries spread uniformly over every view -> uv (B, N, 2), s (B, N).
+
+        Depth ground truth is dense, so depth need not be learned only where the dataset put
+        its queries (half on moving objects, near the image centre): that bias teaches a
+        position prior. Drawn from a generator seeded by the step so resumed runs repeat them.
+        """
+        from uq4r.geometry import pixel_to_normalized
+
+        B, T, _, H, W = batch["images"].shape
+        n = self.uniform_queries
+        g = torch.Generator().manual_seed(int(self.cfg.get("seed", 0)) * 1_000_003 + int(self.global_step))
+        idx = torch.randint(0, T * H * W, (B, n), generator=g)
+        s = idx // (H * W)
+        pix = idx % (H * W)
+        xy = torch.stack([pix % W, pix // W], dim=-1).float()
+        uv = pixel_to_normalized(xy, H, W)
+        device = batch["images"].device
+        return uv.to(device), s.to(device)
 
     def _step(self, batch: dict, stage: str) -> torch.Tensor:
         total, logs = self.compute_loss(batch)
+        self.last_terms = {k: v.detach() for k, v in logs.items()}  # read by the non-finite guard in lit/train.py
         bs = batch["images"].shape[0]
+        if stage == "train" and self.grad_norm_every and self.global_step % self.grad_norm_every == 0:
+            # one extra backward through the backbone (shared by every term) per term
+            logs.update(term_grad_norms(self.loss.last_weighted, self.model.backbone.parameters()))
+        if stage == "train" and "diag/flow_mag_pred" in logs and self.global_step % max(1, int(self.cfg.train.log_every)) == 0:
+            self.collapse.update(int(self.global_step), float(logs["diag/flow_mag_pred"]), float(logs["diag/flow_mag_true"]))
         self.log(f"{stage}/loss", total.detach(), prog_bar=True, batch_size=bs, sync_dist=stage != "train")
         self.log_dict({f"{stage}/{k}": v.detach() for k, v in logs.items()}, batch_size=bs, sync_dist=stage != "train")
         return total
@@ -70,6 +119,18 @@ class UQ4RModule(pl.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         """Validation loss on held-out clips."""
         return self._step(batch, "val")
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """Log the global gradient norm and the factor by which clipping (train.grad_clip) will scale it."""
+        if self.global_step % max(1, int(self.cfg.train.log_every)) != 0:
+            return
+        grads = [p.grad for p in self.parameters() if p.grad is not None]
+        if not grads:
+            return
+        norm = torch.nn.utils.get_total_norm(grads).detach()
+        clip = float(self.cfg.train.get("grad_clip") or 0.0)
+        factor = torch.clamp(clip / norm.clamp_min(1e-12), max=1.0) if clip > 0 else torch.ones(())
+        self.log_dict({"diag/grad_norm_total": norm, "diag/clip_factor": factor}, batch_size=1)
 
     # -- optimizer ------------------------------------------------------------------------
     def configure_optimizers(self):

@@ -188,9 +188,14 @@ class LossTerm(nn.Module, metaclass=abc.ABCMeta):
 
     default_weight: float = 1.0
 
-    def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None) -> None:
+    def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None, queries: str = "sampled") -> None:
         super().__init__()
         self.weight = float(self.default_weight if weight is None else weight)
+        if not isinstance(queries, str) or not queries:
+            raise ValueError(f"queries must name a query set ('sampled' or e.g. 'uniform'), got {queries!r}")
+        # which query set the term reads: the dataset's sampled queries, or an extra set the
+        # training step decodes (``uniform``: train.uniform_depth_queries pixel-centre queries)
+        self.queries = queries
         overrides = _to_plain(overrides) or {}
         if not isinstance(overrides, Mapping):
             raise ValueError(f"overrides must map dataset name -> weight, got {type(overrides).__name__}")
@@ -258,8 +263,14 @@ class TotalLoss(nn.Module):
         """The paper's final-model objective (PAPER_LOSS_TERMS with PAPER_LOSS_OUTER)."""
         return cls(copy.deepcopy(PAPER_LOSS_TERMS), dict(PAPER_LOSS_OUTER))
 
-    def forward(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
-        """(QueryOutput, EncodedClip, batch) -> (total loss (), logs of detached scalars)."""
+    def query_sets(self) -> set[str]:
+        """Names of the query sets the terms read besides ``sampled``."""
+        return {t.queries for t in self.terms.values() if t.queries != "sampled"}
+
+    def forward(
+        self, out: Any, enc: Any, batch: Mapping[str, Any], extra: Mapping[str, tuple[Any, Mapping[str, Any]]] | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """(QueryOutput, EncodedClip, batch[, {set: (QueryOutput, batch)}]) -> (total loss (), logs of detached scalars)."""
         if "query_uv" not in batch:
             raise KeyError("batch needs 'query_uv' (B, Q, 2)")
         B = batch["query_uv"].shape[0]
@@ -267,14 +278,22 @@ class TotalLoss(nn.Module):
         datasets = batch_datasets(batch, B)
         total = torch.zeros((), device=device)
         logs: dict[str, Tensor] = {}
+        self.last_weighted: dict[str, Tensor] = {}
         for key, term in self.terms.items():
-            value = term(out, enc, batch)
+            if term.queries == "sampled":
+                value = term(out, enc, batch)
+            else:
+                if not extra or term.queries not in extra:
+                    raise KeyError(f"loss term '{key}' reads the '{term.queries}' query set, which this step did not decode "
+                                   f"(sets given: {sorted(extra or {})}; set train.uniform_depth_queries > 0 for 'uniform')")
+                value = term(extra[term.queries][0], enc, extra[term.queries][1])
             if value.per_sample.shape != (B,):
                 raise ValueError(f"loss term '{key}' returned per_sample {tuple(value.per_sample.shape)}, expected ({B},)")
             w = term.sample_weights(datasets, device) * self.outer[key]
             zero = torch.zeros((), dtype=value.per_sample.dtype, device=device)
             weighted = torch.where(value.available & (w != 0), w * value.per_sample, zero).sum() / B
             total = total + weighted
+            self.last_weighted[key] = weighted  # with graph: per-term gradient diagnostics read it
             logs[f"loss/{key}"] = value.mean().detach()
             logs[f"loss/{key}/weighted"] = weighted.detach()
             logs[f"loss/{key}/available"] = value.available.float().mean().detach()

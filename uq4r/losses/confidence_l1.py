@@ -97,8 +97,9 @@ class _ConfidenceL1(LossTerm):
         top_fraction: float = 0.01,
         min_count: int = 1000,
         eps: float = 1e-6,
+        queries: str = "sampled",
     ) -> None:
-        super().__init__(weight, overrides)
+        super().__init__(weight, overrides, queries)
         if not 0.0 <= top_fraction < 1.0:
             raise ValueError(f"top_fraction must lie in [0, 1), got {top_fraction}")
         self.conf_reg = float(conf_reg)

@@ -1,0 +1,59 @@
+"""Scale-invariant log-depth loss on source depth (a small-scale training aid, not in the paper).
+
+``g_i = log d_i - log d*_i`` over a clip's valid queries; ``L = mean g^2 - lam (mean g)^2``
+(Eigen et al.'s scale-invariant error without the square root, whose gradient blows up
+near 0). ``lam = 1`` ignores the global scale entirely; the default 0.5 keeps half of it,
+so the prediction stays in the clip's normalized units that the point head shares. Unlike
+the relative L1 (weights 1/d*), it does not pull predictions low, and it rewards depth
+*ordering* across the image, which a position prior cannot fake. Meant for the dense
+``uniform`` query set (``queries: uniform``), where many pixels per view are available.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+
+from uq4r.losses.base import LossTerm, LossValue, masked_mean, require, require_output
+from uq4r.losses.confidence_l1 import gather_source_depth
+from uq4r.registry import LOSSES
+
+__all__ = ["DepthSILogLoss"]
+
+
+@LOSSES.register("depth_silog", test_config={})
+class DepthSILogLoss(LossTerm):
+    """Scale-invariant log loss between predicted source depth (B, Q) and the depth map of view s."""
+
+    default_weight = 1.0
+
+    def __init__(
+        self,
+        weight: float | None = None,
+        overrides: Mapping[str, float] | None = None,
+        lam: float = 0.5,
+        queries: str = "sampled",
+        min_depth: float = 1e-6,
+    ) -> None:
+        super().__init__(weight, overrides, queries)
+        if not 0.0 <= lam <= 1.0:
+            raise ValueError(f"lam must lie in [0, 1], got {lam}")
+        self.lam = float(lam)
+        self.min_depth = float(min_depth)
+
+    def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
+        """out.depth (B, Q); batch query_uv/query_s, depth/depth_valid (B, T, H, W) -> LossValue."""
+        uv = require(batch, "query_uv", (None, None, 2))
+        B, Q = uv.shape[:2]
+        s = require(batch, "query_s", (B, Q), torch.long)
+        depth = require(batch, "depth", (B, None, None, None))
+        depth_valid = require(batch, "depth_valid", tuple(depth.shape), torch.bool)
+        pred = require_output(getattr(out, "depth", None), "depth", (B, Q))
+        gt, valid = gather_source_depth(depth, depth_valid, uv, s)
+        valid = valid & torch.isfinite(pred) & (pred > 0)
+        g = torch.log(pred.clamp_min(self.min_depth)) - torch.log(gt.clamp_min(self.min_depth))
+        g = torch.where(valid, g, torch.zeros_like(g))
+        mean_g = masked_mean(g, valid, dim=1)
+        per_sample = masked_mean(g * g, valid, dim=1) - self.lam * mean_g * mean_g
+        logs = {"log_rmse": masked_mean(g.detach() ** 2, valid).sqrt(), "valid_fraction": valid.float().mean()}
+        return LossValue(per_sample, valid.any(1), logs)
