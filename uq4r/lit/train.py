@@ -1,37 +1,77 @@
-"""``uq4r train CONFIG [key=value ...]``: Lightning training with atomic checkpoints and exact resume.
+"""``uq4r train CONFIG [key=value ...]``: Lightning training with atomic checkpoints, exact resume and safe stops.
 
 Run folder layout (``--out``, default ``runs/<name>``)::
 
+    .uq4r-output           marker: uq4r wrote this folder (``--overwrite`` needs it)
     config.yaml            resolved config (also inside every checkpoint)
-    checkpoints/last.ckpt  written atomically every ``train.checkpoint_every`` steps and at the end
+    checkpoints/last.ckpt  written atomically every ``train.checkpoint_every`` steps, at the end and on a stop signal
     csv/, tb/              CSV and TensorBoard logs
+
+Safety (docs/reliability.md): the config is type- and range-checked and every component is
+built before the folder is touched; an existing run is continued only with ``--resume`` (after
+checking that the checkpoint fits the config) and replaced only with ``--overwrite``; a lock
+stops a second run on the same folder. SIGTERM / SIGINT finish the current step, save
+``last.ckpt`` and exit with 128 + signal, printing the command that resumes. A NaN or inf loss
+stops at once (exit 1), naming the step and the loss terms; the last finite checkpoint stays.
+SLURM: Lightning's ``SLURMEnvironment`` (auto-requeue) saves ``hpc_ckpt_N.ckpt`` on the requeue
+signal (SIGUSR1) and requeues the job; a requeued job (``SLURM_RESTART_COUNT`` > 0) resumes from
+the newest checkpoint without ``--resume``.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import shlex
+import shutil
+import signal
 import sys
+import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from uq4r.checkpoint import atomic_torch_save
+from uq4r import safety
+from uq4r.checkpoint import atomic_torch_save, load_torch_file
 from uq4r.config import load_config
+from uq4r.errors import NonFiniteLossError, RunStopped, UserError, run_cli
+from uq4r.lit.validate import check_budget_minutes, validate_train_config
 
-__all__ = ["AtomicCheckpointIO", "PeriodicCheckpoint", "StopAtStep", "build_trainer", "prepare", "fit", "main"]
+__all__ = [
+    "AtomicCheckpointIO",
+    "PeriodicCheckpoint",
+    "StopAtStep",
+    "NonFiniteLossGuard",
+    "GracefulStop",
+    "PlainProgress",
+    "RUN_ARTEFACTS",
+    "build_trainer",
+    "prepare",
+    "check_resume",
+    "fit",
+    "main",
+]
+
+# what uq4r train writes into a run folder (and all that --overwrite removes)
+RUN_ARTEFACTS = ("config.yaml", "checkpoints", "csv", "tb")
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """Checkpoint IO that writes a temp file and renames it, so a crash never leaves half a file."""
+    """Checkpoint IO that writes a temp file and renames it, and reads weights-only (no code from a file)."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options: Any = None) -> None:
         atomic_torch_save(checkpoint, path)
+
+    def load_checkpoint(self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+        # weights_only is forced: Lightning's loop state is plain containers (see uq4r.checkpoint.SAFE_GLOBALS)
+        return load_torch_file(path, "checkpoint")
 
 
 class PeriodicCheckpoint(Callback):
@@ -47,18 +87,19 @@ class PeriodicCheckpoint(Callback):
         """Path of the rolling checkpoint."""
         return self.dirpath / "last.ckpt"
 
-    def _save(self, trainer: pl.Trainer) -> None:
-        if trainer.global_step == self._last_saved:
-            return
-        trainer.save_checkpoint(self.last_path, weights_only=False)  # full state for --resume (and no per-save log line)
-        self._last_saved = trainer.global_step
+    def save(self, trainer: pl.Trainer) -> Path:
+        """Save the full training state at the current step (once per step) -> path."""
+        if trainer.global_step != self._last_saved:
+            trainer.save_checkpoint(self.last_path, weights_only=False)  # full state for --resume (and no per-save log line)
+            self._last_saved = trainer.global_step
+        return self.last_path
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
         if self.every > 0 and trainer.global_step > 0 and trainer.global_step % self.every == 0:
-            self._save(trainer)
+            self.save(trainer)
 
     def on_train_end(self, trainer: pl.Trainer, pl_module) -> None:
-        self._save(trainer)
+        self.save(trainer)
 
 
 class StopAtStep(Callback):
@@ -72,15 +113,124 @@ class StopAtStep(Callback):
             trainer.should_stop = True
 
 
-def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: float | None = None, progress: bool = True) -> pl.Trainer:
-    """A Trainer configured from ``cfg.train`` (precision, devices, strategy, clipping, logging)."""
+class NonFiniteLossGuard(Callback):
+    """Raise NonFiniteLossError before the backward of a NaN / inf loss, naming the step and the bad terms."""
+
+    def __init__(self, checkpoint: PeriodicCheckpoint) -> None:
+        self.checkpoint = checkpoint
+
+    def on_before_backward(self, trainer: pl.Trainer, pl_module: pl.LightningModule, loss: torch.Tensor) -> None:
+        if bool(torch.isfinite(loss.detach()).all()):
+            return
+        terms = getattr(pl_module, "last_terms", None) or {}
+        bad = [f"{k}={float(v.float().mean()):g}" for k, v in terms.items() if not bool(torch.isfinite(v).all())]
+        which = f"non-finite terms: {', '.join(bad)}" if bad else "every term is finite: their weighted sum overflowed"
+        kept = (f"the last finite checkpoint is kept: {self.checkpoint.last_path}" if self.checkpoint.last_path.is_file()
+                else "no checkpoint was written before it")
+        raise NonFiniteLossError(
+            f"training stopped: the loss is {float(loss.detach().float()):g} at step {trainer.global_step + 1} ({which}); "
+            f"{kept}. Lower train.lr or check the data"
+        )
+
+
+class GracefulStop(Callback):
+    """SIGTERM / SIGINT: finish the current step, save ``last.ckpt`` atomically, raise RunStopped.
+
+    A second SIGINT interrupts at once (no save). Lightning's own SIGTERM handling (and its
+    cross-rank broadcast) stays in place: handlers are installed before ``trainer.fit``, which
+    chains them.
+    """
+
+    def __init__(self, checkpoint: PeriodicCheckpoint, resume_command: str) -> None:
+        self.checkpoint = checkpoint
+        self.resume_command = resume_command
+        self.signum: int | None = None
+        self.trainer: pl.Trainer | None = None
+        self._previous: dict[int, Any] = {}
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        """Install the SIGTERM / SIGINT handlers for the ``with`` body (main thread only)."""
+        try:
+            for s in (signal.SIGTERM, signal.SIGINT):
+                self._previous[s] = signal.signal(s, self._handler)
+        except ValueError:  # not the main thread: signals stay as they are
+            pass
+        try:
+            yield
+        finally:
+            for s, h in self._previous.items():
+                signal.signal(s, h)
+            self._previous = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.signum is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # the user insists
+        self.signum = signum
+        connector = getattr(self.trainer, "_signal_connector", None)
+        if connector is not None:  # Lightning broadcasts this flag to every DDP rank
+            connector.received_sigterm = True
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self.trainer = trainer
+
+    def stop_error(self, step: int, path: Path | None) -> RunStopped:
+        """The RunStopped for a stop at ``step`` with the checkpoint at ``path``."""
+        sig = signal.Signals(self.signum or signal.SIGTERM)
+        saved = f"checkpoint {path}" if path is not None else "no checkpoint saved"
+        return RunStopped(f"stopped at step {step} ({sig.name}; {saved}); resume with: {self.resume_command}",
+                          exit_code=128 + int(sig))
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if self.signum is not None and trainer.world_size == 1:
+            raise self.stop_error(trainer.global_step, self.checkpoint.save(trainer))
+
+    def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException) -> None:
+        # Lightning raises SIGTERMException outside the batch end (validation, DDP broadcast): the state is
+        # consistent there too (between steps), so save it
+        if isinstance(exception, SIGTERMException):
+            if self.signum is None:
+                self.signum = signal.SIGTERM
+            self.checkpoint.save(trainer)
+
+
+class PlainProgress(Callback):
+    """One plain line per ``every`` steps on stderr (for logs: no cursor escapes)."""
+
+    def __init__(self, every: int) -> None:
+        self.every = max(1, int(every))
+        self._t0 = 0.0
+        self._step0 = 0
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module) -> None:
+        self._t0, self._step0 = time.perf_counter(), trainer.global_step
+        print(f"uq4r train: training from step {trainer.global_step} (max_steps {trainer.max_steps})", file=sys.stderr, flush=True)
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step % self.every:
+            return
+        loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
+        per = (time.perf_counter() - self._t0) / max(1, step - self._step0)
+        text = f" loss {float(loss):.4f}" if isinstance(loss, torch.Tensor) else ""
+        print(f"uq4r train: step {step}{text} ({per:.2f} s/step)", file=sys.stderr, flush=True)
+
+
+def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: float | None = None, progress: bool = True,
+                  resume_command: str | None = None) -> pl.Trainer:
+    """A Trainer configured from ``cfg.train`` (precision, devices, strategy, clipping, logging, safe stops)."""
     t = cfg.train
     out_dir = Path(out_dir)
-    callbacks: list[Callback] = [PeriodicCheckpoint(out_dir / "checkpoints", int(t.checkpoint_every)), LearningRateMonitor("step")]
+    periodic = PeriodicCheckpoint(out_dir / "checkpoints", int(t.checkpoint_every))
+    hint = resume_command or shlex.join(["uq4r", "train", str(out_dir / "config.yaml"), "--out", str(out_dir), "--resume"])
+    callbacks: list[Callback] = [periodic, NonFiniteLossGuard(periodic), GracefulStop(periodic, hint), LearningRateMonitor("step")]
     if t.get("stop_at_step"):
         callbacks.append(StopAtStep(int(t.stop_at_step)))
-    if progress:
+    bar = progress and sys.stderr.isatty()
+    if bar:
         callbacks.append(TQDMProgressBar(refresh_rate=max(1, int(t.log_every) // 5)))
+    elif progress:
+        callbacks.append(PlainProgress(int(t.log_every)))
     budget = budget_minutes if budget_minutes is not None else t.get("time_budget_minutes")
     return pl.Trainer(
         default_root_dir=str(out_dir),
@@ -104,7 +254,7 @@ def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: f
         enable_checkpointing=False,  # PeriodicCheckpoint writes the (atomic) checkpoints
         callbacks=callbacks,
         plugins=[AtomicCheckpointIO()],
-        enable_progress_bar=progress,
+        enable_progress_bar=bar,
         enable_model_summary=False,
         use_distributed_sampler=False,
         deterministic=bool(t.get("deterministic", False)),
@@ -112,13 +262,11 @@ def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: f
 
 
 def prepare(cfg: DictConfig):
-    """Build module and datamodule up front so a bad config fails before any training."""
+    """Check the config's values, then build module and datamodule so a bad config fails before any training."""
     from uq4r.lit.datamodule import UQ4RDataModule
     from uq4r.lit.module import UQ4RModule
 
-    for key in ("model", "data", "loss", "train"):
-        if key not in cfg:
-            raise KeyError(f"config has no '{key}' section (sections: {list(cfg.keys())})")
+    validate_train_config(cfg)
     pl.seed_everything(int(cfg.seed), workers=True, verbose=False)
     module = UQ4RModule(cfg)
     dm = UQ4RDataModule(cfg, seed=int(cfg.seed))
@@ -126,36 +274,164 @@ def prepare(cfg: DictConfig):
     return module, dm
 
 
-def fit(cfg: DictConfig, out_dir: str | os.PathLike, resume: bool = False, budget_minutes: float | None = None, progress: bool = True) -> Path:
-    """Train (or resume) into ``out_dir``; returns the path of the final checkpoint."""
+def _is_primary_process() -> bool:
+    """False in DDP / SLURM ranks other than 0: only rank 0 checks, locks and writes the run folder."""
+    for var in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"):
+        v = os.environ.get(var, "")
+        if v.isdigit() and int(v) > 0:
+            return False
+    return True
+
+
+def _holds_run(out: Path) -> bool:
+    return out.is_dir() and (safety.has_marker(out) or any((out / n).exists() for n in RUN_ARTEFACTS)
+                             or any(out.glob("hpc_ckpt_*.ckpt")))
+
+
+def _resume_checkpoint(out: Path) -> Path | None:
+    """The newest of ``checkpoints/last.ckpt`` and Lightning's SLURM ``hpc_ckpt_N.ckpt`` in ``out``."""
+    found = [p for p in [out / "checkpoints" / "last.ckpt", *out.glob("hpc_ckpt_*.ckpt")] if p.is_file()]
+    return max(found, key=lambda p: p.stat().st_mtime_ns) if found else None
+
+
+def _check_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file, not a run folder")
+    if not _holds_run(out) or resume:
+        return
+    if not overwrite:
+        ckpt = _resume_checkpoint(out)
+        what = f"an earlier run (checkpoint {ckpt})" if ckpt else "an earlier run"
+        raise UserError(f"{out} holds {what}; pass --resume to continue it, --overwrite to start it again, "
+                        "or choose another --out")
+    if not safety.has_marker(out):
+        raise UserError(f"--overwrite replaces only run folders uq4r wrote, and {out} has no {safety.MARKER} marker; "
+                        "move it away or choose another --out")
+
+
+def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: node}
+
+
+def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: pl.LightningModule) -> int:
+    """UserError unless the checkpoint's model config and weight shapes match ``cfg`` / ``module`` -> its step."""
+    from uq4r.checkpoint import checkpoint_config, model_state_dict, read_checkpoint
+
+    ckpt = read_checkpoint(ckpt_path, mmap=True)  # mapped lazily: only the config and the shapes are read
+    step = int(ckpt.get("global_step", -1))
+    old = _flat(OmegaConf.to_container(checkpoint_config(ckpt).get("model", {}), resolve=True), "model")
+    new = _flat(OmegaConf.to_container(cfg.model, resolve=True), "model")
+    diff = [k for k in sorted(set(old) | set(new)) if old.get(k, "<absent>") != new.get(k, "<absent>")]
+    if diff:
+        shown = ", ".join(f"{k} ({old.get(k, '<absent>')!r} in the checkpoint, {new.get(k, '<absent>')!r} now)" for k in diff[:5])
+        more = f" and {len(diff) - 5} more" if len(diff) > 5 else ""
+        raise UserError(f"cannot resume from {ckpt_path} (step {step}): the config differs in {shown}{more}; resume with "
+                        "the run's own config.yaml, or train into another --out")
+    sd = model_state_dict(ckpt)
+    want = module.model.state_dict()
+    bad = [k for k in want if k not in sd or tuple(sd[k].shape) != tuple(want[k].shape)] + [k for k in sd if k not in want]
+    if bad:
+        raise UserError(f"cannot resume from {ckpt_path} (step {step}): its weights do not fit the model "
+                        f"({len(bad)} tensors differ, e.g. {', '.join(bad[:3])})")
+    return step
+
+
+def _start_folder(out: Path, overwrite: bool, fresh: bool) -> None:
+    """Create (or, with ``overwrite``, empty of uq4r's artefacts) the run folder; remove dead temp files."""
+    if overwrite and fresh:
+        for name in RUN_ARTEFACTS:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+        for p in out.glob("hpc_ckpt_*.ckpt"):
+            p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    safety.clean_stale_tmp_files(out)
+    safety.clean_stale_tmp_files(out / "checkpoints")
+    if not safety.has_marker(out):
+        safety.write_marker(out, "train")
+
+
+def fit(cfg: DictConfig, out_dir: str | os.PathLike, resume: bool = False, budget_minutes: float | None = None,
+        progress: bool = True, overwrite: bool = False, resume_command: str | None = None) -> Path:
+    """Train (or resume) into ``out_dir`` -> path of the final checkpoint; nothing is written before validation.
+
+    ``resume`` continues from the newest checkpoint (starts fresh when there is none);
+    ``overwrite`` restarts a run folder uq4r wrote; ``resume_command`` is printed on a stop signal.
+    """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_budget_minutes(budget_minutes)
     if budget_minutes is not None:
         cfg.train.time_budget_minutes = float(budget_minutes)  # the LR schedule anneals within it
+    if int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0) > 0:
+        resume = True  # a requeued SLURM job reruns its command: continue, never restart
+    primary = _is_primary_process()
+    if primary:
+        _check_folder(out_dir, resume, overwrite)  # cheap, before building anything
     module, dm = prepare(cfg)
-    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    trainer = build_trainer(cfg, out_dir, budget_minutes, progress)
-    ckpt = out_dir / "checkpoints" / "last.ckpt"
-    ckpt_path = str(ckpt) if resume and ckpt.is_file() else None
-    if resume and ckpt_path is None:
-        print(f"uq4r train: no checkpoint at {ckpt}; starting from scratch", file=sys.stderr)
-    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
-    return ckpt
+    with contextlib.ExitStack() as stack:
+        if primary:
+            stack.enter_context(safety.output_lock(out_dir))
+            _check_folder(out_dir, resume, overwrite)  # again, now that no other run can change it
+        ckpt = _resume_checkpoint(out_dir) if resume else None
+        if ckpt is not None:
+            check_resume(ckpt, cfg, module)
+        elif resume and primary:
+            print(f"uq4r train: no checkpoint in {out_dir / 'checkpoints'}; starting from scratch", file=sys.stderr)
+        if primary:
+            _start_folder(out_dir, overwrite, fresh=ckpt is None)
+            (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        trainer = build_trainer(cfg, out_dir, budget_minutes, progress, resume_command)
+        stop = next(c for c in trainer.callbacks if isinstance(c, GracefulStop))
+        periodic = next(c for c in trainer.callbacks if isinstance(c, PeriodicCheckpoint))
+        with stop.installed():
+            try:
+                trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if ckpt is not None else None)
+            except SIGTERMException:
+                path = periodic.last_path if periodic.last_path.is_file() else None
+                raise stop.stop_error(trainer.global_step, path) from None
+        last = periodic.last_path
+        if primary and not last.is_file():
+            raise RuntimeError(f"training ended without writing {last}")
+    return last
+
+
+def _resume_hint(a: argparse.Namespace, out: Path) -> str:
+    cmd = ["uq4r", "train", a.config, *a.overrides, "--out", str(out), "--resume"]
+    if a.budget_minutes is not None:
+        cmd += ["--budget-minutes", f"{a.budget_minutes:g}"]
+    if a.no_progress:
+        cmd.append("--no-progress")
+    return shlex.join(cmd)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry: ``uq4r train CONFIG [key=value ...] [--out DIR] [--resume] [--budget-minutes M]``."""
+    """CLI entry: ``uq4r train CONFIG [key=value ...] [--out DIR] [--resume | --overwrite] [--budget-minutes M]``."""
     p = argparse.ArgumentParser(prog="uq4r train", description="Train UniQuery4R from a config.")
     p.add_argument("config", help="shipped config name or YAML path")
     p.add_argument("overrides", nargs="*", help="key=value overrides (e.g. train.max_steps=100)")
     p.add_argument("--out", default=None, help="run folder (default runs/<name>)")
-    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.ckpt")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.ckpt (fresh if none)")
+    mode.add_argument("--overwrite", action="store_true", help="start again in a run folder uq4r wrote")
     p.add_argument("--budget-minutes", type=float, default=None, help="stop training after this many minutes")
     p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
-    cfg = load_config(a.config, a.overrides)
-    out = a.out or os.path.join("runs", str(cfg.get("name", "uq4r")))
-    torch.set_float32_matmul_precision("high")
-    ckpt = fit(cfg, out, resume=a.resume, budget_minutes=a.budget_minutes, progress=not a.no_progress)
-    print(f"uq4r train: checkpoint {ckpt}")
-    return 0
+    a = p.parse_intermixed_args(argv)
+
+    def run() -> int:
+        cfg = load_config(a.config, a.overrides)
+        out = safety.resolve(a.out or os.path.join("runs", str(cfg.get("name", "uq4r"))))
+        torch.set_float32_matmul_precision("high")
+        ckpt = fit(cfg, out, resume=a.resume, budget_minutes=a.budget_minutes, progress=not a.no_progress,
+                   overwrite=a.overwrite, resume_command=_resume_hint(a, out))
+        print(f"uq4r train: checkpoint {ckpt}")
+        return 0
+
+    return run_cli("uq4r train", run)
