@@ -181,6 +181,9 @@ class UniQuery4R(nn.Module):
     # -- encoding -----------------------------------------------------------------------
     def encode(self, images: Tensor) -> EncodedClip:
         """images (B, T, 3, H, W) in [0, 1] -> EncodedClip (independent of any query)."""
+        from uq4r.inputs import param_dtype, prepare_images
+
+        images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/inputs.py
         feats: BackboneOutput = self.backbone(images)
         pyramid = self.pyramid(feats.layers)
         # M_t: the deepest level (the paper's); tiny configs may attend to a finer one
