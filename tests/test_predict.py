@@ -37,7 +37,8 @@ def predicted(room, tmp_path_factory) -> Path:
 def test_cli_writes_every_documented_file(predicted):
     T = 4
     names = {p.relative_to(predicted).as_posix() for p in predicted.rglob("*") if p.is_file()}
-    expected = {"predictions.npz", "meta.json", "tracks.mp4", "trajectory.png", "overview.png", "points/static_fused.ply"}
+    expected = {"predictions.npz", "meta.json", "tracks.mp4", "trajectory.png", "overview.png", "points/static_fused.ply",
+                ".uq4r-output"}  # the marker that lets a later --overwrite replace the folder
     expected |= {f"points/dynamic_{t:04d}.ply" for t in range(T)}
     for sub in ("tracks", "depth", "motion"):
         expected |= {f"{sub}/{sub}_{t:04d}.png" for t in range(T)}
@@ -192,9 +193,12 @@ def _yaml(model) -> str:
     return OmegaConf.to_yaml(model.config, resolve=True)
 
 
-def _run_fail(argv, capsys) -> str:
-    assert main(argv) == 1
-    return capsys.readouterr().err
+def _run_fail(argv, capsys, code: int = 2) -> str:
+    """Run predict expecting exit ``code`` (2: user error, 1: a failure on the way); returns its one-line stderr."""
+    assert main(argv) == code
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return err
 
 
 def test_bad_inputs_fail_clearly_and_leave_nothing(tmp_path, capsys, room):
@@ -236,14 +240,15 @@ def test_interrupted_write_leaves_no_complete_looking_output(tmp_path, room, mon
 
     monkeypatch.setattr(mod, "write_outputs", broken)
     out = tmp_path / "res"
-    err = _run_fail([str(room), "--out", str(out), *SMALL], capsys)
+    err = _run_fail([str(room), "--out", str(out), *SMALL], capsys, code=1)
     assert "disk full" in err
     assert not out.exists() and not list(tmp_path.glob(".res.*"))
     # an existing folder is kept unless --overwrite, and survives a failed overwrite
     out.mkdir()
     (out / "keep.txt").write_text("old")
-    assert main([str(room), "--out", str(out), *SMALL]) == 2
-    assert _run_fail([str(room), "--out", str(out), "--overwrite", *SMALL], capsys)
+    assert "exists; pass --overwrite" in _run_fail([str(room), "--out", str(out), *SMALL], capsys)
+    # --overwrite replaces only a folder uq4r wrote (it holds the marker); this one is the user's
+    assert ".uq4r-output marker" in _run_fail([str(room), "--out", str(out), "--overwrite", *SMALL], capsys)
     assert (out / "keep.txt").read_text() == "old"
 
 

@@ -34,12 +34,22 @@ def _resolve(target: str) -> Callable[[list[str]], int]:
         raise SystemExit(f"this sub-command is unavailable: {err}") from err
 
 
+def _one_line_warnings(message, category, filename, lineno, line=None) -> str:
+    return f"uq4r: warning: {' '.join(str(message).split())}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Dispatch ``uq4r <command> ...``; returns the exit code."""
+    """Dispatch ``uq4r [--debug] <command> ...``; returns the exit code (2: user error, one line on stderr)."""
+    import os
+
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--debug"]:
+        os.environ["UQ4R_DEBUG"] = "1"  # sub-commands (and their subprocesses) re-raise user errors
+        argv = argv[1:]
     if not argv or argv[0] in ("-h", "--help"):
-        lines = ["usage: uq4r <command> [args]", "", "commands:"]
+        lines = ["usage: uq4r [--debug] <command> [args]", "", "commands:"]
         lines += [f"  {n:<14} {h}" for n, (_, h) in SUBCOMMANDS.items()]
+        lines += ["", "--debug (or UQ4R_DEBUG=1): full tracebacks instead of one-line errors"]
         print("\n".join(lines))
         return 0 if argv else 2
     cmd, rest = argv[0], argv[1:]
@@ -50,8 +60,16 @@ def main(argv: list[str] | None = None) -> int:
         hint = f" Did you mean '{close[0]}'?" if close else ""
         print(f"uq4r: unknown command '{cmd}'.{hint} Commands: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         return 2
-    code = _resolve(SUBCOMMANDS[cmd][0])(rest)
-    return int(code or 0)
+    from uq4r.errors import debug_enabled, run_cli
+
+    if not debug_enabled():
+        import warnings
+
+        warnings.formatwarning = _one_line_warnings
+    import uq4r
+
+    uq4r.register_components()  # the console script skipped it so that --help stays fast
+    return run_cli(f"uq4r {cmd}", lambda: _resolve(SUBCOMMANDS[cmd][0])(rest))
 
 
 def demo_main(argv: list[str]) -> int:
@@ -71,7 +89,7 @@ def demo_main(argv: list[str]) -> int:
     p.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = p.parse_args(argv)
     torch.manual_seed(a.seed)
-    model = create_model(a.config, **dict(o.split("=", 1) for o in a.overrides)).eval()
+    model = create_model(a.config, **_model_overrides(a.overrides)).eval()
     H, W = a.size
     images = _demo_clip(a.views, H, W, a.seed)
     with torch.no_grad():
@@ -100,6 +118,23 @@ def demo_main(argv: list[str]) -> int:
     return 0
 
 
+def _model_overrides(overrides: list[str]) -> dict[str, object]:
+    """``["dim=32", "model.decoder.num_blocks=1"]`` -> {"dim": 32, "decoder.num_blocks": 1}: values parsed as YAML."""
+    from omegaconf import OmegaConf
+
+    from uq4r.errors import UserError
+
+    out: dict[str, object] = {}
+    for o in overrides:
+        key, sep, value = o.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"override '{o}' is not of the form key=value")
+        key = key.strip()
+        key = key[len("model."):] if key.startswith("model.") else key
+        out[key] = OmegaConf.from_dotlist([f"_={value}"]).get("_")  # "32" -> 32, "[1,2]" -> [1, 2], as `uq4r train`
+    return out
+
+
 def _demo_clip(T: int, H: int, W: int, seed: int):
     """A synthetic clip (1, T, 3, H, W): the data generator when present, else smooth noise."""
     import torch
@@ -117,10 +152,11 @@ def _demo_clip(T: int, H: int, W: int, seed: int):
 
 def list_main(argv: list[str]) -> int:
     """``uq4r list [PATTERN]``: registered components per registry and shipped configs."""
-    import uq4r  # noqa: F401  (registers everything)
+    import uq4r
     from uq4r.config import list_configs
     from uq4r.registry import ALL_REGISTRIES
 
+    uq4r.register_components()
     pattern = argv[0] if argv else "*"
     for kind, reg in ALL_REGISTRIES.items():
         print(f"{kind}: {', '.join(reg.list(pattern)) or '-'}")

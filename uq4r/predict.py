@@ -25,7 +25,6 @@ import argparse
 import json
 import math
 import os
-import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
@@ -37,7 +36,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r import geometry
+from uq4r import geometry, safety
+from uq4r.errors import UserError, run_cli
+from uq4r.inputs import to_unit_range
 from uq4r.eval.motion import MOVING_THRESHOLD_M, motion_mask_pairs, motion_masks_from_flow
 
 __all__ = ["PredictOptions", "Predictor", "read_input_frames", "parse_frame_slice", "write_outputs", "main"]
@@ -174,17 +175,14 @@ class Predictor:
             x = x.permute(0, 3, 1, 2)  # (T, H, W, 3) arrays as read by OpenCV / PIL
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"frames must be (T, 3, H, W) or (T, H, W, 3), got shape {tuple(x.shape)}")
-        if x.dtype == torch.uint8:
-            x = x.float() / 255.0
-        elif not x.is_floating_point():
-            raise ValueError(f"frames must be uint8 or float in [0, 1], got dtype {x.dtype}")
+        x = to_unit_range(x, torch.float32, "frames")  # the API's one rule (uq4r/inputs.py)
         H, W = x.shape[-2:]
         if H % self.patch_size or W % self.patch_size:
             raise ValueError(
                 f"frame size {H}x{W} is not a multiple of the patch size {self.patch_size}; "
                 "resize first (uq4r.data.video.resize_frames or read_input_frames)"
             )
-        return x.float().clamp(0, 1)
+        return x.clamp(0, 1)  # only the tolerated resampling overshoot is left to clip
 
     def _decode(self, enc, uv: Tensor, s: Tensor, t: Tensor, keep: Callable[[Any], dict[str, Tensor]], chunk: int,
                 stage: str, progress: ProgressFn | None) -> dict[str, Tensor]:
@@ -390,6 +388,10 @@ def read_input_frames(path: str | os.PathLike, max_side: int | None = 504, frame
                     imgs.append(torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float() / 255.0)
                     idx.append(k)
                 k += 1
+            if stop is None:
+                from uq4r.data.video import check_frame_count
+
+                check_frame_count(path, cap.get(cv2.CAP_PROP_FRAME_COUNT), k)
         finally:
             cap.release()
         if not imgs:
@@ -490,7 +492,9 @@ def write_outputs(pred: Mapping[str, np.ndarray], out_dir: str | os.PathLike, op
 
 
 def _tqdm_progress(enabled: bool) -> tuple[ProgressFn, Callable[[], None]]:
-    """A progress callback drawing one tqdm bar per stage, and a closer."""
+    """A progress callback drawing one tqdm bar per stage on a terminal, plain lines otherwise; and a closer."""
+    if enabled and not sys.stderr.isatty():
+        return _plain_progress()
     from tqdm import tqdm
 
     bars: dict[str, Any] = {}
@@ -512,6 +516,19 @@ def _tqdm_progress(enabled: bool) -> tuple[ProgressFn, Callable[[], None]]:
     return update, close
 
 
+def _plain_progress(every_s: float = 5.0) -> tuple[ProgressFn, Callable[[], None]]:
+    """Progress as plain stderr lines (redirected logs): each stage's end, and at most one line per ``every_s``."""
+    last = [0.0]
+
+    def update(stage: str, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if done == total or now - last[0] >= every_s:
+            last[0] = now
+            print(f"uq4r predict: {stage} {done}/{total}", file=sys.stderr, flush=True)
+
+    return update, lambda: None
+
+
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uq4r predict", description="Predict cameras, depth, 3D/2D tracks, scene flow and "
                                 "motion masks for a video file or an image folder (see docs/predict.md).")
@@ -520,10 +537,10 @@ def _build_parser() -> argparse.ArgumentParser:
     src.add_argument("--checkpoint", help="uq4r checkpoint (.pt/.ckpt) with state_dict + config_yaml")
     src.add_argument("--config", help="config name or YAML: randomly initialized weights (smoke runs)")
     p.add_argument("--out", required=True, help="output folder (written atomically: temp folder, renamed at the end)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder (only one uq4r wrote)")
     p.add_argument("--track-grid", type=int, default=None, help="N: track an N x N grid of the source frame")
     p.add_argument("--track-source", type=int, default=None, help="source frame of the tracks (index after --frames)")
-    p.add_argument("--max-side", type=int, default=504, help="resize so the longer side is at most this (multiple of 14)")
+    p.add_argument("--max-side", type=int, default=504, help="resize so the longer side is at most this (>= 14; multiple of 14)")
     p.add_argument("--frames", default=None, help="a:b:step selection of input frames (Python slice, default all)")
     p.add_argument("--window", type=int, default=None, help="frames per window for long inputs")
     p.add_argument("--window-overlap", type=int, default=None, help="frames shared by consecutive windows")
@@ -536,42 +553,57 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_args(a: argparse.Namespace) -> None:
+    """UserError for option values no run could use (before anything is loaded)."""
+    if a.max_side is not None and a.max_side < 14:
+        raise UserError(f"--max-side must be >= 14 (one 14-pixel patch), got {a.max_side}")
+    for flag, v, lo in (("--track-grid", a.track_grid, 1), ("--track-source", a.track_source, 0), ("--window", a.window, 2),
+                        ("--window-overlap", a.window_overlap, 1), ("--flow-stride", a.flow_stride, 1)):
+        if v is not None and v < lo:
+            raise UserError(f"{flag} must be >= {lo}, got {v}")
+    for flag, v in (("--memory-budget-mb", a.memory_budget_mb), ("--metres-per-unit", a.metres_per_unit)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise UserError(f"{flag} must be a number > 0, got {v}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``uq4r predict INPUT (--checkpoint CKPT | --config NAME) --out DIR [...]``; returns the exit code."""
     a = _build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    out = Path(a.out).resolve()
-    if out.exists() and not a.overwrite:
-        print(f"uq4r predict: error: output folder {out} exists (pass --overwrite to replace it)", file=sys.stderr)
-        return 2
+    return run_cli("uq4r predict", lambda: _run(a))
+
+
+def _run(a: argparse.Namespace) -> int:
+    _check_args(a)
+    frame_sel = parse_frame_slice(a.frames)
+    if not Path(a.input).exists():
+        raise FileNotFoundError(f"input not found: {a.input} (expected a video file or a folder of images)")
     opts = {"track_grid": a.track_grid, "track_source": a.track_source, "window": a.window,
             "window_overlap": a.window_overlap, "flow_stride": a.flow_stride, "memory_budget_mb": a.memory_budget_mb,
             "metres_per_unit": a.metres_per_unit}
-    tmp: Path | None = None
     update, close = _tqdm_progress(not a.no_progress)
-    try:
-        frame_sel = parse_frame_slice(a.frames)
-        torch.manual_seed(a.seed)
-        t0 = time.perf_counter()
-        if a.checkpoint:
-            predictor = Predictor.from_checkpoint(a.checkpoint, device=a.device, **opts)
-        else:
-            predictor = Predictor(a.config, device=a.device, **opts)
-        if predictor.device.type == "cpu":
-            from uq4r.malloc import tune_cpu_malloc
+    output = safety.AtomicOutput(a.out, "predict", a.overwrite, inputs=[a.input, a.checkpoint])
+    # SIGTERM unwinds like an error: the temp folder goes, the lock is released, nothing half-written stays
+    with safety.sigterm_as_exit(), output as tmp:
+        try:
+            torch.manual_seed(a.seed)
+            t0 = time.perf_counter()
+            if a.checkpoint:
+                predictor = Predictor.from_checkpoint(a.checkpoint, device=a.device, **opts)
+            else:
+                predictor = Predictor(a.config, device=a.device, **opts)
+            if predictor.device.type == "cpu":
+                from uq4r.malloc import tune_cpu_malloc
 
-            tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
-        frames, indices, orig = read_input_frames(a.input, a.max_side, frame_sel, predictor.patch_size)
-        t1 = time.perf_counter()
-        pred = predictor.predict_video(frames, progress=update)
-        pred["frame_indices"] = indices
-        pred["original_size"] = np.asarray(orig, dtype=np.int64)
-        t2 = time.perf_counter()
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-        summary = write_outputs(pred, tmp, predictor.options, progress=update)
+                tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
+            frames, indices, orig = read_input_frames(a.input, a.max_side, frame_sel, predictor.patch_size)
+            t1 = time.perf_counter()
+            pred = predictor.predict_video(frames, progress=update)
+            pred["frame_indices"] = indices
+            pred["original_size"] = np.asarray(orig, dtype=np.int64)
+            t2 = time.perf_counter()
+            summary = write_outputs(pred, tmp, predictor.options, progress=update)
+        finally:
+            close()
         meta = {
             "input": str(Path(a.input).resolve()),
             "checkpoint": str(Path(a.checkpoint).resolve()) if a.checkpoint else None,
@@ -582,25 +614,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             **summary,
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
-        # swap in only when complete, so an interrupted run never leaves a folder that looks finished
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-        os.replace(tmp, out)
-        tmp = None
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except (OSError, ValueError, KeyError, RuntimeError) as err:
-        close()
-        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"uq4r predict: error: {msg}", file=sys.stderr)
-        return 1
-    finally:
-        close()
-        if tmp is not None and tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    print(f"uq4r predict: wrote {out} ({summary['frames']} frames {summary['image_size'][1]}x{summary['image_size'][0]}, "
+    print(f"uq4r predict: wrote {output.out} ({summary['frames']} frames {summary['image_size'][1]}x{summary['image_size'][0]}, "
           f"{summary['tracks']} tracks, {summary['static_points']} fused static points) in {time.perf_counter() - t0:.1f} s")
     return 0
 

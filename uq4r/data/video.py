@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["IMAGE_EXTENSIONS", "target_size", "resize_frames", "read_image", "list_images", "read_frames"]
+__all__ = ["IMAGE_EXTENSIONS", "target_size", "resize_frames", "read_image", "list_images", "check_frame_count", "read_frames"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -75,6 +75,22 @@ def list_images(folder: str | Path) -> list[Path]:
     return sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS), key=key)
 
 
+def check_frame_count(path: str | Path, container_count: float, decoded: int) -> bool:
+    """Warn (RuntimeWarning) when a video's container frame count differs from the frames decoded -> True if they agree.
+
+    A truncated or damaged file often decodes fewer frames than its header promises; the
+    frames that did decode are still used, but the user should know the clip is shorter.
+    """
+    import warnings
+
+    expected = int(round(container_count)) if container_count and container_count > 0 else 0
+    if expected <= 0 or expected == decoded:  # 0: the container does not say (some streams)
+        return True
+    warnings.warn(f"video {path}: the container says {expected} frames but {decoded} decoded "
+                  "(truncated or damaged file?); using the decoded frames", RuntimeWarning, stacklevel=2)
+    return False
+
+
 def read_frames(path: str | Path, max_frames: int | None = None, stride: int = 1, max_side: int | None = None,
                 multiple: int = 14) -> Tensor:
     """Frames (T,3,H,W) in [0,1] of a video file or an image folder; resized when max_side is given."""
@@ -96,6 +112,7 @@ def read_frames(path: str | Path, max_frames: int | None = None, stride: int = 1
         if not cap.isOpened():
             raise OSError(f"cannot open video {path}")
         k = 0
+        complete = True
         while max_frames is None or len(frames) < max_frames:
             ok, img = cap.read()
             if not ok:
@@ -104,6 +121,10 @@ def read_frames(path: str | Path, max_frames: int | None = None, stride: int = 1
                 rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
                 frames.append(torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0)
             k += 1
+        else:
+            complete = False  # stopped at max_frames: the rest was never decoded
+        if complete:
+            check_frame_count(path, cap.get(cv2.CAP_PROP_FRAME_COUNT), k)
         cap.release()
         if not frames:
             raise ValueError(f"video {path} has no readable frames")
