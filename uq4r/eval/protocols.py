@@ -179,6 +179,21 @@ def _resize_to(images: Tensor, depth: Tensor | None, valid: Tensor | None, K: Te
     return img, depth, valid, K
 
 
+def _check_condition_files(root: Path) -> None:
+    """ValueError naming the file when a scene's condition.npz is not a readable .npz archive."""
+    for f in [root / "condition.npz", *sorted(root.glob("*/condition.npz"))]:
+        if not f.is_file():
+            continue
+        try:
+            with np.load(f, allow_pickle=False) as d:
+                if not hasattr(d, "files"):
+                    raise ValueError("holds a single array, not named arrays")
+                for key in d.files:
+                    d[key]  # noqa: B018  (reads and checks every array)
+        except Exception as err:  # numpy reports a corrupt archive as many types, none naming the file
+            raise ValueError(f"cannot read {f}: not a valid .npz archive of arrays ({' '.join(str(err).split())[:160]})") from None
+
+
 def load_folder_clips(
     path: str | Path,
     num_views: int | None = None,
@@ -199,6 +214,7 @@ def load_folder_clips(
     from uq4r.data.sampler import resize_clip
 
     root = Path(path)
+    _check_condition_files(root)
     ds = FolderDataset(str(root), strict=True, max_side=max_side, multiple=multiple)
     clips = []
     for i, (scene, files, cond) in enumerate(ds.sequences):  # one scene at a time (file IO)
@@ -618,18 +634,35 @@ def write_report(results: dict[str, dict[str, float]], out_dir: str | Path) -> s
 
 # ----------------------------------------------------------------------------- CLI
 def _build_model(config: str | None, checkpoint: str | None, overrides: list[str], device: str) -> tuple[torch.nn.Module, str]:
-    from uq4r.checkpoint import load_model
     from uq4r.config import create_model, load_config
+    from uq4r.errors import UserError
 
     if checkpoint:
-        model = load_model(checkpoint, map_location=device)
+        from uq4r.checkpoint import checkpoint_config, model_state_dict, read_checkpoint
+
+        ckpt = read_checkpoint(checkpoint)
+        # overrides apply to the checkpoint's own config; one that changes its architecture cannot apply
+        cfg = load_config(checkpoint_config(ckpt), overrides)
+        model = create_model(cfg)
+        sd = model_state_dict(ckpt)
+        own = model.state_dict()
+        bad = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [k for k in sd if k not in own]
+        if bad and overrides:
+            raise UserError(f"--override {' '.join(overrides)} does not fit the weights of checkpoint {checkpoint} "
+                            f"({len(bad)} tensors differ, e.g. {bad[0]}); drop it or evaluate a matching checkpoint")
+        if bad:
+            from uq4r.backbones.pretrained import check_state_dict
+
+            check_state_dict(model, sd, f"checkpoint {checkpoint}")  # names the keys
+        model.load_state_dict(sd, strict=True)
+        model = model.to(device)
         if config:
             want = load_config(config, overrides).get("model")
             if want is not None and dict(want) != dict(model.config.get("model", {})):
                 print(f"uq4r eval: note: the model is built from the checkpoint's config, not '{config}'", file=sys.stderr)
         return model, str(model.config.get("name", Path(checkpoint).stem))
     if not config:
-        raise SystemExit("uq4r eval: give a CONFIG, a --checkpoint, or both")
+        raise UserError("give a CONFIG, a --checkpoint, or both")
     cfg = load_config(config, overrides)
     return create_model(cfg).to(device), str(cfg.get("name", Path(config).stem))
 
@@ -640,7 +673,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("config", nargs="?", default=None, help="config name or YAML (optional with --checkpoint)")
     p.add_argument("--checkpoint", default=None, help="uq4r checkpoint (omitted: random init, for smoke runs)")
     p.add_argument("--data", default="synthetic", help="'synthetic' (held-out clips) or a folder rgb/*.png + condition.npz")
-    p.add_argument("--out", default=None, help="run folder (default runs/eval/<model>-<data>)")
+    p.add_argument("--out", default=None, help="output folder (default runs/eval/<model>-<data>)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder (only one uq4r wrote)")
     p.add_argument("--num-clips", type=int, default=8)
     p.add_argument("--views", type=int, default=None, help="frames per clip (synthetic default 8; folder default all)")
     p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
@@ -655,32 +689,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-baseline", action="store_true", help="skip the zero-motion baseline row")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     a = p.parse_args(argv)
+    from uq4r.errors import run_cli
 
+    return run_cli("uq4r eval", lambda: _run_eval(a))
+
+
+def _run_eval(a: argparse.Namespace) -> int:
+    """The body of ``uq4r eval`` after parsing (user errors raise; ``main`` reports them)."""
+    from uq4r import safety
+    from uq4r.errors import UserError
+
+    for flag, v, lo in (("--num-clips", a.num_clips, 1), ("--views", a.views, 1), ("--num-tracks", a.num_tracks, 1),
+                        ("--max-targets", a.max_targets, 1), ("--depth-stride", a.depth_stride, 1),
+                        ("--chunk-size", a.chunk_size, 1), ("--max-side", a.max_side, 14)):
+        if v is not None and v < lo:
+            raise UserError(f"{flag} must be >= {lo}, got {v}")
+    if a.size is not None and min(a.size) < 14:
+        raise UserError(f"--size must be at least 14 x 14 (one patch), got {a.size[0]} x {a.size[1]}")
+    if a.data != "synthetic" and not Path(a.data).is_dir():
+        raise UserError(f"--data must be 'synthetic' or a folder, got {a.data!r}")
     model, model_name = _build_model(a.config, a.checkpoint, a.override, a.device)
     patch = int(getattr(model.backbone, "patch_size", 14))
     if a.data == "synthetic":
         H, W = a.size or (112, 112)
-        clips = synthetic_eval_clips(a.num_clips, a.views or 8, H, W, a.num_tracks, a.seed)
         tag = "synthetic"
     else:
-        folder = Path(a.data)
-        if not folder.is_dir():
-            print(f"uq4r eval: --data must be 'synthetic' or a folder, got {a.data!r}", file=sys.stderr)
-            return 2
-        clips = load_folder_clips(folder, a.views, tuple(a.size) if a.size else None, a.max_side, patch)
-        tag = folder.name
-    row = "trained" if a.checkpoint else "untrained"
-    per_seq: list[dict[str, Any]] = []
-    results = {row: evaluate(model, clips, "model", a.max_targets, a.chunk_size, a.depth_stride, per_sequence=per_seq)}
-    if not a.no_baseline and any("trajectories" in c for c in clips):
-        results["zero_motion"] = evaluate(None, clips, "zero_motion", a.max_targets)
-    if not a.no_baseline and any("depth" in c for c in clips):
-        results["constant_depth"] = evaluate(None, clips, "constant_depth", a.max_targets, depth_stride=a.depth_stride)
+        tag = Path(a.data).name
     out_dir = Path(a.out) if a.out else Path("runs") / "eval" / f"{model_name}-{tag}"
-    md = write_report(results, out_dir)
-    from uq4r.eval.report import jsonable
+    output = safety.AtomicOutput(out_dir, "eval", a.overwrite, inputs=[a.checkpoint, None if a.data == "synthetic" else a.data])
+    with safety.sigterm_as_exit(), output as tmp:
+        if a.data == "synthetic":
+            clips = synthetic_eval_clips(a.num_clips, a.views or 8, H, W, a.num_tracks, a.seed)
+        else:
+            clips = load_folder_clips(Path(a.data), a.views, tuple(a.size) if a.size else None, a.max_side, patch)
+        row = "trained" if a.checkpoint else "untrained"
+        per_seq: list[dict[str, Any]] = []
+        results = {row: evaluate(model, clips, "model", a.max_targets, a.chunk_size, a.depth_stride, per_sequence=per_seq)}
+        if not a.no_baseline and any("trajectories" in c for c in clips):
+            results["zero_motion"] = evaluate(None, clips, "zero_motion", a.max_targets)
+        md = write_report(results, tmp)
+        from uq4r.eval.report import jsonable
 
-    (out_dir / "per_sequence.json").write_text(json.dumps(jsonable(per_seq), indent=2))
+        (tmp / "per_sequence.json").write_text(json.dumps(jsonable(per_seq), indent=2))
+    out_dir = output.out
     print(md)
     print(f"uq4r eval: wrote {out_dir / 'eval.md'}, eval.csv, eval.json, per_sequence.json")
     return 0
