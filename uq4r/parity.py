@@ -10,7 +10,8 @@ report the max absolute difference of every stored output. Two formats are recog
   once per stored variant; names are prefixed with the variant (``outputs/feats.0``).
 
 A stored output that we do not produce, or produce with another shape, counts as an
-infinite difference (so it fails), never as silently skipped.
+infinite difference (so it fails), never as silently skipped; so does a VGGT reference output
+(``VGGT_OUTPUT_KEYS``) missing from the fixture.
 """
 from __future__ import annotations
 
@@ -106,7 +107,11 @@ def _run(fixture: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str]]:
         for key in VGGT_OUTPUT_KEYS:
             if key in fixture:
                 ref.update(flatten_outputs(fixture[key], key))
-        return compare_outputs(run_fixture(fixture), ref)
+        diffs, notes = compare_outputs(run_fixture(fixture), ref)
+        for key in VGGT_OUTPUT_KEYS:  # a reference that is not there proves nothing: it fails
+            if key not in fixture:
+                diffs[key], notes[key] = math.inf, "reference output missing from the fixture"
+        return diffs, notes
     from uq4r.backbones.da3 import run_fixture as da3_run_fixture
 
     diffs: dict[str, float] = {}
