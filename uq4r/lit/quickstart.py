@@ -67,17 +67,19 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     from uq4r.checkpoint import load_model, read_checkpoint
     from uq4r.eval.protocols import evaluate, synthetic_eval_clips, write_report
     from uq4r.lit.train import fit
+    from uq4r.lit.validate import check_quickstart
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     cfg = load_config(config, overrides or [])
+    check_quickstart(cfg, out_dir, budget_minutes)  # values and --out, before the probe or anything is written
+    out_dir.mkdir(parents=True, exist_ok=True)
     share = 0.85  # of the budget for training; evaluation and pictures follow
     steps, per_step = calibrate_steps(cfg, budget_minutes, share=share)
-    # The wall clock ends training (max_time) and the LR schedule anneals against it; the
-    # step cap is only a guard. A cap at the probe's estimate ended a 30-minute run after
-    # 20 minutes: the first steps, which the probe times, are slower than later ones.
-    cap = 2 * steps
-    cfg.train.max_steps = min(int(cfg.train.max_steps), cap) if cfg.train.get("cap_steps", False) else cap
+    # The wall clock alone ends training (max_time; the LR schedule anneals against it): any
+    # probe-derived step cap ends the run early when the probe's steps were slow (another
+    # process on the CPU: 220 steps in 1 of 8 minutes). A max_steps the user gave still holds.
+    if not any(o.split("=", 1)[0].strip() == "train.max_steps" for o in overrides or []):
+        cfg.train.max_steps = 10**9
     cfg.train.warmup_steps = min(int(cfg.train.warmup_steps), max(1, steps // 10))
     train_minutes = share * budget_minutes
     print(f"uq4r quickstart: {per_step:.2f} s/step (probe) -> about {steps} steps in {train_minutes:.1f} min "

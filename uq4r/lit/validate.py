@@ -8,13 +8,15 @@ accept a negative learning rate and train into NaN.
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 from typing import Any, Callable
 
 from omegaconf import DictConfig, ListConfig
 
 from uq4r.errors import UserError
 
-__all__ = ["validate_train_config", "check_budget_minutes"]
+__all__ = ["validate_train_config", "check_budget_minutes", "check_quickstart"]
 
 
 def _is_int(v: Any) -> bool:
@@ -85,3 +87,15 @@ def check_budget_minutes(minutes: Any, flag: str = "--budget-minutes") -> None:
     """UserError unless ``minutes`` is None or a finite number > 0."""
     if minutes is not None and not (_is_num(minutes) and minutes > 0):
         raise UserError(f"{flag} must be a number of minutes > 0, got {minutes!r}")
+
+
+def check_quickstart(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: Any) -> None:
+    """Everything ``uq4r quickstart`` can check before its probe, evaluation and training run."""
+    check_budget_minutes(budget_minutes)
+    validate_train_config(cfg)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        # a quickstart writes a run, metrics and pictures: into a used folder it would mix two runs
+        raise UserError(f"--out {out} is not empty (an earlier quickstart?); choose another --out or remove it first")
