@@ -335,8 +335,14 @@ def run_dir_for(out_dir: Path, variant: Variant, seed: int) -> Path:
 
 def prepare_runs(spec: SweepSpec, out_dir: str | os.PathLike, cfgs: Mapping[tuple[str, int], DictConfig]) -> list[Run]:
     """Create run folders with ``run.json`` (config + eval + budget); refuses a folder holding another config."""
+    from uq4r import safety
+
     out_dir = Path(out_dir)
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not safety.has_marker(out_dir) and not (out_dir / "spec.yaml").is_file():
+        raise ValueError(f"--out {out_dir} is a non-empty folder that holds no sweep; choose another --out")
     out_dir.mkdir(parents=True, exist_ok=True)
+    if not safety.has_marker(out_dir):
+        safety.write_marker(out_dir, "sweep")
     if spec.raw is not None:
         _atomic_write(out_dir / "spec.yaml", OmegaConf.to_yaml(spec.raw))
     runs = []
@@ -390,7 +396,8 @@ def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, 
             (run_dir / "error.txt").unlink(missing_ok=True)
             _set_status(run_dir, "running", resumed_from_step=resumed_from, pid=os.getpid())
         t0 = time.perf_counter()
-        ckpt = fit(cfg, run_dir, resume=resumed_from is not None, budget_minutes=job.get("budget_minutes"), progress=progress)
+        # resume=True also for a run that never checkpointed: it starts fresh in its own (uq4r-written) folder
+        ckpt = fit(cfg, run_dir, resume=True, budget_minutes=job.get("budget_minutes"), progress=progress)
         train_s = time.perf_counter() - t0
         if rank != 0:
             return {}
@@ -741,11 +748,24 @@ def main(argv: list[str] | None = None) -> int:
     if a.dry_run:
         print("uq4r sweep: dry run, all variants validated; nothing run")
         return 0
-    try:
-        runs = prepare_runs(spec, out_dir, cfgs)
-    except ValueError as err:
-        print(f"uq4r sweep: {err}", file=sys.stderr)
-        return 2
+    import contextlib
+
+    from uq4r import safety
+
+    with contextlib.ExitStack() as stack:
+        try:
+            safety.check_not_input(out_dir, [Path(a.spec) if Path(a.spec).is_file() else None])
+            # one driver per sweep folder: a second one would run the same trainings into the same folders
+            stack.enter_context(safety.output_lock(out_dir))
+            runs = prepare_runs(spec, out_dir, cfgs)
+        except ValueError as err:
+            print(f"uq4r sweep: {err}", file=sys.stderr)
+            return 2
+        return _run_and_collect(a, spec, runs, out_dir)
+
+
+def _run_and_collect(a: argparse.Namespace, spec: SweepSpec, runs: list[Run], out_dir: Path) -> int:
+    """Run the unfinished runs of a prepared sweep, then write the results table -> exit code."""
     todo = [r for r in runs if not is_finished(r.dir)]
     skipped = len(runs) - len(todo)
     if skipped:
