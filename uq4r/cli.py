@@ -60,16 +60,19 @@ def main(argv: list[str] | None = None) -> int:
         hint = f" Did you mean '{close[0]}'?" if close else ""
         print(f"uq4r: unknown command '{cmd}'.{hint} Commands: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         return 2
+    import warnings
+
+    import uq4r
     from uq4r.errors import debug_enabled, run_cli
 
-    if not debug_enabled():
-        import warnings
-
-        warnings.formatwarning = _one_line_warnings
-    import uq4r
-
     uq4r.register_components()  # the console script skipped it so that --help stays fast
-    return run_cli(f"uq4r {cmd}", lambda: _resolve(SUBCOMMANDS[cmd][0])(rest))
+    previous = warnings.formatwarning
+    if not debug_enabled():
+        warnings.formatwarning = _one_line_warnings
+    try:
+        return run_cli(f"uq4r {cmd}", lambda: _resolve(SUBCOMMANDS[cmd][0])(rest))
+    finally:
+        warnings.formatwarning = previous  # main() may run inside another program (tests)
 
 
 def demo_main(argv: list[str]) -> int:
