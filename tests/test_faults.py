@@ -370,6 +370,24 @@ def test_a_non_finite_loss_stops_at_once_and_keeps_the_last_finite_checkpoint(tm
     assert all(bool(torch.isfinite(v).all()) for v in state["state_dict"].values() if v.is_floating_point())
 
 
+def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeypatch, capsys):
+    import uq4r.lit.train as train
+
+    real = train.PeriodicCheckpoint.on_train_batch_end
+
+    def poison_then_save(self, trainer, pl_module, outputs, batch, batch_idx):
+        if trainer.global_step == 4:  # a step whose finite loss gave NaN gradients
+            with torch.no_grad():
+                next(pl_module.parameters()).fill_(float("nan"))
+        real(self, trainer, pl_module, outputs, batch, batch_idx)
+
+    monkeypatch.setattr(train.PeriodicCheckpoint, "on_train_batch_end", poison_then_save)
+    run = tmp_path / "run"
+    err = _cli_fail(["train", "uq4r_tiny", *TINY, "train.max_steps=6", "--out", str(run), "--no-progress"], capsys, code=1)
+    assert "is NaN or inf after step 4" in err and "last finite checkpoint is kept" in err
+    assert read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"] == 2
+
+
 def test_encode_input_rules():
     from uq4r.config import create_model
 

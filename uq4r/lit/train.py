@@ -88,8 +88,13 @@ class PeriodicCheckpoint(Callback):
         return self.dirpath / "last.ckpt"
 
     def save(self, trainer: pl.Trainer) -> Path:
-        """Save the full training state at the current step (once per step) -> path."""
+        """Save the full training state at the current step (once per step) -> path; never non-finite weights."""
         if trainer.global_step != self._last_saved:
+            bad = _first_non_finite(trainer.lightning_module)
+            if bad is not None:  # a finite loss with non-finite gradients: keep the last good checkpoint
+                kept = f"the last finite checkpoint is kept: {self.last_path}" if self.last_path.is_file() else "no checkpoint was written"
+                raise NonFiniteLossError(f"training stopped: weight {bad} is NaN or inf after step {trainer.global_step}; "
+                                         f"{kept}. Lower train.lr or check the data")
             trainer.save_checkpoint(self.last_path, weights_only=False)  # full state for --resume (and no per-save log line)
             self._last_saved = trainer.global_step
         return self.last_path
@@ -100,6 +105,14 @@ class PeriodicCheckpoint(Callback):
 
     def on_train_end(self, trainer: pl.Trainer, pl_module) -> None:
         self.save(trainer)
+
+
+def _first_non_finite(module: torch.nn.Module | None) -> str | None:
+    """Name of the first parameter holding NaN / inf, or None."""
+    for name, p in (module.named_parameters() if module is not None else ()):
+        if p.is_floating_point() and not bool(torch.isfinite(p.detach()).all()):
+            return name
+    return None
 
 
 class StopAtStep(Callback):
@@ -123,8 +136,11 @@ class NonFiniteLossGuard(Callback):
         if bool(torch.isfinite(loss.detach()).all()):
             return
         terms = getattr(pl_module, "last_terms", None) or {}
-        bad = [f"{k}={float(v.float().mean()):g}" for k, v in terms.items() if not bool(torch.isfinite(v).all())]
-        which = f"non-finite terms: {', '.join(bad)}" if bad else "every term is finite: their weighted sum overflowed"
+        bad = {k: float(v.float().mean()) for k, v in terms.items() if not bool(torch.isfinite(v).all())}
+        # name the loss terms themselves ("loss/flow"), not their parts or the diagnostics, when there are such
+        top = {k: v for k, v in bad.items() if k.count("/") == 1 and k.startswith("loss/") and k != "loss/total"} or bad
+        shown = [f"{k}={v:g}" for k, v in list(top.items())[:6]] + (["..."] if len(top) > 6 else [])
+        which = f"non-finite terms: {', '.join(shown)}" if top else "every term is finite: their weighted sum overflowed"
         kept = (f"the last finite checkpoint is kept: {self.checkpoint.last_path}" if self.checkpoint.last_path.is_file()
                 else "no checkpoint was written before it")
         raise NonFiniteLossError(
