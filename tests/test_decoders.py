@@ -116,3 +116,34 @@ def test_gated_fusion_matches_paper_formula():
         g = torch.sigmoid(fus.w_g[k - 1](torch.cat([h_t, feats[k]], dim=-1)))
         h = fus.ffns[k - 1](fus.norms[k - 1](g * h_t + (1 - g) * feats[k]))
     torch.testing.assert_close(fus(feats), h, atol=1e-6, rtol=0)
+
+
+def test_local_correlation_refiner_sees_the_target_around_the_estimate():
+    from uq4r.decoders.refine import LocalCorrelationRefiner
+
+    torch.manual_seed(0)
+    ref = LocalCorrelationRefiner(dim=8, level_dims=(4, 4), levels=(0,), radius=1)
+    torch.nn.init.normal_(ref.mlp[-1].weight)  # make the update visible
+    pyr = [torch.randn(1, 4, 2, 6, 6), torch.randn(1, 4, 2, 3, 3)]
+    q = torch.randn(1, 3, 8)
+    uv = torch.rand(1, 3, 2) * 2 - 1
+    s, t = torch.zeros(1, 3, dtype=torch.long), torch.ones(1, 3, dtype=torch.long)
+    a = ref(q, pyr, uv, s, t, uv)
+    pyr2 = [pyr[0].clone(), pyr[1]]
+    pyr2[0][:, :, 1] = torch.randn(1, 4, 6, 6)  # change the target view only
+    b = ref(q, pyr2, uv, s, t, uv)
+    assert a.shape == q.shape and not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="levels"):
+        LocalCorrelationRefiner(dim=8, level_dims=(4, 4), levels=(3,))
+
+
+def test_refiner_in_the_model_needs_a_corr_head():
+    import uq4r
+
+    small = {"backbone.stem_dims": [8, 8, 16], "backbone.embed_dim": 16, "backbone.depth": 2, "backbone.num_heads": 2}
+    model = uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"})
+    enc = model.encode(torch.rand(1, 2, 3, 28, 28))
+    out = model.query(enc, torch.rand(1, 4, 2) * 2 - 1, torch.zeros(1, 4, dtype=torch.long), torch.ones(1, 4, dtype=torch.long))
+    assert out.flow.shape == (1, 4, 3)
+    with pytest.raises(ValueError, match="corr"):
+        uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"}, **{"heads.corr": None, "heads.corr_conf": None})

@@ -41,6 +41,7 @@ class EncodedClip:
         of world(=view 0)-to-camera extrinsics; empty when the model has no camera head.
     camera_tokens: (B, T, C) backbone camera tokens.
     image_size: (H, W) of the encoded images.
+    dense: per-pixel outputs of the dense heads (``model.dense_heads``), e.g. "depth" (B, T, H_l, W_l).
     """
 
     pyramid: list[Tensor]
@@ -48,6 +49,7 @@ class EncodedClip:
     cameras: list[Tensor]
     camera_tokens: Tensor
     image_size: tuple[int, int]
+    dense: dict[str, Tensor] = field(default_factory=dict)
 
     @property
     def batch_size(self) -> int:
@@ -141,6 +143,8 @@ class UniQuery4R(nn.Module):
         chunk_size: int = 30000,
         tile_size: int | None = 2048,
         target_level: int = -1,
+        refiner: Mapping[str, Any] | None = None,
+        dense_heads: Mapping[str, Mapping[str, Any] | None] | None = None,
     ) -> None:
         super().__init__()
         self.dim = dim
@@ -174,6 +178,16 @@ class UniQuery4R(nn.Module):
             if _accepts(ctor, "key") and "key" not in hcfg:
                 extra["key"] = hname
             self.heads[hname] = HEADS.build(hcfg, **extra)
+        self.dense_heads = nn.ModuleDict()
+        for dname, dcfg in (_to_plain(dict(dense_heads or {}))).items():
+            if dcfg is not None:
+                self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=dim))
+        self.refiner = None
+        if refiner:
+            self.refiner = DECODERS.build(_with_defaults(DECODERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
+            if getattr(self.refiner, "corr_head", None) not in self.heads:
+                raise ValueError(f"model.refiner reads the correspondence of head '{getattr(self.refiner, 'corr_head', None)}', "
+                                 f"which this model does not have (heads: {list(self.heads)})")
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
         )
@@ -193,12 +207,17 @@ class UniQuery4R(nn.Module):
         if self.target_position:
             targets = targets + self.position(token_centres(h, w, targets.device, targets.dtype))
         cameras = self.camera_head(feats.camera) if self.camera_head is not None else []
+        dense: dict[str, Tensor] = {}
+        for dname, head in self.dense_heads.items():
+            out = head(pyramid)
+            dense.update({f"{dname}_{k}" if k != dname else k: v for k, v in out.items()} if len(out) > 1 else {dname: next(iter(out.values()))})
         return EncodedClip(
             pyramid=pyramid,
             targets=targets,
             cameras=list(cameras),
             camera_tokens=feats.camera,
             image_size=(images.shape[-2], images.shape[-1]),
+            dense=dense,
         )
 
     # -- querying -----------------------------------------------------------------------
@@ -281,9 +300,18 @@ class UniQuery4R(nn.Module):
         if needs_qc:
             extra = {"tile_size": tile} if self._decoder_tiles else {}
             q_c = self.decoder(q_s, t, enc.targets, **extra)
+            if self.refiner is not None:
+                q_c = self._tiled(tile, lambda c, u, a, b: self._refine(enc, c, u, a, b), q_c, uv, s, t)
         if q_c is None:
             return self._tiled(tile, lambda a: self._run_heads(a, a, heads), q_s)
         return self._tiled(tile, lambda a, c: self._run_heads(a, c, heads), q_s, q_c)
+
+    def _refine(self, enc: EncodedClip, q_c: Tensor, uv: Tensor, s: Tensor, t: Tensor) -> Tensor:
+        """q_c (B, Q, D) -> q_c updated from local correlations around the corr head's estimate."""
+        head = self.refiner.corr_head
+        out = self.heads[head](q_c)
+        u_t = out if isinstance(out, Tensor) else out[head]
+        return self.refiner(q_c, enc.pyramid, uv, s, t, u_t)
 
     def _source_query(self, enc: EncodedClip, uv: Tensor, s: Tensor) -> Tensor:
         """uv (B, Q, 2), s (B, Q) -> q_s (B, Q, D): pyramid samples of view s, fusion, position."""

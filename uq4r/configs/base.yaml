@@ -10,6 +10,8 @@ model:
   target_position: true         # add the same embedding to M_t's tokens (absolute position)
   position_freqs: 8
   target_level: -1              # pyramid level that forms M_t (the paper: the deepest)
+  dense_heads: {}               # per-pixel heads computed in encode, e.g. {depth: {name: dense_depth}} (not in the paper)
+  refiner: null                 # e.g. {name: local_correlation}: refine q_c from local correlations (not in the paper)
   backbone:
     name: da3_giant             # DA3-Giant ViT: blocks 19/27/33/39 -> 3072-D tokens
   pyramid:

@@ -86,7 +86,7 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
           f"of training, {share:.0%} of the {budget_minutes:g}-minute budget")
 
     d = cfg.data.train.datasets.synthetic
-    scene = {"object_speed": tuple(d.object_speed)} if d.get("object_speed") else {}  # held-out clips move alike
+    scene = held_out_regime(d)  # held-out clips come from the training generator's regime
     clips = synthetic_eval_clips(num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width), **scene)
     from uq4r.lit.module import UQ4RModule
 
@@ -109,13 +109,29 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     report = write_report(ordered, out_dir)
     print(report)
     print(f"trained {trained_steps} steps in {train_min:.1f} min; run folder {out_dir}")
-    _pictures(model, clips[0], out_dir)
+    _pictures(model, clips[0], out_dir, scene)
     return ordered
 
 
-def _pictures(model, clip: dict, out_dir: Path) -> None:
-    """Tracks over frames, depth, motion masks and point clouds of one held-out clip (``pictures/``)."""
+def held_out_regime(d) -> dict:
+    """The generator regime (``object_speed``, ``camera_motion``) of a synthetic dataset node, for its held-out clips."""
+    out: dict = {}
+    if d.get("object_speed"):
+        out["object_speed"] = tuple(float(v) for v in d.object_speed)
+    if d.get("camera_motion"):
+        out["camera_motion"] = str(d.camera_motion)
+    return out
+
+
+def _pictures(model, clip: dict, out_dir: Path, scene: dict | None = None) -> None:
+    """``comparison.png`` (prediction beside ground truth) and predict's pictures (``pictures/``) of one held-out clip."""
+    from uq4r.data.synthetic import SyntheticScene
+    from uq4r.eval.figures import comparison_figure
     from uq4r.predict import Predictor, write_outputs
+
+    T, _, H, W = clip["images"].shape
+    gt_scene = SyntheticScene(int(clip["seed"]), T, H, W, **(scene or {})) if "seed" in clip else None
+    comparison_figure(model, clip, out_dir / "comparison.png", scene=gt_scene)
 
     pred_dir = out_dir / "pictures"
     pred_dir.mkdir(parents=True, exist_ok=True)

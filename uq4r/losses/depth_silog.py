@@ -18,7 +18,7 @@ from uq4r.losses.base import LossTerm, LossValue, masked_mean, require, require_
 from uq4r.losses.confidence_l1 import gather_source_depth
 from uq4r.registry import LOSSES
 
-__all__ = ["DepthSILogLoss"]
+__all__ = ["DepthSILogLoss", "DenseDepthSILogLoss"]
 
 
 @LOSSES.register("depth_silog", test_config={})
@@ -57,3 +57,40 @@ class DepthSILogLoss(LossTerm):
         per_sample = masked_mean(g * g, valid, dim=1) - self.lam * mean_g * mean_g
         logs = {"log_rmse": masked_mean(g.detach() ** 2, valid).sqrt(), "valid_fraction": valid.float().mean()}
         return LossValue(per_sample, valid.any(1), logs)
+
+
+@LOSSES.register("dense_depth_silog", test_config={})
+class DenseDepthSILogLoss(LossTerm):
+    """Scale-invariant log loss on every valid pixel between ``enc.dense["depth"]`` (upsampled) and the depth maps."""
+
+    default_weight = 1.0
+
+    def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None, lam: float = 0.5,
+                 key: str = "depth", min_depth: float = 1e-6) -> None:
+        super().__init__(weight, overrides)
+        if not 0.0 <= lam <= 1.0:
+            raise ValueError(f"lam must lie in [0, 1], got {lam}")
+        self.lam, self.key, self.min_depth = float(lam), str(key), float(min_depth)
+
+    def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
+        """enc.dense[key] (B, T, h, w); batch depth/depth_valid (B, T, H, W) -> LossValue."""
+        depth = require(batch, "depth", (None, None, None, None))
+        B, T, H, W = depth.shape
+        valid = require(batch, "depth_valid", (B, T, H, W), torch.bool)
+        dense = getattr(enc, "dense", {}) or {}
+        if self.key not in dense:
+            raise KeyError(f"dense_depth_silog needs enc.dense['{self.key}']: add model.dense_heads.{self.key}: "
+                           f"{{name: dense_depth}} (dense outputs: {sorted(dense)})")
+        pred = dense[self.key].float()
+        if pred.shape[:2] != (B, T) or pred.ndim != 4:
+            raise ValueError(f"enc.dense['{self.key}'] must be (B={B}, T={T}, h, w), got {tuple(pred.shape)}")
+        # log-depth upsampled to the ground truth's pixels (bilinear, align_corners=False like the sampling)
+        logp = torch.nn.functional.interpolate(torch.log(pred.clamp_min(self.min_depth)), size=(H, W), mode="bilinear",
+                                               align_corners=False)
+        gt = depth.float()
+        valid = valid & torch.isfinite(gt) & (gt > 0)
+        g = torch.where(valid, logp - torch.log(gt.clamp_min(self.min_depth)), torch.zeros_like(logp)).reshape(B, -1)
+        v = valid.reshape(B, -1)
+        mean_g = masked_mean(g, v, dim=1)
+        per_sample = masked_mean(g * g, v, dim=1) - self.lam * mean_g * mean_g
+        return LossValue(per_sample, v.any(1), {"log_rmse": masked_mean(g.detach() ** 2, v).sqrt()})

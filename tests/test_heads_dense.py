@@ -1,0 +1,39 @@
+"""Dense heads: per-pixel depth from a pyramid level in encode, and the dense scale-invariant loss."""
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+import uq4r
+from uq4r.heads.dense import DenseDepthHead
+from uq4r.losses.depth_silog import DenseDepthSILogLoss
+
+SMALL = {"backbone.stem_dims": [8, 8, 16], "backbone.embed_dim": 16, "backbone.depth": 2, "backbone.num_heads": 2}
+
+
+def test_dense_depth_head_shapes():
+    head = DenseDepthHead(dim=8, level=1)
+    out = head([torch.randn(2, 8, 3, 10, 12), torch.randn(2, 8, 3, 5, 6)])
+    assert out["depth"].shape == (2, 3, 5, 6) and (out["depth"] > 0).all()
+
+
+def test_model_fills_enc_dense_only_when_configured():
+    plain = uq4r.create_model("quickstart", **SMALL)
+    assert plain.encode(torch.rand(1, 2, 3, 28, 28)).dense == {}
+    model = uq4r.create_model("quickstart", **SMALL, dense_heads={"depth": {"name": "dense_depth"}})
+    enc = model.encode(torch.rand(1, 2, 3, 28, 28))
+    assert enc.dense["depth"].shape == (1, 2, 14, 14)  # the stride-2 level of a 28 px view
+
+
+def test_dense_silog_hand_case_and_missing_head():
+    depth = torch.rand(2, 3, 8, 8) + 1
+    batch = {"depth": depth, "depth_valid": torch.ones(2, 3, 8, 8, dtype=torch.bool)}
+    enc = SimpleNamespace(dense={"depth": depth * 2.0})  # full resolution: interpolation is the identity
+    val = DenseDepthSILogLoss(lam=0.5)(None, enc, batch)
+    assert torch.allclose(val.per_sample, torch.full((2,), 0.5 * math.log(2) ** 2), atol=1e-5)
+    assert torch.allclose(DenseDepthSILogLoss(lam=1.0)(None, enc, batch).per_sample, torch.zeros(2), atol=1e-5)
+    with pytest.raises(KeyError, match="dense_heads"):
+        DenseDepthSILogLoss()(None, SimpleNamespace(dense={}), batch)
