@@ -148,7 +148,7 @@ def test_sigterm_of_predict_leaves_no_temp_folder(frames, tmp_path):
         time.sleep(0.02)
     assert partial.exists(), "predict never started writing"
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    err = _finish(proc, 120)
     assert proc.returncode == 143, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
 
@@ -215,6 +215,16 @@ def test_a_second_train_on_a_locked_folder_fails(tmp_path, capsys):
     assert "another uq4r run" in err and not run.exists()
 
 
+def _finish(proc: subprocess.Popen, timeout: float = 180) -> str:
+    """Wait for ``proc`` -> its remaining stderr; a hang kills it and fails with its last lines."""
+    try:
+        return proc.communicate(timeout=timeout)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        err = proc.communicate()[1]
+        raise AssertionError(f"uq4r did not exit within {timeout:.0f} s after the signal:\n{err[-3000:]}") from None
+
+
 def _wait_for_step(proc: subprocess.Popen, step: int, lines: list[str]) -> None:
     """Read the run's plain progress lines (stderr is a pipe, not a terminal) until ``step``."""
     deadline = time.time() + 180
@@ -236,7 +246,7 @@ def test_a_signal_saves_the_current_step_and_resume_continues_there(tmp_path, si
     lines: list[str] = []
     _wait_for_step(proc, 3, lines)
     proc.send_signal(sig)
-    rest = proc.communicate(timeout=180)[1]
+    rest = _finish(proc)
     assert proc.returncode == code, rest[-3000:]
     log = "".join(lines) + rest
     assert "\r" not in log and "\x1b[" not in log, "progress bar escapes in a redirected log"
@@ -269,13 +279,18 @@ def test_slurm_requeue_signal_uses_lightnings_auto_requeue(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(**slurm))
     lines: list[str] = []
     _wait_for_step(proc, 2, lines)
-    proc.send_signal(signal.SIGUSR1)  # SLURM's warning before preemption (--signal=USR1@90)
+    # SLURM's warning before preemption (--signal=USR1@90); several, at random points of a step: run
+    # inside the signal, Lightning's handler deadlocked on the TensorBoard writer's lock
+    for _ in range(4):
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(0.15)
     deadline = time.time() + 120
     while not (calls.exists() and list(run.glob("hpc_ckpt_*.ckpt"))) and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)  # then SLURM ends the job
-    err = proc.communicate(timeout=180)[1]
-    assert calls.read_text().split() == ["requeue", "4242"]
+    err = _finish(proc)
+    requeues = calls.read_text().splitlines()
+    assert requeues and set(requeues) == {"requeue 4242"}
     assert (run / "hpc_ckpt_1.ckpt").is_file() and proc.returncode == 143, err[-3000:]
     step = read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"]
     # the requeued job reruns the same command (no --resume) and continues from the newest checkpoint

@@ -13,9 +13,9 @@ checking that the checkpoint fits the config) and replaced only with ``--overwri
 stops a second run on the same folder. SIGTERM / SIGINT finish the current step, save
 ``last.ckpt`` and exit with 128 + signal, printing the command that resumes. A NaN or inf loss
 stops at once (exit 1), naming the step and the loss terms; the last finite checkpoint stays.
-SLURM: Lightning's ``SLURMEnvironment`` (auto-requeue) saves ``hpc_ckpt_N.ckpt`` on the requeue
-signal (SIGUSR1) and requeues the job; a requeued job (``SLURM_RESTART_COUNT`` > 0) resumes from
-the newest checkpoint without ``--resume``.
+SLURM: on the requeue signal (SIGUSR1) Lightning's ``SLURMEnvironment`` (auto-requeue) saves
+``hpc_ckpt_N.ckpt`` and requeues the job, run at the next step boundary (``GracefulStop``); a
+requeued job (``SLURM_RESTART_COUNT`` > 0) resumes from the newest checkpoint without ``--resume``.
 """
 from __future__ import annotations
 
@@ -152,9 +152,13 @@ class NonFiniteLossGuard(Callback):
 class GracefulStop(Callback):
     """SIGTERM / SIGINT: finish the current step, save ``last.ckpt`` atomically, raise RunStopped.
 
-    A second SIGINT interrupts at once (no save). Lightning's own SIGTERM handling (and its
-    cross-rank broadcast) stays in place: handlers are installed before ``trainer.fit``, which
-    chains them.
+    Signal handlers only set flags; all work happens between steps. Lightning's own handlers
+    do work inside the handler (logging, and on SLURM's requeue signal: closing the loggers,
+    saving ``hpc_ckpt_N.ckpt``, ``scontrol requeue``), which deadlocks when the signal lands
+    while the main thread holds a logger's lock. So at train start this callback takes the
+    signals over and calls Lightning's requeue handler itself at the next step boundary; stop
+    signals are still forwarded to DDP children and set Lightning's flag, which it broadcasts to
+    every rank. A second SIGINT interrupts at once (no save).
     """
 
     def __init__(self, checkpoint: PeriodicCheckpoint, resume_command: str) -> None:
@@ -163,15 +167,19 @@ class GracefulStop(Callback):
         self.signum: int | None = None
         self.trainer: pl.Trainer | None = None
         self._previous: dict[int, Any] = {}
+        self._requeue_handler: Any = None
+        self._requeue_pending: int | None = None
 
     @contextlib.contextmanager
     def installed(self) -> Iterator[None]:
-        """Install the SIGTERM / SIGINT handlers for the ``with`` body (main thread only)."""
+        """Install the SIGTERM / SIGINT handlers for the ``with`` body (main thread only); restore after."""
         try:
+            for s in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+                self._previous[s] = signal.getsignal(s)
             for s in (signal.SIGTERM, signal.SIGINT):
-                self._previous[s] = signal.signal(s, self._handler)
+                signal.signal(s, self._handler)
         except ValueError:  # not the main thread: signals stay as they are
-            pass
+            self._previous = {}
         try:
             yield
         finally:
@@ -182,13 +190,33 @@ class GracefulStop(Callback):
     def _handler(self, signum: int, frame: Any) -> None:
         if self.signum is not None and signum == signal.SIGINT:
             raise KeyboardInterrupt  # the user insists
+        first = self.signum is None
         self.signum = signum
-        connector = getattr(self.trainer, "_signal_connector", None)
+        trainer = self.trainer
+        if trainer is None:
+            return
+        launcher = getattr(trainer.strategy, "launcher", None)
+        if first and launcher is not None:  # DDP children started by this process get the signal too
+            launcher.kill(signum)
+        connector = getattr(trainer, "_signal_connector", None)
         if connector is not None:  # Lightning broadcasts this flag to every DDP rank
             connector.received_sigterm = True
 
+    def _defer_requeue(self, signum: int, frame: Any) -> None:
+        self._requeue_pending = signum
+
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         self.trainer = trainer
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not self._previous:  # handlers were not ours to set (not the main thread)
+            return
+        usr1 = signal.getsignal(signal.SIGUSR1)
+        if callable(usr1) and usr1 is not self._previous.get(signal.SIGUSR1):  # Lightning's SLURM auto-requeue
+            self._requeue_handler = usr1
+            signal.signal(signal.SIGUSR1, self._defer_requeue)
+        for s in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(s, self._handler)
 
     def stop_error(self, step: int, path: Path | None) -> RunStopped:
         """The RunStopped for a stop at ``step`` with the checkpoint at ``path``."""
@@ -198,6 +226,9 @@ class GracefulStop(Callback):
                           exit_code=128 + int(sig))
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if self._requeue_pending is not None and self._requeue_handler is not None:
+            signum, self._requeue_pending = self._requeue_pending, None
+            self._requeue_handler(signum, None)  # Lightning: hpc_ckpt_N.ckpt + scontrol requeue, between steps
         if self.signum is not None and trainer.world_size == 1:
             raise self.stop_error(trainer.global_step, self.checkpoint.save(trainer))
 
