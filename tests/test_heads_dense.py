@@ -37,3 +37,20 @@ def test_dense_silog_hand_case_and_missing_head():
     assert torch.allclose(DenseDepthSILogLoss(lam=1.0)(None, enc, batch).per_sample, torch.zeros(2), atol=1e-5)
     with pytest.raises(KeyError, match="dense_heads"):
         DenseDepthSILogLoss()(None, SimpleNamespace(dense={}), batch)
+
+
+def test_query_depth_reads_the_dense_map():
+    model = uq4r.create_model("quickstart", **SMALL, dense_heads={"depth": {"name": "dense_depth"}},
+                              **{"heads.depth": {"name": "depth_from_dense", "input": "qs_dense"}}).eval()
+    enc = model.encode(torch.rand(1, 2, 3, 28, 28))
+    uv = torch.rand(1, 6, 2) * 2 - 1
+    s = torch.tensor([[0, 1, 0, 1, 0, 1]])
+    out = model.query(enc, uv, s, s, heads=["depth"])
+    from uq4r.decoders.sampling import sample_views
+
+    expected = sample_views(torch.log(enc.dense["depth"])[:, None], uv, s)[..., 0]
+    # the q_s residual starts near zero: the answer is the dense map's value at (uv, s)
+    assert torch.allclose(torch.log(out.depth), expected, atol=0.05)
+    bare = uq4r.create_model("quickstart", **SMALL, **{"heads.depth": {"name": "depth_from_dense", "input": "qs_dense"}})
+    with pytest.raises(ValueError, match="dense heads"):
+        bare.query(bare.encode(torch.rand(1, 2, 3, 28, 28)), uv, s, s, heads=["depth"])

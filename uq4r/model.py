@@ -170,8 +170,8 @@ class UniQuery4R(nn.Module):
                 continue
             hcfg = dict(hcfg)
             src = hcfg.pop("input", "qc")
-            if src not in ("qc", "qs"):
-                raise ValueError(f"head '{hname}': input must be 'qc' or 'qs', got '{src}'")
+            if src not in ("qc", "qs", "qs_dense"):
+                raise ValueError(f"head '{hname}': input must be 'qc', 'qs' or 'qs_dense', got '{src}'")
             self.head_inputs[hname] = src
             extra = {"dim": dim}
             ctor = HEADS.get(hcfg.get("name", ""))
@@ -210,7 +210,8 @@ class UniQuery4R(nn.Module):
         dense: dict[str, Tensor] = {}
         for dname, head in self.dense_heads.items():
             out = head(pyramid)
-            dense.update({f"{dname}_{k}" if k != dname else k: v for k, v in out.items()} if len(out) > 1 else {dname: next(iter(out.values()))})
+            for k, v in out.items():  # one output keeps the head's name; several get "<head>_<key>"
+                dense[dname if len(out) == 1 else f"{dname}_{k}"] = v
         return EncodedClip(
             pyramid=pyramid,
             targets=targets,
@@ -303,8 +304,8 @@ class UniQuery4R(nn.Module):
             if self.refiner is not None:
                 q_c = self._tiled(tile, lambda c, u, a, b: self._refine(enc, c, u, a, b), q_c, uv, s, t)
         if q_c is None:
-            return self._tiled(tile, lambda a: self._run_heads(a, a, heads), q_s)
-        return self._tiled(tile, lambda a, c: self._run_heads(a, c, heads), q_s, q_c)
+            return self._tiled(tile, lambda a, u, v: self._run_heads(a, a, heads, enc, u, v), q_s, uv, s)
+        return self._tiled(tile, lambda a, c, u, v: self._run_heads(a, c, heads, enc, u, v), q_s, q_c, uv, s)
 
     def _refine(self, enc: EncodedClip, q_c: Tensor, uv: Tensor, s: Tensor, t: Tensor) -> Tensor:
         """q_c (B, Q, D) -> q_c updated from local correlations around the corr head's estimate."""
@@ -313,6 +314,13 @@ class UniQuery4R(nn.Module):
         u_t = out if isinstance(out, Tensor) else out[head]
         return self.refiner(q_c, enc.pyramid, uv, s, t, u_t)
 
+    @staticmethod
+    def _sample_dense(enc: EncodedClip, uv: Tensor, s: Tensor) -> dict[str, Tensor]:
+        """enc.dense maps (B, T, h, w) -> their logs bilinearly sampled at (uv, s): {key: (B, Q)}."""
+        if not enc.dense:
+            raise ValueError("a head reads 'qs_dense' but the model has no dense heads (model.dense_heads)")
+        return {k: sample_views(torch.log(v.clamp_min(1e-6))[:, None], uv, s)[..., 0] for k, v in enc.dense.items()}
+
     def _source_query(self, enc: EncodedClip, uv: Tensor, s: Tensor) -> Tensor:
         """uv (B, Q, 2), s (B, Q) -> q_s (B, Q, D): pyramid samples of view s, fusion, position."""
         q_s = self.fusion([sample_views(level, uv, s) for level in enc.pyramid])
@@ -320,10 +328,14 @@ class UniQuery4R(nn.Module):
             q_s = q_s + self.position(uv.to(q_s.dtype))
         return q_s
 
-    def _run_heads(self, q_s: Tensor, q_c: Tensor, heads: list[str]) -> QueryOutput:
+    def _run_heads(self, q_s: Tensor, q_c: Tensor, heads: list[str], enc: EncodedClip, uv: Tensor, s: Tensor) -> QueryOutput:
         results: dict[str, Tensor] = {}
         for name in heads:
-            out = self.heads[name](q_c if self.head_inputs[name] == "qc" else q_s)
+            src = self.head_inputs[name]
+            if src == "qs_dense":  # q_s plus the dense maps (log values) sampled at (uv, view s)
+                out = self.heads[name](q_s, self._sample_dense(enc, uv, s))
+            else:
+                out = self.heads[name](q_c if src == "qc" else q_s)
             results.update({name: out} if isinstance(out, Tensor) else out)
         return QueryOutput.from_dict(results)
 

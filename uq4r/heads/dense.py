@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from uq4r.registry import HEADS
 
-__all__ = ["DenseDepthHead"]
+__all__ = ["DenseDepthHead", "DepthFromDense"]
 
 
 @HEADS.register("dense_depth", test_config={"dim": 16})
@@ -36,3 +36,34 @@ class DenseDepthHead(nn.Module):
         B, D, T, H, W = x.shape
         y = self.net(x.permute(0, 2, 1, 3, 4).reshape(B * T, D, H, W))
         return {"depth": torch.exp(y.reshape(B, T, H, W))}
+
+
+@HEADS.register("depth_from_dense", test_config={"dim": 16})
+class DepthFromDense(nn.Module):
+    """Source depth read from the dense depth map: d = exp(log D(uv, s) + r), r and the confidence from q_s.
+
+    Used with ``input: qs_dense`` (the model samples the dense maps' logs at each query), so
+    the per-query depth answers with what the dense, every-pixel supervision taught the
+    backbone, while q_s adds a residual and the confidence. The residual starts near zero.
+    """
+
+    def __init__(self, dim: int, key: str = "depth", hidden: int = 64) -> None:
+        super().__init__()
+        self.dim = dim
+        self.key = key
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 2))
+        nn.init.normal_(self.mlp[-1].weight, std=1e-3)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, dict[str, Tensor]]:
+        """(q_s (batch_size, 5, dim), {key: sampled log-depth (batch_size, 5)})."""
+        return torch.randn(batch_size, 5, self.dim), {self.key: torch.randn(batch_size, 5)}
+
+    def forward(self, x: Tensor, dense: dict[str, Tensor]) -> dict[str, Tensor]:
+        """x (B, Q, dim), dense {key: (B, Q) log-depth} -> depth (B, Q), depth_conf (B, Q), depth_raw, depth_conf_logit."""
+        if self.key not in dense:
+            raise KeyError(f"depth_from_dense reads the dense map '{self.key}', the model has {sorted(dense)}")
+        raw = self.mlp(x)
+        log_d = dense[self.key].to(raw.dtype) + raw[..., 0]
+        return {"depth": torch.exp(log_d), "depth_raw": log_d, "depth_conf": 1.0 + torch.exp(raw[..., 1]),
+                "depth_conf_logit": raw[..., 1]}

@@ -58,7 +58,7 @@ class UQ4RModule(pl.LightningModule):
         unknown = sorted(wanted - {"uniform"})
         if unknown:
             raise ValueError(f"loss terms read unknown query set(s) {unknown}; known: 'sampled', 'uniform'")
-        self._uniform_heads = [h for h, src in self.model.head_inputs.items() if src == "qs"]
+        self._uniform_heads = [h for h, src in self.model.head_inputs.items() if src in ("qs", "qs_dense")]
         t = cfg.get("train", {})
         self.grad_norm_every = int(t.get("grad_norm_every", 0) or 0)
         self.collapse = FlowCollapseMonitor()
