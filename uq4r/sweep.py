@@ -85,7 +85,7 @@ __all__ = [
 
 _SPEC_KEYS = {"name", "base", "overrides", "axes", "variants", "seeds", "budget_minutes", "eval", "metrics", "labels",
               "lower_is_better", "slurm", "description"}
-_EVAL_CLIP_KEYS = {"num_clips", "num_views", "height", "width", "num_tracks", "seed", "dynamic_fraction"}
+_EVAL_CLIP_KEYS = {"num_clips", "num_views", "height", "width", "num_tracks", "seed", "dynamic_fraction", "object_speed", "camera_motion"}
 _EVAL_CALL_KEYS = {"max_targets", "chunk_size", "depth_stride"}
 _SLURM_KEYS = {"nodes", "gpus_per_node", "timeout_min", "partition", "cpus_per_task", "mem_gb", "constraint", "account",
                "additional", "cluster", "name"}
@@ -549,8 +549,8 @@ def _slurm_overrides(slurm: Mapping[str, Any]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- results
-_LOWER = ("epe", "abs_rel", "ate", "rpe", "err", "loss", "seconds", "time")
-_HIGHER = ("apd", "tau", "auc", "delta", "acc")
+_LOWER = ("epe", "abs_rel", "ate", "rpe", "err", "loss", "seconds", "time", "_px")
+_HIGHER = ("apd", "tau", "auc", "delta", "acc", "pearson", "cos")
 
 
 def metric_higher_is_better(name: str, lower_is_better: Sequence[str] = ()) -> bool:
