@@ -91,7 +91,9 @@ def check_destination(out: str | os.PathLike, overwrite: bool, flag: str = "--ou
     out = Path(out)
     if not os.path.lexists(out):
         return
-    if not out.is_dir() or out.is_symlink():
+    if out.is_symlink():
+        raise UserError(f"{flag} {out} is a symbolic link; give the folder it points to, or another {flag}")
+    if not out.is_dir():
         raise UserError(f"{flag} {out} exists and is not a folder; choose another {flag}")
     if not overwrite:
         raise UserError(f"output folder {out} exists; pass --overwrite to replace it")
