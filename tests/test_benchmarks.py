@@ -165,12 +165,12 @@ def test_flop_count_includes_attention():
 
 
 def test_train_throughput_smoke(tmp_path, keep_threads):
-    from test_lit_train import TINY
+    from test_lit_train import TINY_QUICKSTART
 
     T = _load("train")
     path = tmp_path / "train.json"
     argv = ["--quick", "--threads", "1", "--json", str(path)]
-    for o in TINY:
+    for o in TINY_QUICKSTART:
         argv += ["--override", o]
     assert T.main(argv) == 0
     res = json.loads(path.read_text())

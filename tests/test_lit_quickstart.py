@@ -1,14 +1,14 @@
 import json
 
-from test_lit_train import TINY
+from test_lit_train import TINY_QUICKSTART
 
 from uq4r.lit.quickstart import METRIC_KEYS, run_quickstart
 
 
 def test_quickstart_writes_metrics_table_and_pictures(tmp_path):
-    res = run_quickstart(tmp_path, budget_minutes=0.15, overrides=TINY, eval_clips=1, progress=False)
+    res = run_quickstart(tmp_path, budget_minutes=0.15, overrides=TINY_QUICKSTART, eval_clips=1, progress=False)
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert list(saved) == ["trained", "untrained", "zero_motion"]
+    assert list(saved) == ["trained", "untrained", "zero_motion", "constant_depth"]
     for row in ("trained", "untrained"):
         for k in METRIC_KEYS:
             assert k in saved[row], (row, k)
@@ -19,3 +19,6 @@ def test_quickstart_writes_metrics_table_and_pictures(tmp_path):
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     pics = list((tmp_path / "pictures").rglob("*.png"))
     assert pics, "quickstart must draw pictures"
+    assert (tmp_path / "comparison.png").is_file()  # prediction beside ground truth
+    assert 0 <= saved["constant_depth"]["depth_abs_rel"] and saved["constant_depth"]["depth_pearson"] == 0.0
+    assert saved["zero_motion"]["flow_cos_t1"] == 0.0

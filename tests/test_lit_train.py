@@ -21,6 +21,15 @@ TINY = [
     "train.log_every=1",
     "train.warmup_steps=2",
 ]
+# The same scale for configs on the hybrid backbone (quickstart and the ablation specs).
+TINY_QUICKSTART = [o for o in TINY if not o.startswith("model.backbone.")] + [
+    "model.backbone.stem_dims=[8,8,16]",
+    "model.backbone.embed_dim=32",
+    "model.backbone.depth=2",
+    "model.backbone.num_heads=2",
+    "model.backbone.out_dim=32",
+    "train.uniform_depth_queries=128",
+]
 
 
 def _cfg(*extra):

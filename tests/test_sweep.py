@@ -205,7 +205,7 @@ def test_slurm_executor_through_submitit_local(tmp_path):
 
 
 def test_shipped_specs_validate():
-    for name in ("flow_param", "supervised_tasks", "pyramid_blocks"):
+    for name in ("flow_param", "supervised_tasks", "pyramid_blocks", "small_scale_recipe"):
         spec = load_spec(name)
         cfgs = validate(spec)
         assert len(cfgs) == len(spec.variants) * len(spec.seeds) >= 4

@@ -14,9 +14,24 @@ model:
     out_dim: 64
   pyramid: {factors: [1, 1, 1, 1]}  # the hybrid backbone returns strides 2/4/8/8 already
   query_position: false         # no Fourier uv on q_s: it made "image centre = near" the cheapest depth fit
+  dense_heads:
+    depth: {name: dense_depth}  # per-pixel depth on the stride-2 level, supervised on every pixel
+  heads:
+    depth: {name: depth_from_dense, input: qs_dense}  # query depth = the dense map at (uv, s) + a q_s residual
+  refiner: {name: local_correlation}  # look again around the predicted correspondence (fine levels)
 loss:
   terms:
     flow_direction: {weight: 10.0}
     depth_uniform: {name: depth_silog, queries: uniform, weight: 1.0}  # scale-invariant log depth on uniform pixels
+    dense_depth: {name: dense_depth_silog, weight: 1.0}                # ... and on every pixel of the dense map
+data:
+  train:
+    datasets:
+      # Generator regime: objects 3.5x faster than the generator's default (0.04-0.12 m/frame),
+      # so that their motion is visible to a model of this size: median 7.7 px of object motion per
+      # frame at 112 px (2.3 px at the default speed; 30 generator clips, docs/small_scale.md).
+      # The held-out clips of quickstart follow it; the default-speed figures are in README.
+      synthetic: {object_speed: [0.15, 0.4]}
 train:
   uniform_depth_queries: 1024   # pixel-centre depth queries per clip, spread over every view
+  grad_norm_every: 100          # per-term gradient norms on the backbone in the logs

@@ -106,7 +106,9 @@ class UQ4RModule(pl.LightningModule):
         if stage == "train" and self.grad_norm_every and self.global_step % self.grad_norm_every == 0:
             # one extra backward through the backbone (shared by every term) per term
             logs.update(term_grad_norms(self.loss.last_weighted, self.model.backbone.parameters()))
-        if stage == "train" and "diag/flow_mag_pred" in logs and self.global_step % max(1, int(self.cfg.train.log_every)) == 0:
+        # after warm-up only: the first steps of any run shrink every output
+        if (stage == "train" and "diag/flow_mag_pred" in logs and self.global_step >= int(self.cfg.train.get("warmup_steps", 0))
+                and self.global_step % max(1, int(self.cfg.train.log_every)) == 0):
             self.collapse.update(int(self.global_step), float(logs["diag/flow_mag_pred"]), float(logs["diag/flow_mag_true"]))
         self.log(f"{stage}/loss", total.detach(), prog_bar=True, batch_size=bs, sync_dist=stage != "train")
         self.log_dict({f"{stage}/{k}": v.detach() for k, v in logs.items()}, batch_size=bs, sync_dist=stage != "train")

@@ -62,7 +62,7 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
 
 
 def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: list[str] | None = None,
-                   eval_clips: int = 8, progress: bool = True, config: str = "quickstart") -> dict:
+                   eval_clips: int = 8, progress: bool = True, config: str = "quickstart", overwrite: bool = False) -> dict:
     """Train, evaluate and draw; returns {"trained": {...}, "untrained": {...}, "zero_motion": {...}}."""
     from uq4r.checkpoint import load_model, read_checkpoint
     from uq4r.eval.protocols import evaluate, synthetic_eval_clips, write_report
@@ -71,7 +71,11 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
 
     out_dir = Path(out_dir)
     cfg = load_config(config, overrides or [])
-    check_quickstart(cfg, out_dir, budget_minutes)  # values and --out, before the probe or anything is written
+    check_quickstart(cfg, out_dir, budget_minutes, overwrite)  # values and --out, before the probe or anything is written
+    if overwrite and out_dir.is_dir():
+        import shutil
+
+        shutil.rmtree(out_dir)  # checked above: a folder an earlier uq4r run wrote (its marker)
     out_dir.mkdir(parents=True, exist_ok=True)
     share = 0.85  # of the budget for training; evaluation and pictures follow
     steps, per_step = calibrate_steps(cfg, budget_minutes, share=share)
@@ -150,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-clips", type=int, default=8)
     p.add_argument("--config", default="quickstart")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier quickstart's --out (only a folder uq4r wrote)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    run_quickstart(a.out, a.budget_minutes, a.overrides, a.eval_clips, not a.no_progress, a.config)
+    run_quickstart(a.out, a.budget_minutes, a.overrides, a.eval_clips, not a.no_progress, a.config, a.overwrite)
     return 0

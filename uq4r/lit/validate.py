@@ -89,13 +89,18 @@ def check_budget_minutes(minutes: Any, flag: str = "--budget-minutes") -> None:
         raise UserError(f"{flag} must be a number of minutes > 0, got {minutes!r}")
 
 
-def check_quickstart(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: Any) -> None:
+def check_quickstart(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: Any, overwrite: bool = False) -> None:
     """Everything ``uq4r quickstart`` can check before its probe, evaluation and training run."""
     check_budget_minutes(budget_minutes)
     validate_train_config(cfg)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file, not a folder")
+    if overwrite and out.is_dir():
+        from uq4r.safety import check_destination
+
+        check_destination(out, overwrite=True)  # only a folder uq4r wrote (its marker) may be replaced
+        return
     if out.is_dir() and any(out.iterdir()):
         # a quickstart writes a run, metrics and pictures: into a used folder it would mix two runs
-        raise UserError(f"--out {out} is not empty (an earlier quickstart?); choose another --out or remove it first")
+        raise UserError(f"--out {out} is not empty (an earlier quickstart?); choose another --out or pass --overwrite")

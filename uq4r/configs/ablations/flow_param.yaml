@@ -14,7 +14,6 @@ name: flow_param
 base: quickstart            # uq4r_tiny + the tiny-scale loss balance (flow_direction weight 10)
 overrides:                  # tiny scale: applied to every variant
   - model.backbone.depth=4
-  - model.backbone.out_layers=[0,1,2,3]
   - model.decoder.num_blocks=2
   - data.train.datasets.synthetic.height=56
   - data.train.datasets.synthetic.width=56

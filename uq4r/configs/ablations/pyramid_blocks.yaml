@@ -12,7 +12,6 @@ name: pyramid_blocks
 base: quickstart
 overrides:                  # tiny scale; the decoder depth is what this sweep varies
   - model.backbone.depth=4
-  - model.backbone.out_layers=[0,1,2,3]
   - data.train.datasets.synthetic.height=56
   - data.train.datasets.synthetic.width=56
   - data.train.datasets.synthetic.num_views=3

@@ -13,7 +13,6 @@ name: supervised_tasks
 base: quickstart
 overrides:
   - model.backbone.depth=4
-  - model.backbone.out_layers=[0,1,2,3]
   - model.decoder.num_blocks=2
   - data.train.datasets.synthetic.height=56
   - data.train.datasets.synthetic.width=56

@@ -1,0 +1,42 @@
+# The small-scale recipe, leave-one-out: what each change in configs/quickstart.yaml is worth
+# at CPU scale (docs/small_scale.md has the measured table). Rows: the full recipe, the
+# recipe without one change each, and the paper-faithful tiny model (none of them).
+#
+#     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
+#
+# 7 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
+# about 30 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
+# configs are not affected: every change is a registered component or a config value.
+name: small_scale_recipe
+base: quickstart
+overrides:
+  - train.max_steps=400
+  - train.warmup_steps=40
+  - train.checkpoint_every=200
+variants:
+  - {name: recipe, label: "full recipe (quickstart)", overrides: []}
+  - name: no_hybrid
+    label: "- hybrid backbone (tiny_vit, 14 px patches)"
+    overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
+                "model.pyramid.factors=[4,2,1,1]"]
+  - name: no_dense_depth
+    label: "- dense depth head + loss (q_s depth head)"
+    overrides: ["model.dense_heads={}", "loss.terms.dense_depth=null", "model.heads.depth={name: depth, input: qs}"]
+  - name: no_uniform_depth
+    label: "- uniform-pixel depth queries"
+    overrides: ["loss.terms.depth_uniform=null", "train.uniform_depth_queries=0"]
+  - {name: no_refiner, label: "- local-correlation refiner", overrides: ["model.refiner=null"]}
+  - {name: query_position, label: "+ Fourier uv on q_s (paper default)", overrides: ["model.query_position=true"]}
+  - name: paper_tiny
+    label: "none (paper-faithful tiny, old quickstart)"
+    overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
+                "model.pyramid.factors=[4,2,1,1]", "model.dense_heads={}", "loss.terms.dense_depth=null",
+                "model.heads.depth={name: depth, input: qs}", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
+                "model.refiner=null", "model.query_position=true"]
+seeds: [2024, 12024]
+budget_minutes: 30            # a safety cap only: max_steps ends every run
+eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
+metrics: [depth_pearson, depth_abs_rel, corr_px_median, flow_cos_t1, flow_epe_t1_unaligned, dyn_point_epe]
+labels: {depth_pearson: depth r, depth_abs_rel: depth AbsRel, corr_px_median: corr px, flow_cos_t1: flow cos t>=1,
+         flow_epe_t1_unaligned: flow EPE t>=1 unal. (m), dyn_point_epe: dyn point EPE (m)}
+slurm: {nodes: 1, gpus_per_node: 1, timeout_min: 240, partition: null, cpus_per_task: 8}
