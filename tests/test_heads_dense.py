@@ -21,9 +21,11 @@ def test_dense_depth_head_shapes():
 
 
 def test_model_fills_enc_dense_only_when_configured():
-    plain = uq4r.create_model("quickstart", **SMALL)
+    plain = uq4r.create_model("uq4r_tiny", **{"backbone.depth": 4, "backbone.out_layers": [0, 1, 2, 3]})
     assert plain.encode(torch.rand(1, 2, 3, 28, 28)).dense == {}
-    model = uq4r.create_model("quickstart", **SMALL, dense_heads={"depth": {"name": "dense_depth"}})
+    off = uq4r.create_model("quickstart", **SMALL, **{"dense_heads.depth": None, "heads.depth": {"name": "depth", "input": "qs"}})
+    assert off.encode(torch.rand(1, 2, 3, 28, 28)).dense == {}  # a dense head switched off by an override
+    model = uq4r.create_model("quickstart", **SMALL)
     enc = model.encode(torch.rand(1, 2, 3, 28, 28))
     assert enc.dense["depth"].shape == (1, 2, 14, 14)  # the stride-2 level of a 28 px view
 
@@ -40,8 +42,7 @@ def test_dense_silog_hand_case_and_missing_head():
 
 
 def test_query_depth_reads_the_dense_map():
-    model = uq4r.create_model("quickstart", **SMALL, dense_heads={"depth": {"name": "dense_depth"}},
-                              **{"heads.depth": {"name": "depth_from_dense", "input": "qs_dense"}}).eval()
+    model = uq4r.create_model("quickstart", **SMALL).eval()  # dense depth head + depth_from_dense
     enc = model.encode(torch.rand(1, 2, 3, 28, 28))
     uv = torch.rand(1, 6, 2) * 2 - 1
     s = torch.tensor([[0, 1, 0, 1, 0, 1]])
@@ -51,6 +52,6 @@ def test_query_depth_reads_the_dense_map():
     expected = sample_views(torch.log(enc.dense["depth"])[:, None], uv, s)[..., 0]
     # the q_s residual starts near zero: the answer is the dense map's value at (uv, s)
     assert torch.allclose(torch.log(out.depth), expected, atol=0.05)
-    bare = uq4r.create_model("quickstart", **SMALL, **{"heads.depth": {"name": "depth_from_dense", "input": "qs_dense"}})
+    bare = uq4r.create_model("quickstart", **SMALL, **{"dense_heads.depth": None})
     with pytest.raises(ValueError, match="dense heads"):
         bare.query(bare.encode(torch.rand(1, 2, 3, 28, 28)), uv, s, s, heads=["depth"])
