@@ -38,6 +38,11 @@ class Backbone(nn.Module):
     layer_dims: tuple[int, ...] = ()
     camera_dim: int = 0
 
+    def example_inputs(self, batch_size: int = 1) -> tuple[Tensor]:
+        """A small valid clip (batch_size, 2, 3, 2p, 3p) in [0, 1] (the conformance suite's input)."""
+        p = self.patch_size
+        return (torch.rand(batch_size, 2, 3, 2 * p, 3 * p),)
+
 
 def check_images(images: Tensor, patch_size: int) -> None:
     """Raise ValueError unless images is a finite (B, T, 3, H, W) clip divisible by the patch size."""

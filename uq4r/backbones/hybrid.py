@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from uq4r.backbones.base import Backbone, BackboneOutput, check_images
-from uq4r.backbones.tiny_vit import _MEAN, _STD, sincos_2d
+from uq4r.backbones.tiny_vit import _MEAN, _STD, alternating_block, sincos_2d, with_camera_tokens
 from uq4r.registry import BACKBONES
 
 __all__ = ["HybridViT", "ConvBlock"]
@@ -96,11 +96,6 @@ class HybridViT(Backbone):
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
-    def example_inputs(self, batch_size: int = 1) -> tuple[Tensor]:
-        """A small valid clip (batch_size, 2, 3, 2p, 3p)."""
-        p = self.patch_size
-        return (torch.rand(batch_size, 2, 3, 2 * p, 3 * p),)
-
     def forward(self, images: Tensor) -> BackboneOutput:
         """images (B, T, 3, H, W) in [0, 1] -> layers [s2, s4, s8 mid, s8 last] (B, T, h_l, w_l, out_dim) + camera (B, T, C)."""
         check_images(images, self.patch_size)
@@ -112,13 +107,10 @@ class HybridViT(Backbone):
         h, w = f8.shape[-2:]
         tok = self.to_tokens(f8.flatten(2).transpose(1, 2))  # (B*T, h*w, C)
         tok = tok + sincos_2d(h, w, self.embed_dim, tok.device, tok.dtype)[None]
-        cam = self.camera_token[torch.tensor([0] + [1] * (T - 1), device=tok.device)]
-        cam = cam[None].expand(B, T, -1).reshape(B * T, 1, -1)
-        z = torch.cat([cam, tok], dim=1)
-        n = z.shape[1]
+        z = with_camera_tokens(self.camera_token, tok, B, T)
         mid = None
         for i, blk in enumerate(self.blocks):
-            z = blk(z.reshape(B, T * n, -1)).reshape(B * T, n, -1) if i % 2 == 1 else blk(z)
+            z = alternating_block(blk, z, i, B, T)
             if i == self.mid_layer:
                 mid = self.norm(z)
         z = self.norm(z)

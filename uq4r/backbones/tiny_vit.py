@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from uq4r.backbones.base import Backbone, BackboneOutput, check_images
 from uq4r.registry import BACKBONES
 
-__all__ = ["TinyViT", "sincos_2d"]
+__all__ = ["TinyViT", "sincos_2d", "with_camera_tokens", "alternating_block"]
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -38,6 +38,21 @@ def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Ten
         ang = coord[:, None] * omega[None]
         out += [ang.sin(), ang.cos()]
     return torch.cat(out, dim=1).to(dtype)
+
+
+def with_camera_tokens(camera_token: Tensor, x: Tensor, B: int, T: int) -> Tensor:
+    """camera_token (2, C) [reference view, other views], patch tokens x (B*T, N, C) -> (B*T, 1+N, C)."""
+    cam = camera_token[torch.tensor([0] + [1] * (T - 1), device=x.device)]  # (T, C)
+    cam = cam[None].expand(B, T, -1).reshape(B * T, 1, -1)
+    return torch.cat([cam, x], dim=1)
+
+
+def alternating_block(blk: nn.Module, x: Tensor, i: int, B: int, T: int) -> Tensor:
+    """Block i on tokens (B*T, n, C): within each view for even i, over all views of the clip for odd i."""
+    if i % 2 == 1:
+        n = x.shape[1]
+        return blk(x.reshape(B, T * n, -1)).reshape(B * T, n, -1)
+    return blk(x)
 
 
 @BACKBONES.register(
@@ -87,11 +102,6 @@ class TinyViT(Backbone):
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
-    def example_inputs(self, batch_size: int = 1) -> tuple[Tensor]:
-        """A small valid clip (batch_size, 2, 3, 2p, 3p)."""
-        p = self.patch_size
-        return (torch.rand(batch_size, 2, 3, 2 * p, 3 * p),)
-
     def forward(self, images: Tensor) -> BackboneOutput:
         """images (B, T, 3, H, W) in [0, 1] -> 4 x (B, T, h, w, C) patch tokens + camera (B, T, C)."""
         check_images(images, self.patch_size)
@@ -100,16 +110,10 @@ class TinyViT(Backbone):
         x = (images.reshape(B * T, 3, H, W) - self.mean) / self.std
         x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B*T, h*w, C)
         x = x + sincos_2d(h, w, self.embed_dim, x.device, x.dtype)[None]
-        cam = self.camera_token[torch.tensor([0] + [1] * (T - 1), device=x.device)]  # (T, C)
-        cam = cam[None].expand(B, T, -1).reshape(B * T, 1, -1)
-        x = torch.cat([cam, x], dim=1)  # (B*T, 1+N, C)
-        n = x.shape[1]
+        x = with_camera_tokens(self.camera_token, x, B, T)  # (B*T, 1+N, C)
         layers, camera = [], None
         for i, blk in enumerate(self.blocks):
-            if i % 2 == 1:  # global attention over every view of the clip
-                x = blk(x.reshape(B, T * n, -1)).reshape(B * T, n, -1)
-            else:
-                x = blk(x)
+            x = alternating_block(blk, x, i, B, T)
             if i in self.out_layers:
                 y = self.norm(x)
                 layers.append(y[:, 1:].reshape(B, T, h, w, -1))

@@ -11,7 +11,7 @@
 #         sweep.eval.height=504 sweep.eval.width=504 [--executor slurm]
 # (add your real training datasets with data.train.* overrides; the synthetic generator is the default).
 name: flow_param
-base: quickstart            # uq4r_tiny + the tiny-scale loss balance (flow_direction weight 10)
+base: quickstart            # the tiny model with the small-scale recipe (docs/small_scale.md)
 overrides:                  # tiny scale: applied to every variant
   - model.backbone.depth=4
   - model.decoder.num_blocks=2
