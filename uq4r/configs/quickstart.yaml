@@ -18,7 +18,7 @@ model:
     depth: {name: dense_depth}  # per-pixel depth on the stride-2 level, supervised on every pixel
   heads:
     depth: {name: depth_from_dense, input: qs_dense}  # query depth = the dense map at (uv, s) + a q_s residual
-  refiner: {name: local_correlation}  # look again around the predicted correspondence (fine levels)
+  # model.refiner {name: local_correlation} is not part of it: no gain in the leave-one-out sweep
 loss:
   terms:
     flow_direction: {weight: 10.0}

@@ -1,6 +1,7 @@
 # The small-scale recipe, leave-one-out: what each change in configs/quickstart.yaml is worth
 # at CPU scale (docs/small_scale.md has the measured table). Rows: the full recipe, the
-# recipe without one change each, and the paper-faithful tiny model (none of them).
+# recipe without one change each, the recipe plus the refiner (measured, not kept), and the
+# paper-faithful tiny model (none of them).
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
@@ -21,18 +22,18 @@ variants:
                 "model.pyramid.factors=[4,2,1,1]"]
   - name: no_dense_depth
     label: "- dense depth head + loss (q_s depth head)"
-    overrides: ["model.dense_heads={}", "loss.terms.dense_depth=null", "model.heads.depth={name: depth, input: qs}"]
+    overrides: ["model.dense_heads.depth=null", "loss.terms.dense_depth=null", "model.heads.depth={name: depth, input: qs}"]
   - name: no_uniform_depth
     label: "- uniform-pixel depth queries"
     overrides: ["loss.terms.depth_uniform=null", "train.uniform_depth_queries=0"]
-  - {name: no_refiner, label: "- local-correlation refiner", overrides: ["model.refiner=null"]}
+  - {name: plus_refiner, label: "+ local-correlation refiner", overrides: ["model.refiner={name: local_correlation}"]}
   - {name: query_position, label: "+ Fourier uv on q_s (paper default)", overrides: ["model.query_position=true"]}
   - name: paper_tiny
     label: "none (paper-faithful tiny, old quickstart)"
     overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
-                "model.pyramid.factors=[4,2,1,1]", "model.dense_heads={}", "loss.terms.dense_depth=null",
+                "model.pyramid.factors=[4,2,1,1]", "model.dense_heads.depth=null", "loss.terms.dense_depth=null",
                 "model.heads.depth={name: depth, input: qs}", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
-                "model.refiner=null", "model.query_position=true"]
+                "model.query_position=true"]
 seeds: [2024, 12024]
 budget_minutes: 30            # a safety cap only: max_steps ends every run
 eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
