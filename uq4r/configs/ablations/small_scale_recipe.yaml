@@ -5,8 +5,8 @@
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
-# 7 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
-# about 30 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
+# 8 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
+# about 35 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: small_scale_recipe
 base: quickstart
@@ -27,6 +27,7 @@ variants:
     label: "- uniform-pixel depth queries"
     overrides: ["loss.terms.depth_uniform=null", "train.uniform_depth_queries=0"]
   - {name: plus_refiner, label: "+ local-correlation refiner", overrides: ["model.refiner={name: local_correlation}"]}
+  - {name: target_stride4, label: "+ M_t from the stride-4 level", overrides: ["model.target_level=1"]}
   - {name: query_position, label: "+ Fourier uv on q_s (paper default)", overrides: ["model.query_position=true"]}
   - name: paper_tiny
     label: "none (paper-faithful tiny, old quickstart)"
