@@ -550,3 +550,22 @@ def test_failed_runs_leave_no_run_like_folder(tmp_path, capsys):
     out = tmp_path / "run"
     _cli_fail(["train", "uq4r_tiny", *TINY, "loss.terms.point.name=pointt", "--out", str(out)], capsys)
     assert not out.exists()
+
+
+def test_quickstart_overwrite_replaces_only_an_earlier_uq4r_folder(tmp_path):
+    from uq4r.config import load_config
+    from uq4r.errors import UserError
+    from uq4r.lit.validate import check_quickstart
+    from uq4r.safety import write_marker
+
+    cfg = load_config("quickstart")
+    out = tmp_path / "qs"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="not empty"):
+        check_quickstart(cfg, out, 1.0)
+    with pytest.raises(UserError, match="marker"):
+        check_quickstart(cfg, out, 1.0, overwrite=True)  # not written by uq4r: never replaced
+    write_marker(out, "uq4r quickstart")
+    check_quickstart(cfg, out, 1.0, overwrite=True)  # an earlier uq4r run may be replaced
+    assert (out / "notes.txt").read_text() == "mine"  # the check itself removes nothing
