@@ -481,7 +481,7 @@ def test_check_parity_fails_when_a_reference_output_is_missing(tmp_path, capsys)
     from test_parity import _other_config
 
     from uq4r import parity
-    from uq4r.backbones.vggt import make_fixture
+    from uq4r.parity import make_vggt_fixture as make_fixture
 
     fx = make_fixture(_other_config(), torch.rand(1, 2, 3, 28, 28))
     del fx["aggregated_tokens"]

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from uq4r import parity
-from uq4r.backbones.vggt import make_fixture, run_fixture
+from uq4r.parity import make_vggt_fixture as make_fixture, run_vggt_fixture as run_fixture
 
 
 @pytest.fixture(scope="module")

@@ -151,7 +151,7 @@ def model_state_dict(ckpt: Mapping[str, Any]) -> dict[str, torch.Tensor]:
 
 def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu"):
     """Rebuild the model from a checkpoint's config and load its weights strictly -> UniQuery4R."""
-    from uq4r.backbones.pretrained import check_state_dict
+    from uq4r.state_dict import check_state_dict
     from uq4r.config import create_model
 
     ckpt = read_checkpoint(path)

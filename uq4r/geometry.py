@@ -1,6 +1,6 @@
 """Camera conventions shared by model, data and evaluation.
 
-Conventions (DESIGN.md): extrinsics are 4x4 **world-to-camera** (OpenCV axes: x right,
+Conventions (docs/conventions.md): extrinsics are 4x4 **world-to-camera** (OpenCV axes: x right,
 y down, z forward); intrinsics are OpenCV 3x3 with the centre of pixel (row i, col j) at
 (x=j, y=i); normalized image coordinates follow ``align_corners=False``:
 ``u = (x + 0.5) / W * 2 - 1``. The 9-D camera encoding is VGGT's ``absT_quaR_FoV``:

@@ -5,7 +5,7 @@ A parity fixture (see ``shared/fixtures/README.md``) stores a reference ``config
 We build our module from the config, load the weights strictly, run the images and
 report the max absolute difference of every stored output. Two formats are recognised:
 
-* VGGT (``aggregated_tokens`` / ``pose_enc_list`` present): ``uq4r.backbones.vggt.run_fixture``;
+* VGGT (``aggregated_tokens`` / ``pose_enc_list`` present): ``run_vggt_fixture`` (below);
 * DA3 (``outputs`` and optional ``outputs_<strategy>`` dicts): ``uq4r.backbones.da3.run_fixture``
   once per stored variant; names are prefixed with the variant (``outputs/feats.0``).
 
@@ -24,7 +24,8 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
-__all__ = ["load_fixture", "detect_format", "flatten_outputs", "compare_outputs", "check_parity", "main"]
+__all__ = ["load_fixture", "detect_format", "flatten_outputs", "compare_outputs", "check_parity", "main",
+           "build_vggt_pair", "run_vggt_fixture", "make_vggt_fixture"]
 
 VGGT_OUTPUT_KEYS = ("aggregated_tokens", "patch_start_idx", "pose_enc_list", "extrinsic_last")
 
@@ -101,13 +102,11 @@ def compare_outputs(ours: Mapping[str, Tensor], ref: Mapping[str, Tensor]) -> tu
 def _run(fixture: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str]]:
     fmt = detect_format(fixture)
     if fmt == "vggt":
-        from uq4r.backbones.vggt import run_fixture
-
         ref = {}
         for key in VGGT_OUTPUT_KEYS:
             if key in fixture:
                 ref.update(flatten_outputs(fixture[key], key))
-        diffs, notes = compare_outputs(run_fixture(fixture), ref)
+        diffs, notes = compare_outputs(run_vggt_fixture(fixture), ref)
         for key in VGGT_OUTPUT_KEYS:  # a reference that is not there proves nothing: it fails
             if key not in fixture:
                 diffs[key], notes[key] = math.inf, "reference output missing from the fixture"
@@ -164,3 +163,86 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+# ----------------------------------------------------------------------------- VGGT fixtures
+def build_vggt_pair(config: Mapping[str, Any]) -> tuple[Any, Any, int]:
+    """Reference fixture ``config`` -> (aggregator, camera head, num_iterations), freshly initialised."""
+    from uq4r.backbones.vggt import VGGTAggregator
+    from uq4r.heads.camera import CameraHead
+
+    for key in ("aggregator", "camera_head"):
+        if key not in config:
+            raise KeyError(f"VGGT fixture config lacks '{key}' (has {sorted(config)})")
+    agg = VGGTAggregator(**{**dict(config["aggregator"]), "out_layers": None})
+    head_kw = dict(config["camera_head"])
+    iters = int(config.get("camera_head_num_iterations", head_kw.pop("num_iterations", 4)))
+    head = CameraHead(**head_kw, num_iterations=iters)
+    return agg, head, iters
+
+
+def _vggt_sd_split(sd: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    from uq4r.backbones.pretrained import strip_prefix
+
+    return strip_prefix(sd, "aggregator."), strip_prefix(sd, "camera_head.")
+
+
+def run_vggt_fixture(fixture: Mapping[str, Any]) -> dict[str, Tensor]:
+    """Build our modules from a VGGT fixture, load its ``state_dict`` strictly and run its ``images``.
+
+    Returns flattened outputs: ``aggregated_tokens.<i>`` (B, S, P, 2C), ``patch_start_idx``
+    (scalar), ``pose_enc_list.<i>`` (B, S, 9) and ``extrinsic_last`` (B, S, 3, 4).
+    """
+    from uq4r.state_dict import check_state_dict
+    from uq4r.geometry import quaternion_xyzw_to_matrix
+
+    for key in ("config", "state_dict", "images"):
+        if key not in fixture:
+            raise KeyError(f"VGGT fixture lacks '{key}' (has {sorted(fixture)})")
+    agg, head, _ = build_vggt_pair(fixture["config"])
+    sd_agg, sd_head = _vggt_sd_split(fixture["state_dict"])
+    extra = sorted(k for k in fixture["state_dict"] if not k.startswith(("aggregator.", "camera_head.")))
+    if extra:
+        raise KeyError(f"VGGT fixture state_dict has keys outside aggregator./camera_head.: {extra[:10]}")
+    check_state_dict(agg, sd_agg, "fixture state_dict (aggregator.*)")
+    check_state_dict(head, sd_head, "fixture state_dict (camera_head.*)")
+    agg.load_state_dict(sd_agg, strict=True)
+    head.load_state_dict(sd_head, strict=True)
+    agg.eval()
+    head.eval()
+    images = fixture["images"].float()
+    with torch.no_grad():
+        tokens, psi = agg.forward_reference(images)
+        poses = head(tokens[-1][:, :, 0])
+    out: dict[str, Tensor] = {f"aggregated_tokens.{i}": t for i, t in enumerate(tokens)}
+    out["patch_start_idx"] = torch.tensor(psi)
+    out.update({f"pose_enc_list.{i}": p for i, p in enumerate(poses)})
+    last = poses[-1]
+    R = quaternion_xyzw_to_matrix(last[..., 3:7])
+    out["extrinsic_last"] = torch.cat([R, last[..., :3, None]], dim=-1)
+    return out
+
+
+def make_vggt_fixture(
+    config: Mapping[str, Any], images: Tensor, seed: int = 0, perturb: float = 0.1
+) -> dict[str, Any]:
+    """A VGGT-format fixture from our own modules with random weights (tests other sizes/shapes).
+
+    Parameters are initialised from ``seed`` then perturbed by ``perturb`` * N(0, 1) so that
+    every parameter (LayerScale, norms, special tokens) influences the outputs.
+    """
+    torch.manual_seed(seed)
+    agg, head, _ = build_vggt_pair(config)
+    with torch.no_grad():
+        for p in list(agg.parameters()) + list(head.parameters()):
+            p.add_(perturb * torch.randn_like(p))
+    sd = {f"aggregator.{k}": v.clone() for k, v in agg.state_dict().items()}
+    sd.update({f"camera_head.{k}": v.clone() for k, v in head.state_dict().items()})
+    fixture: dict[str, Any] = {"config": dict(config), "state_dict": sd, "images": images}
+    outs = run_vggt_fixture(fixture)
+    fixture["aggregated_tokens"] = [outs[f"aggregated_tokens.{i}"] for i in range(agg.depth)]
+    fixture["patch_start_idx"] = int(outs["patch_start_idx"])
+    n = sum(1 for k in outs if k.startswith("pose_enc_list."))
+    fixture["pose_enc_list"] = [outs[f"pose_enc_list.{i}"] for i in range(n)]
+    fixture["extrinsic_last"] = outs["extrinsic_last"]
+    return fixture

@@ -305,7 +305,7 @@ class Predictor:
 
 def _load_checkpoint_model(path: str | os.PathLike, config: Any = None):
     """Checkpoint -> UniQuery4R built from its own config (or ``config``), weights loaded strictly."""
-    from uq4r.backbones.pretrained import check_state_dict
+    from uq4r.state_dict import check_state_dict
     from uq4r.checkpoint import checkpoint_config, model_state_dict, read_checkpoint
     from uq4r.config import create_model, load_config
 

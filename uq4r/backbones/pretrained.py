@@ -14,6 +14,8 @@ from typing import Any, Callable, Mapping
 
 from torch import Tensor, nn
 
+from uq4r.state_dict import CheckpointError, check_state_dict
+
 __all__ = [
     "PretrainedCfg",
     "PRETRAINED",
@@ -26,13 +28,6 @@ __all__ = [
 ]
 
 StateDict = dict[str, Tensor]
-
-
-class CheckpointError(KeyError):
-    """A checkpoint does not match the module it is loaded into (names the keys)."""
-
-    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
-        return str(self.args[0]) if self.args else ""
 
 
 @dataclass(frozen=True)
@@ -107,24 +102,6 @@ def strip_prefix(sd: Mapping[str, Tensor], prefix: str, keep_others: bool = Fals
         elif keep_others:
             out[k] = v
     return out
-
-
-def check_state_dict(module: nn.Module, sd: Mapping[str, Tensor], source: str = "checkpoint") -> None:
-    """Raise CheckpointError naming missing, unexpected and wrong-shape keys (no partial load)."""
-    own = module.state_dict()
-    missing = sorted(set(own) - set(sd))
-    unexpected = sorted(set(sd) - set(own))
-    wrong = sorted(k for k in set(own) & set(sd) if tuple(own[k].shape) != tuple(sd[k].shape))
-    if missing or unexpected or wrong:
-        parts = []
-        if missing:
-            parts.append(f"missing keys ({len(missing)}): {missing[:10]}{' ...' if len(missing) > 10 else ''}")
-        if unexpected:
-            parts.append(f"unexpected keys ({len(unexpected)}): {unexpected[:10]}{' ...' if len(unexpected) > 10 else ''}")
-        if wrong:
-            desc = [f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}" for k in wrong[:10]]
-            parts.append(f"wrong shapes ({len(wrong)}): {desc}")
-        raise CheckpointError(f"{source} does not match {type(module).__name__}: " + "; ".join(parts))
 
 
 def load_pretrained(

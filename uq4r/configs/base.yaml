@@ -6,7 +6,7 @@ model:
   dim: 256                      # query decoder width
   chunk_size: 30000             # queries per decoding chunk (bounds peak memory)
   tile_size: 2048               # CPU: queries per cache-sized tile inside a chunk (speed only; null = whole chunk; GPUs take whole chunks)
-  query_position: true          # add a Fourier embedding of (u, v) to q_s (paper silent; DESIGN.md)
+  query_position: true          # add a Fourier embedding of (u, v) to q_s (paper silent; docs/architecture.md)
   target_position: true         # add the same embedding to M_t's tokens (absolute position)
   position_freqs: 8
   target_level: -1              # pyramid level that forms M_t (the paper: the deepest)

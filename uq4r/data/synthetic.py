@@ -14,7 +14,7 @@ outputs are expressed in the view-0 camera frame (world = view 0, extrinsics wor
 Frame ``i`` is scene time ``i``: objects move by ``velocity * i + accel * i**2 / 2`` and turn
 by ``spin * i`` about a fixed axis (smooth rigid motion).
 
-Query sampling choices (DESIGN.md asks to expose them): ``dynamic_query_fraction`` of the
+Query sampling choices (exposed as knobs; docs/architecture.md): ``dynamic_query_fraction`` of the
 queries of each pair sit on pixels of moving objects in the source view (default 0.5, while
 moving pixels cover only ~5-20 % of an image) and ``self_pair_fraction`` of the ``T`` ordered
 ``(s, t)`` pairs are self-pairs (default 0.25, at least one). Queries sit at pixel centres

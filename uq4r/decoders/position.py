@@ -1,4 +1,4 @@
-"""Absolute position of queries and target tokens (the paper is silent; see DESIGN.md).
+"""Absolute position of queries and target tokens (the paper is silent; see docs/architecture.md).
 
 Attention over ``M_t`` can only regress an absolute target coordinate if keys/values know
 where each token is. One shared module embeds normalized (u, v) with Fourier features and a

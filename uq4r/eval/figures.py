@@ -38,6 +38,7 @@ def comparison_figure(model: torch.nn.Module, clip: dict[str, Any], path: str | 
 
     from uq4r.eval.align import align_trajectory
     from uq4r.eval.diagnostics import gt_track_uv
+    from uq4r.eval.protocols import dense_source_depth
     from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
     from uq4r.geometry import invert_extrinsics, normalized_to_pixel, pixel_grid
 
@@ -48,10 +49,8 @@ def comparison_figure(model: torch.nn.Module, clip: dict[str, Any], path: str | 
     enc = model.encode(images[None].to(device))
     stride = 2
     hs, ws = -(-H // stride), -(-W // stride)
-    # dense depth of every view in one call: (s = t = view) queries
+    pred_d = dense_source_depth(model, enc, stride)[0].cpu()
     grid = pixel_grid(H, W, stride, device=device)
-    views = torch.arange(T, device=device).repeat_interleave(grid.shape[0])[None]
-    pred_d = model.query(enc, grid.repeat(T, 1)[None], views, views, heads=["depth"]).depth.reshape(T, hs, ws).cpu()
     gt_d = clip["depth"][:, ::stride, ::stride]
     valid = clip["depth_valid"][:, ::stride, ::stride]
     scale = (gt_d[valid].median() / pred_d[valid].median()).item() if bool(valid.any()) else 1.0

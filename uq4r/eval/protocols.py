@@ -90,6 +90,7 @@ __all__ = [
     "validate_eval_clip",
     "gt_trajectory_kind",
     "evaluate_clip",
+    "dense_source_depth",
     "aggregate",
     "evaluate",
     "write_report",
@@ -538,14 +539,7 @@ def evaluate_clip(
             warnings.warn(f"{who}: a single view has no camera pairs; camera metrics reported as NaN", RuntimeWarning, stacklevel=2)
             out.update(_nan_dict(CAMERA_KEYS))
         if "depth" in clip:
-            grid = pixel_grid(H, W, int(depth_stride), device=device)
-            hw = grid.shape[0]
-            views = torch.arange(T, device=device).repeat_interleave(hw)[None]
-            # One call with mixed (s = t = view) queries: chunked inside, no loop over views;
-            # depth reads q_s only, so the cross-attention decoder is skipped.
-            d = model.query(enc, grid.repeat(T, 1)[None], views, views, chunk_size, heads=["depth"]).depth
-            hs, ws = math.ceil(H / depth_stride), math.ceil(W / depth_stride)
-            pred_d = d.reshape(T, hs, ws).double().cpu()
+            pred_d = dense_source_depth(model, enc, int(depth_stride), chunk_size)[0].double().cpu()
             gt_d = clip["depth"][:, ::depth_stride, ::depth_stride]
             m = clip["depth_valid"][:, ::depth_stride, ::depth_stride]
 
@@ -555,6 +549,22 @@ def evaluate_clip(
 
             out.update(_guarded(depth, DEPTH_KEYS, who, "depth metrics"))
     return out
+
+
+def dense_source_depth(model: torch.nn.Module, enc: Any, stride: int = 1, chunk_size: int | None = None) -> Tensor:
+    """Source depth of every view on a pixel grid every ``stride`` px -> (B, T, ceil(H/s), ceil(W/s)).
+
+    One call with mixed (s = t = view) queries: chunked inside, no loop over views; depth
+    reads q_s only, so the cross-attention decoder is skipped.
+    """
+    H, W = enc.image_size
+    B, T = enc.batch_size, enc.num_views
+    device = enc.targets.device
+    grid = pixel_grid(H, W, int(stride), device=device)
+    views = torch.arange(T, device=device).repeat_interleave(grid.shape[0])[None].expand(B, -1)
+    uv = grid.repeat(T, 1)[None].expand(B, -1, -1)
+    d = model.query(enc, uv, views, views, chunk_size, heads=["depth"]).depth
+    return d.reshape(B, T, math.ceil(H / stride), math.ceil(W / stride))
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -651,7 +661,7 @@ def _build_model(config: str | None, checkpoint: str | None, overrides: list[str
             raise UserError(f"--override {' '.join(overrides)} does not fit the weights of checkpoint {checkpoint} "
                             f"({len(bad)} tensors differ, e.g. {bad[0]}); drop it or evaluate a matching checkpoint")
         if bad:
-            from uq4r.backbones.pretrained import check_state_dict
+            from uq4r.state_dict import check_state_dict
 
             check_state_dict(model, sd, f"checkpoint {checkpoint}")  # names the keys
         model.load_state_dict(sd, strict=True)

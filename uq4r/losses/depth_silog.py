@@ -18,7 +18,14 @@ from uq4r.losses.base import LossTerm, LossValue, masked_mean, require, require_
 from uq4r.losses.confidence_l1 import gather_source_depth
 from uq4r.registry import LOSSES
 
-__all__ = ["DepthSILogLoss", "DenseDepthSILogLoss"]
+__all__ = ["DepthSILogLoss", "DenseDepthSILogLoss", "silog"]
+
+
+def silog(g: torch.Tensor, valid: torch.Tensor, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log-depth residuals g (B, N), valid (B, N) -> (per-clip mean g^2 - lam (mean g)^2 (B,), log RMSE ())."""
+    g = torch.where(valid, g, torch.zeros_like(g))
+    mean_g = masked_mean(g, valid, dim=1)
+    return masked_mean(g * g, valid, dim=1) - lam * mean_g * mean_g, masked_mean(g.detach() ** 2, valid).sqrt()
 
 
 @LOSSES.register("depth_silog", test_config={})
@@ -52,11 +59,8 @@ class DepthSILogLoss(LossTerm):
         gt, valid = gather_source_depth(depth, depth_valid, uv, s)
         valid = valid & torch.isfinite(pred) & (pred > 0)
         g = torch.log(pred.clamp_min(self.min_depth)) - torch.log(gt.clamp_min(self.min_depth))
-        g = torch.where(valid, g, torch.zeros_like(g))
-        mean_g = masked_mean(g, valid, dim=1)
-        per_sample = masked_mean(g * g, valid, dim=1) - self.lam * mean_g * mean_g
-        logs = {"log_rmse": masked_mean(g.detach() ** 2, valid).sqrt(), "valid_fraction": valid.float().mean()}
-        return LossValue(per_sample, valid.any(1), logs)
+        per_sample, log_rmse = silog(g, valid, self.lam)
+        return LossValue(per_sample, valid.any(1), {"log_rmse": log_rmse, "valid_fraction": valid.float().mean()})
 
 
 @LOSSES.register("dense_depth_silog", test_config={})
@@ -89,8 +93,7 @@ class DenseDepthSILogLoss(LossTerm):
                                                align_corners=False)
         gt = depth.float()
         valid = valid & torch.isfinite(gt) & (gt > 0)
-        g = torch.where(valid, logp - torch.log(gt.clamp_min(self.min_depth)), torch.zeros_like(logp)).reshape(B, -1)
+        g = (logp - torch.log(gt.clamp_min(self.min_depth))).reshape(B, -1)
         v = valid.reshape(B, -1)
-        mean_g = masked_mean(g, v, dim=1)
-        per_sample = masked_mean(g * g, v, dim=1) - self.lam * mean_g * mean_g
-        return LossValue(per_sample, v.any(1), {"log_rmse": masked_mean(g.detach() ** 2, v).sqrt()})
+        per_sample, log_rmse = silog(g, v, self.lam)
+        return LossValue(per_sample, v.any(1), {"log_rmse": log_rmse})
