@@ -120,6 +120,11 @@ def _accepts(fn: Callable, name: str) -> bool:
     return name in sig.parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values())
 
 
+# what a query head reads (its config's ``input``); the first three need the cross-attention decoder's q_c
+QC_INPUTS = ("qc", "qc_match", "qc_uv")
+HEAD_INPUTS = (*QC_INPUTS, "qs", "qs_dense")
+
+
 class UniQuery4R(nn.Module):
     """Backbone + pyramid + source fusion + cross-attention decoder + query heads + camera head.
 
@@ -145,6 +150,7 @@ class UniQuery4R(nn.Module):
         target_level: int = -1,
         refiner: Mapping[str, Any] | None = None,
         dense_heads: Mapping[str, Mapping[str, Any] | None] | None = None,
+        matcher: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.dim = dim
@@ -170,8 +176,8 @@ class UniQuery4R(nn.Module):
                 continue
             hcfg = dict(hcfg)
             src = hcfg.pop("input", "qc")
-            if src not in ("qc", "qs", "qs_dense"):
-                raise ValueError(f"head '{hname}': input must be 'qc', 'qs' or 'qs_dense', got '{src}'")
+            if src not in HEAD_INPUTS:
+                raise ValueError(f"head '{hname}': input must be one of {list(HEAD_INPUTS)}, got '{src}'")
             self.head_inputs[hname] = src
             extra = {"dim": dim}
             ctor = HEADS.get(hcfg.get("name", ""))
@@ -188,6 +194,16 @@ class UniQuery4R(nn.Module):
             if getattr(self.refiner, "corr_head", None) not in self.heads:
                 raise ValueError(f"model.refiner reads the correspondence of head '{getattr(self.refiner, 'corr_head', None)}', "
                                  f"which this model does not have (heads: {list(self.heads)})")
+            if self.head_inputs[self.refiner.corr_head] != "qc":
+                raise ValueError(f"model.refiner reads head '{self.refiner.corr_head}' from q_c alone, but its input is "
+                                 f"'{self.head_inputs[self.refiner.corr_head]}'")
+        self.matcher = None
+        if matcher:
+            self.matcher = DECODERS.build(_with_defaults(DECODERS, matcher, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
+        wants_match = [h for h, src in self.head_inputs.items() if src == "qc_match"]
+        if wants_match and self.matcher is None:
+            raise ValueError(f"head(s) {wants_match} read 'qc_match' but the model has no matcher: set model.matcher "
+                             f"(e.g. {{name: global_match}}) or give the head another input")
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
         )
@@ -296,7 +312,7 @@ class UniQuery4R(nn.Module):
         # would only add kernel launches there). Tiling never changes the results.
         tile = self.tile_size if uv.device.type == "cpu" else None
         q_s = self._tiled(tile, lambda u, v: self._source_query(enc, u, v), uv, s)
-        needs_qc = any(self.head_inputs[h] == "qc" for h in heads)
+        needs_qc = any(self.head_inputs[h] in QC_INPUTS for h in heads)
         q_c = None
         if needs_qc:
             extra = {"tile_size": tile} if self._decoder_tiles else {}
@@ -304,8 +320,8 @@ class UniQuery4R(nn.Module):
             if self.refiner is not None:
                 q_c = self._tiled(tile, lambda c, u, a, b: self._refine(enc, c, u, a, b), q_c, uv, s, t)
         if q_c is None:
-            return self._tiled(tile, lambda a, u, v: self._run_heads(a, a, heads, enc, u, v), q_s, uv, s)
-        return self._tiled(tile, lambda a, c, u, v: self._run_heads(a, c, heads, enc, u, v), q_s, q_c, uv, s)
+            return self._tiled(tile, lambda a, u, v, w: self._run_heads(a, None, heads, enc, u, v, w), q_s, uv, s, t)
+        return self._tiled(tile, lambda a, c, u, v, w: self._run_heads(a, c, heads, enc, u, v, w), q_s, q_c, uv, s, t)
 
     def _refine(self, enc: EncodedClip, q_c: Tensor, uv: Tensor, s: Tensor, t: Tensor) -> Tensor:
         """q_c (B, Q, D) -> q_c updated from local correlations around the corr head's estimate."""
@@ -328,12 +344,20 @@ class UniQuery4R(nn.Module):
             q_s = q_s + self.position(uv.to(q_s.dtype))
         return q_s
 
-    def _run_heads(self, q_s: Tensor, q_c: Tensor, heads: list[str], enc: EncodedClip, uv: Tensor, s: Tensor) -> QueryOutput:
+    def _run_heads(self, q_s: Tensor, q_c: Tensor | None, heads: list[str], enc: EncodedClip, uv: Tensor, s: Tensor,
+                   t: Tensor) -> QueryOutput:
         results: dict[str, Tensor] = {}
+        match = None
+        if q_c is not None and self.matcher is not None:
+            q_c, match = self.matcher(q_c, enc.pyramid, uv, s, t)
         for name in heads:
             src = self.head_inputs[name]
             if src == "qs_dense":  # q_s plus the dense maps (log values) sampled at (uv, view s)
                 out = self.heads[name](q_s, self._sample_dense(enc, uv, s))
+            elif src == "qc_match":  # q_c plus the matcher's soft-argmax position in view t
+                out = self.heads[name](q_c, match)
+            elif src == "qc_uv":  # q_c plus the query's source position (the head predicts the 2D displacement)
+                out = self.heads[name](q_c, uv)
             else:
                 out = self.heads[name](q_c if src == "qc" else q_s)
             results.update({name: out} if isinstance(out, Tensor) else out)

@@ -12,6 +12,7 @@ model:
   target_level: -1              # pyramid level that forms M_t (the paper: the deepest)
   dense_heads: {}               # per-pixel heads computed in encode, e.g. {depth: {name: dense_depth}} (not in the paper)
   refiner: null                 # e.g. {name: local_correlation}: refine q_c from local correlations (not in the paper)
+  matcher: null                 # e.g. {name: global_match}: soft-argmax feature matching in view t, added to q_c (not in the paper)
   backbone:
     name: da3_giant             # DA3-Giant ViT: blocks 19/27/33/39 -> 3072-D tokens
   pyramid:

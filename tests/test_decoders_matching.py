@@ -1,0 +1,47 @@
+"""GlobalMatch: the soft-argmax finds a planted match, gathers the query's own view, and starts as identity on q_c."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from uq4r.decoders.matching import GlobalMatch
+from uq4r.decoders.position import token_centres
+
+
+def _planted(H: int = 8, W: int = 8, C: int = 16, T: int = 3) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A level whose view t holds, at pixel (2, 5), the feature of view 0 at pixel (6, 1); other pixels noise."""
+    g = torch.Generator().manual_seed(0)
+    vol = torch.randn(1, C, T, H, W, generator=g)
+    vol[0, :, 2, 2, 5] = vol[0, :, 0, 6, 1] * 3
+    centres = token_centres(H, W).reshape(H, W, 2)
+    uv = centres[6, 1].reshape(1, 1, 2)
+    return [vol], uv, torch.zeros(1, 1, dtype=torch.long), torch.full((1, 1), 2, dtype=torch.long), centres[2, 5]
+
+
+def test_soft_argmax_lands_on_the_planted_match_of_the_query_view() -> None:
+    pyr, uv, s, t, want = _planted()
+    m = GlobalMatch(dim=8, level_dims=(16,), level=0, match_dim=16, init_scale=200.0)
+    with torch.no_grad():
+        m.key[1].weight.copy_(torch.eye(16))  # identity embedding: matching is the raw cosine
+        m.key[1].bias.zero_()
+    _, u_m = m(torch.zeros(1, 1, 8), pyr, uv, s, t)
+    torch.testing.assert_close(u_m[0, 0], want, atol=0.02, rtol=0)
+    _, u_other = m(torch.zeros(1, 1, 8), pyr, uv, s, torch.ones_like(t))  # view 1 holds no planted copy
+    assert (u_other[0, 0] - want).norm() > 0.1
+
+
+def test_starts_near_identity_and_gets_gradients() -> None:
+    m = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8)
+    q_c, pyr, uv, s, t = m.example_inputs()
+    pyr = [p.requires_grad_() for p in pyr]
+    out, u_m = m(q_c, pyr, uv, s, t)
+    assert out.shape == q_c.shape and u_m.shape == uv.shape
+    assert (out - q_c).abs().max() < 0.05
+    (out.sum() + u_m.sum()).backward()
+    assert pyr[1].grad is not None and pyr[1].grad.abs().sum() > 0
+    assert all(p.grad is not None for p in m.parameters())
+
+
+def test_bad_level_is_refused() -> None:
+    with pytest.raises(ValueError, match="level"):
+        GlobalMatch(dim=8, level_dims=(16, 16), level=2)

@@ -1,0 +1,42 @@
+"""corr_offset / corr_from_match: start at their base position; the model wires their inputs or says what is missing."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from uq4r.config import create_model, load_config
+from uq4r.heads.match import CorrFromPosition
+
+SMALL = ["model.dim=16", "model.backbone.stem_dims=[8,8,16]", "model.backbone.embed_dim=16", "model.backbone.depth=2",
+         "model.backbone.num_heads=2", "model.backbone.out_dim=16", "model.decoder.num_blocks=1"]
+
+
+def test_head_starts_at_its_base_and_checks_shapes() -> None:
+    head = CorrFromPosition(dim=8)
+    x, base = head.example_inputs()
+    torch.testing.assert_close(head(x, base)["corr"], base, atol=0.05, rtol=0)
+    with pytest.raises(ValueError, match="base uv"):
+        head(x, base[:, :3])
+
+
+@pytest.mark.parametrize("extra", [["model.heads.corr={name: corr_offset, input: qc_uv}"],
+                                   ["model.matcher={name: global_match, level: 1, match_dim: 8}",
+                                    "model.heads.corr={name: corr_from_match, input: qc_match}"]])
+def test_model_feeds_the_position_to_the_head(extra: list[str]) -> None:
+    torch.manual_seed(0)
+    model = create_model(load_config("quickstart", SMALL + extra).model).eval()
+    enc = model.encode(torch.rand(1, 2, 3, 56, 56))
+    uv = torch.rand(1, 7, 2) * 2 - 1
+    s, t = torch.zeros(1, 7, dtype=torch.long), torch.ones(1, 7, dtype=torch.long)
+    out = model.query(enc, uv, s, t)
+    assert out.corr.shape == (1, 7, 2) and torch.isfinite(out.corr).all()
+    if "qc_uv" in extra[0]:
+        torch.testing.assert_close(out.corr, uv, atol=0.05, rtol=0)  # near-zero displacement at init
+    chunked = model.query(enc, uv, s, t, chunk_size=3)
+    torch.testing.assert_close(chunked.corr, out.corr)
+
+
+def test_match_input_without_a_matcher_is_refused_at_build() -> None:
+    cfg = load_config("quickstart", SMALL + ["model.heads.corr={name: corr_from_match, input: qc_match}"])
+    with pytest.raises(ValueError, match="no matcher"):
+        create_model(cfg.model)

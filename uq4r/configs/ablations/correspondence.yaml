@@ -1,0 +1,28 @@
+# Correspondence at CPU scale: the paper's corr head (an MLP regressing the target position from
+# q_c) against heads that start from a position the model already has: the query's own uv
+# (the head predicts the 2D displacement) and an explicit global soft-argmax match in view t.
+# docs/small_scale.md has the measured table.
+#
+#     uq4r sweep uq4r/configs/ablations/correspondence.yaml --max-parallel 2
+#
+# 3 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap). Paper-scale
+# configs are not affected: every change is a registered component or a config value.
+name: correspondence
+base: quickstart
+overrides:
+  - train.max_steps=400
+  - train.warmup_steps=40
+  - train.checkpoint_every=200
+variants:
+  - {name: mlp_corr, label: "corr head regresses the position (paper)", overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}"]}
+  - {name: corr_offset, label: "corr = uv + displacement head", overrides: ["model.matcher=null", "model.heads.corr={name: corr_offset, input: qc_uv}"]}
+  - name: global_match
+    label: "+ global soft-argmax match (stride 4), corr = match + residual"
+    overrides: ["model.matcher={name: global_match, level: 1}", "model.heads.corr={name: corr_from_match, input: qc_match}"]
+seeds: [2024, 12024]
+budget_minutes: 30            # a safety cap only: max_steps ends every run
+eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
+metrics: [depth_pearson, depth_abs_rel, corr_px_median, flow_cos_t1, flow_epe_t1_unaligned, dyn_point_epe]
+labels: {depth_pearson: depth r, depth_abs_rel: depth AbsRel, corr_px_median: corr px, flow_cos_t1: flow cos t>=1,
+         flow_epe_t1_unaligned: flow EPE t>=1 unal. (m), dyn_point_epe: dyn point EPE (m)}
+slurm: {nodes: 1, gpus_per_node: 1, timeout_min: 240, partition: null, cpus_per_task: 8}

@@ -1,0 +1,82 @@
+"""Global feature matching of each query's source point in its target view (a small-scale aid).
+
+The paper's corr head regresses the target 2D position from q_c. Trained from scratch at CPU
+scale that regression does not beat predicting no 2D motion at all (docs/small_scale.md): the
+decoder has to discover matching and encode the matched position into q_c, and the budget
+ends first. This stage matches explicitly, as correspondence networks do: a shared projection
+of one pyramid level embeds the source feature at (uv, view s) and every pixel of view t; a
+softmax over their scaled dot products gives a distribution over view t whose expectation
+(soft-argmax) is the match u_m. The model adds an MLP of [matched feature, source feature,
+displacement u_m - uv] to q_c, so the point and flow heads see the match, and a
+``corr_from_match`` head returns u_m plus a small q_c residual. Off by default
+(``model.matcher: null``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from uq4r.decoders.position import token_centres
+from uq4r.decoders.sampling import sample_views
+from uq4r.registry import DECODERS
+
+__all__ = ["GlobalMatch"]
+
+
+@DECODERS.register("global_match", test_config={"dim": 16, "level_dims": (16, 16, 16, 16), "match_dim": 8})
+class GlobalMatch(nn.Module):
+    """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), soft-argmax match u_m (B, Q, 2) in [-1, 1])."""
+
+    def __init__(self, dim: int, level_dims: tuple[int, ...] | list[int], level: int = 1, match_dim: int = 32,
+                 init_scale: float = 10.0, mlp_ratio: float = 2.0) -> None:
+        super().__init__()
+        level_dims = tuple(int(c) for c in level_dims)
+        if not -len(level_dims) <= int(level) < len(level_dims):
+            raise ValueError(f"level must name a pyramid level in [0, {len(level_dims)}), got {level}")
+        if match_dim < 1 or init_scale <= 0:
+            raise ValueError(f"match_dim must be >= 1 and init_scale > 0, got {match_dim}, {init_scale}")
+        self.dim = dim
+        self.level_dims = level_dims
+        self.level = int(level)
+        c = level_dims[self.level]
+        self.key = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, match_dim))  # shared by both views: a siamese embedding
+        self.value = nn.Linear(c, match_dim)
+        # logits = exp(log_scale) * cos-similarity: a learned temperature that starts peaked enough to
+        # give the soft-argmax a gradient toward the right pixel, not towards the image centre
+        self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.LayerNorm(2 * match_dim + 2), nn.Linear(2 * match_dim + 2, hidden), nn.GELU(),
+                                 nn.Linear(hidden, dim))
+        nn.init.normal_(self.mlp[-1].weight, std=1e-3)  # starts as the paper's decoder (q_c almost unchanged)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def example_inputs(self, batch_size: int = 1) -> tuple:
+        """(q_c (B, 5, D), pyramid 4 x (B, C, 2, 6, 6), uv (B, 5, 2), s, t) for a 2-view clip."""
+        pyr = [torch.randn(batch_size, c, 2, 6, 6) for c in self.level_dims]
+        uv = torch.rand(batch_size, 5, 2) * 2 - 1
+        s = torch.zeros(batch_size, 5, dtype=torch.long)
+        return torch.randn(batch_size, 5, self.dim), pyr, uv, s, 1 - s
+
+    def forward(self, q_c: Tensor, pyramid: list[Tensor], uv: Tensor, s: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), u_m (B, Q, 2))."""
+        vol = pyramid[self.level]
+        B, C, T, H, W = vol.shape
+        f_s = sample_views(vol, uv, s)  # (B, Q, C)
+        grid = vol.permute(0, 2, 3, 4, 1).reshape(B, T, H * W, C)
+        k_t = nn.functional.normalize(self.key(grid), dim=-1)  # (B, T, N, c)
+        k_s = nn.functional.normalize(self.key(f_s), dim=-1)  # (B, Q, c)
+        # all views at once, then the query's own view: T x the work of a per-query gather of
+        # (Q, N, c) keys, but one batched GEMM instead of a (Q, N, c) copy
+        logits = torch.einsum("bqc,btnc->bqtn", k_s, k_t) * self.log_scale.exp()
+        logits = logits.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, H * W)).squeeze(2)  # (B, Q, N)
+        p = logits.float().softmax(-1)
+        centres = token_centres(H, W, device=vol.device)  # (N, 2)
+        u_m = p @ centres  # (B, Q, 2)
+        v_t = self.value(grid)  # (B, T, N, c)
+        matched = torch.einsum("bqn,btnc->bqtc", p.to(v_t.dtype), v_t)
+        matched = matched.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, matched.shape[-1])).squeeze(2)
+        disp = (u_m - uv) * u_m.new_tensor([W / 2.0, H / 2.0])  # level pixels
+        update = self.mlp(torch.cat([matched, self.value(f_s), disp.to(matched.dtype)], dim=-1))
+        return q_c + update.to(q_c.dtype), u_m.to(uv.dtype)

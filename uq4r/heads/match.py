@@ -1,0 +1,43 @@
+"""Correspondence heads that start from a position instead of regressing it (small-scale aids).
+
+The paper's corr head maps q_c to the target position directly; a from-scratch model at CPU
+scale does not learn that map within its budget (it scores worse than predicting no 2D
+motion). These heads add a q_c residual to a position the model already has: the matcher's
+soft-argmax (``corr_from_match``, ``input: qc_match``) or the query's own source position
+(``corr_offset``, ``input: qc_uv``, i.e. the head predicts the 2D displacement). Their
+residual layer starts near zero.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from uq4r.registry import HEADS
+
+__all__ = ["CorrFromPosition"]
+
+
+class CorrFromPosition(nn.Module):
+    """(q_c (B, Q, D), base uv (B, Q, 2)) -> {key: base + MLP(q_c) (B, Q, 2)} in normalized coordinates."""
+
+    def __init__(self, dim: int, key: str = "corr", hidden: int = 64) -> None:
+        super().__init__()
+        self.dim = dim
+        self.key = key
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 2))
+        nn.init.normal_(self.mlp[-1].weight, std=1e-3)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, Tensor]:
+        """(q_c (batch_size, 5, dim), base uv (batch_size, 5, 2))."""
+        return torch.randn(batch_size, 5, self.dim), torch.rand(batch_size, 5, 2) * 2 - 1
+
+    def forward(self, x: Tensor, base: Tensor) -> dict[str, Tensor]:
+        """x (B, Q, D), base (B, Q, 2) -> {key: (B, Q, 2)}."""
+        if base.shape != (*x.shape[:-1], 2):
+            raise ValueError(f"{type(self).__name__}: base uv must be {(*x.shape[:-1], 2)}, got {tuple(base.shape)}")
+        return {self.key: base.to(x.dtype) + self.mlp(x)}
+
+
+HEADS.register("corr_from_match", test_config={"dim": 16})(CorrFromPosition)
+HEADS.register("corr_offset", test_config={"dim": 16})(CorrFromPosition)
