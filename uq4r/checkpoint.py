@@ -155,7 +155,10 @@ def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu"
     from uq4r.config import create_model
 
     ckpt = read_checkpoint(path)
-    model = create_model(checkpoint_config(ckpt))
+    from uq4r.weights import published_weights_skipped
+
+    with published_weights_skipped():  # the checkpoint's weights replace any `weights:` file
+        model = create_model(checkpoint_config(ckpt))
     sd = model_state_dict(ckpt)
     check_state_dict(model, sd, f"checkpoint {path}")
     model.load_state_dict(sd, strict=True)

@@ -147,6 +147,9 @@ class UniQuery4R(nn.Module):
         dense_heads: Mapping[str, Mapping[str, Any] | None] | None = None,
     ) -> None:
         super().__init__()
+        from uq4r.weights import apply_published_weights, pop_weights  # `weights: PATH` keys of the two nodes
+
+        backbone, camera_head, published = pop_weights(backbone, camera_head)
         self.dim = dim
         self.chunk_size = int(chunk_size)
         if tile_size is not None and int(tile_size) < 1:
@@ -191,6 +194,7 @@ class UniQuery4R(nn.Module):
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
         )
+        apply_published_weights(self, published)
 
     # -- encoding -----------------------------------------------------------------------
     def encode(self, images: Tensor) -> EncodedClip:

@@ -57,10 +57,12 @@ def register_pretrained(cfg: PretrainedCfg) -> PretrainedCfg:
     return cfg
 
 
-def read_state_dict(path: str | os.PathLike) -> StateDict:
+def read_state_dict(path: str | os.PathLike, shapes_only: bool = False) -> StateDict:
     """Read a ``.safetensors``, ``.pt`` or ``.pth`` file into a flat {key: tensor} dict.
 
     Torch files may nest the weights under ``state_dict`` / ``model`` / ``module``.
+    ``shapes_only`` reads no tensor data (safetensors: meta tensors from the header; torch
+    files: memory-mapped), enough to check a large checkpoint's keys and shapes.
     """
     path = Path(path)
     if not path.is_file():
@@ -68,13 +70,11 @@ def read_state_dict(path: str | os.PathLike) -> StateDict:
     suffix = path.suffix.lower()
     try:
         if suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            sd = load_file(str(path))
+            sd = _read_safetensors(path, shapes_only)
         elif suffix in (".pt", ".pth", ".bin", ".ckpt"):
             from uq4r.checkpoint import load_torch_file
 
-            sd = load_torch_file(path, "checkpoint file")
+            sd = load_torch_file(path, "checkpoint file", mmap=shapes_only)
         else:
             raise ValueError(f"unsupported checkpoint format '{suffix}' for {path} (use .safetensors, .pt or .pth)")
     except (ValueError, FileNotFoundError):
@@ -91,6 +91,26 @@ def read_state_dict(path: str | os.PathLike) -> StateDict:
     if bad:
         raise ValueError(f"checkpoint {path} holds non-tensor entries: {bad[:5]}")
     return dict(sd)
+
+
+def _read_safetensors(path: Path, shapes_only: bool) -> StateDict:
+    """All tensors of a safetensors file, or meta tensors of their shapes and dtypes (header only)."""
+    from safetensors.torch import load_file
+
+    if not shapes_only:
+        return load_file(str(path))
+    import torch
+    from safetensors import safe_open
+
+    out: StateDict = {}
+    with safe_open(str(path), framework="pt") as f:
+        for k in f.keys():
+            sl = f.get_slice(k)
+            dtype = getattr(torch, {"BF16": "bfloat16", "F16": "float16", "F32": "float32", "F64": "float64",
+                                    "I64": "int64", "I32": "int32", "I8": "int8", "U8": "uint8",
+                                    "BOOL": "bool"}.get(sl.get_dtype(), "float32"))
+            out[k] = torch.empty(sl.get_shape(), dtype=dtype, device="meta")
+    return out
 
 
 def strip_prefix(sd: Mapping[str, Tensor], prefix: str, keep_others: bool = False) -> StateDict:

@@ -653,7 +653,10 @@ def _build_model(config: str | None, checkpoint: str | None, overrides: list[str
         ckpt = read_checkpoint(checkpoint)
         # overrides apply to the checkpoint's own config; one that changes its architecture cannot apply
         cfg = load_config(checkpoint_config(ckpt), overrides)
-        model = create_model(cfg)
+        from uq4r.weights import published_weights_skipped
+
+        with published_weights_skipped():  # the checkpoint's weights replace any `weights:` file
+            model = create_model(cfg)
         sd = model_state_dict(ckpt)
         own = model.state_dict()
         bad = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [k for k in sd if k not in own]
