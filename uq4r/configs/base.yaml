@@ -64,6 +64,8 @@ train:
   warmup_steps: 1000
   min_lr: 1.0e-8
   grad_clip: 1.0
+  freeze_backbone: false        # fine-tuning variant: backbone frozen (and in eval mode) ...
+  unfreeze_last_blocks: 0       # ... but its last N blocks and final norm (needs freeze_backbone: true)
   uniform_depth_queries: 0      # extra pixel-centre depth queries per clip for terms with `queries: uniform` (0 = the paper: off)
   precision: bf16-mixed
   accelerator: auto

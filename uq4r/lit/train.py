@@ -51,6 +51,8 @@ __all__ = [
     "NonFiniteLossGuard",
     "GracefulStop",
     "PlainProgress",
+    "FrozenBackboneEval",
+    "apply_freezing",
     "RUN_ARTEFACTS",
     "build_trainer",
     "prepare",
@@ -263,6 +265,28 @@ class PlainProgress(Callback):
         print(f"uq4r train: step {step}{text} ({per:.2f} s/step)", file=sys.stderr, flush=True)
 
 
+class FrozenBackboneEval(Callback):
+    """Keep a wholly frozen backbone in eval mode (Lightning switches the module to train mode each epoch)."""
+
+    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
+        pl_module.model.backbone.eval()
+
+
+def apply_freezing(cfg: DictConfig, module: pl.LightningModule) -> None:
+    """``train.freeze_backbone`` / ``train.unfreeze_last_blocks``: frozen parameters leave the optimizer (requires_grad off)."""
+    t = cfg.train
+    if not t.get("freeze_backbone", False):
+        return
+    from uq4r.weights import freeze_backbone
+
+    frozen, trainable = freeze_backbone(module.model.backbone, int(t.get("unfreeze_last_blocks", 0) or 0))
+    if trainable == 0:
+        module.model.backbone.eval()
+    if _is_primary_process():
+        print(f"uq4r train: backbone frozen ({frozen:,} parameters; {trainable:,} trainable in its last "
+              f"{int(t.get('unfreeze_last_blocks', 0) or 0)} blocks)", file=sys.stderr)
+
+
 def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: float | None = None, progress: bool = True,
                   resume_command: str | None = None) -> pl.Trainer:
     """A Trainer configured from ``cfg.train`` (precision, devices, strategy, clipping, logging, safe stops)."""
@@ -273,6 +297,8 @@ def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: f
     callbacks: list[Callback] = [periodic, NonFiniteLossGuard(periodic), GracefulStop(periodic, hint), LearningRateMonitor("step")]
     if t.get("stop_at_step"):
         callbacks.append(StopAtStep(int(t.stop_at_step)))
+    if t.get("freeze_backbone", False) and not int(t.get("unfreeze_last_blocks", 0) or 0):
+        callbacks.append(FrozenBackboneEval())
     bar = progress and sys.stderr.isatty()
     if bar:
         callbacks.append(TQDMProgressBar(refresh_rate=max(1, int(t.log_every) // 5)))
@@ -315,7 +341,8 @@ def prepare(cfg: DictConfig):
 
     validate_train_config(cfg)
     pl.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    module = UQ4RModule(cfg)
+    module = UQ4RModule(cfg)  # `model.<part>.weights` files load here, strictly
+    apply_freezing(cfg, module)
     dm = UQ4RDataModule(cfg, seed=int(cfg.seed))
     dm.setup("fit")  # builds every dataset: typos in names or kwargs fail here
     return module, dm
@@ -460,7 +487,7 @@ def _resume_hint(a: argparse.Namespace, out: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry: ``uq4r train CONFIG [key=value ...] [--out DIR] [--resume | --overwrite] [--budget-minutes M]``."""
+    """CLI entry: ``uq4r train CONFIG [key=value ...] [--out DIR] [--resume | --overwrite] [--budget-minutes M] [--dry-run]``."""
     p = argparse.ArgumentParser(prog="uq4r train", description="Train UniQuery4R from a config.")
     p.add_argument("config", help="shipped config name or YAML path")
     p.add_argument("overrides", nargs="*", help="key=value overrides (e.g. train.max_steps=100)")
@@ -470,10 +497,17 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--overwrite", action="store_true", help="start again in a run folder uq4r wrote")
     p.add_argument("--budget-minutes", type=float, default=None, help="stop training after this many minutes")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--dry-run", action="store_true",
+                   help="build everything (model on the meta device), draw one sample per dataset, print counts; no training")
     a = p.parse_intermixed_args(argv)
 
     def run() -> int:
         cfg = load_config(a.config, a.overrides)
+        if a.dry_run:
+            from uq4r.lit.dryrun import dry_run
+
+            print(dry_run(cfg))
+            return 0
         out = safety.resolve(a.out or os.path.join("runs", str(cfg.get("name", "uq4r"))))
         torch.set_float32_matmul_precision("high")
         ckpt = fit(cfg, out, resume=a.resume, budget_minutes=a.budget_minutes, progress=not a.no_progress,

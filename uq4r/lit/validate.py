@@ -47,6 +47,8 @@ _TRAIN_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "num_nodes": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
     "limit_val_batches": (lambda v: _is_num(v) and v >= 0, "a number >= 0"),
     "deterministic": (lambda v: isinstance(v, bool), "true or false"),
+    "freeze_backbone": (lambda v: isinstance(v, bool), "true or false"),
+    "unfreeze_last_blocks": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
 }
 _DATA_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "batch_size": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
@@ -77,6 +79,9 @@ def validate_train_config(cfg: DictConfig) -> None:
         _check(cfg.train, "train", _TRAIN_RULES, problems)
     if "data" in cfg and isinstance(cfg.data, DictConfig):
         _check(cfg.data, "data", _DATA_RULES, problems)
+    t = cfg.get("train") if isinstance(cfg.get("train"), DictConfig) else {}
+    if t.get("unfreeze_last_blocks") and not t.get("freeze_backbone"):
+        problems.append("train.unfreeze_last_blocks needs train.freeze_backbone: true (it says which blocks stay trainable)")
     if "seed" in cfg and not _is_int(cfg.seed):
         problems.append(f"seed must be an integer, got {cfg.seed!r}")
     if problems:
