@@ -73,3 +73,25 @@ def test_run_folder_holds_config_logs_and_atomic_checkpoint(tmp_path):
 def test_bad_config_fails_before_training(override, match):
     with pytest.raises((KeyError, TypeError, ValueError), match=match):
         prepare(_cfg(override))
+
+
+def test_frozen_backbone_leaves_the_optimizer_and_stays_in_eval_mode(tmp_path):
+    module, _ = prepare(_cfg("train.freeze_backbone=true"))
+    groups = {g["name"]: g for g in module.configure_optimizers()["optimizer"].param_groups}
+    assert set(groups) == {"new"}  # no backbone group: frozen parameters get no optimizer state
+    assert not module.model.backbone.training
+    before = {k: v.clone() for k, v in module.model.backbone.state_dict().items()}
+    ckpt = fit(_cfg("train.freeze_backbone=true", "train.max_steps=2", "train.grad_norm_every=1"), tmp_path, progress=False)
+    after = load_model(ckpt).backbone.state_dict()
+    for k, v in after.items():
+        assert torch.equal(v, before[k]), k  # same seed, same init: a frozen backbone is untouched by training
+
+
+def test_unfreeze_last_blocks_trains_only_those(tmp_path):
+    module, _ = prepare(_cfg("train.freeze_backbone=true", "train.unfreeze_last_blocks=1"))
+    groups = {g["name"]: g for g in module.configure_optimizers()["optimizer"].param_groups}
+    last = {id(p) for p in module.model.backbone.blocks[-1].parameters()}
+    assert {id(p) for p in groups["backbone"]["params"]} == last | {id(p) for p in module.model.backbone.norm.parameters()}
+    assert module.model.backbone.training  # partly trainable: dropout / drop-path behave as in training
+    with pytest.raises(ValueError, match="needs train.freeze_backbone: true"):
+        prepare(_cfg("train.unfreeze_last_blocks=1"))

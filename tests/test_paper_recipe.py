@@ -133,3 +133,14 @@ def test_one_step_from_vggt_weights_with_a_frozen_backbone(toy, capsys):
             assert torch.equal(v, published[f"aggregator.{k[len('backbone.'):]}"]), k
     moved = [k for k, v in sd.items() if k.startswith("camera_head.") and not torch.equal(v, published[k])]
     assert moved, "the camera head should train"
+
+
+def test_paper_config_dry_run_on_cpu_without_data(capsys):
+    """The full-size paper model builds on the meta device; without data roots it trains on the generator."""
+    assert uq4r(["train", "uq4r_paper", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    counts = {line.split()[0]: int(line.split()[1].replace(",", "")) for line in out.splitlines()
+              if line.startswith("  ") and line.split()[0] in ("backbone", "decoder")}
+    assert counts["backbone"] > 1_000_000_000  # DA3-Giant: ~1.1 B parameters
+    assert 1_000_000 < counts["decoder"] < counts["backbone"]
+    assert "synthetic          p=1.000" in out and "images" in out and "dry run OK" in out

@@ -37,6 +37,8 @@ def flow_stats(out: Any, batch: Mapping[str, Any]) -> dict[str, Tensor]:
 def term_grad_norms(weighted: Mapping[str, Tensor], params: Iterable[torch.nn.Parameter]) -> dict[str, Tensor]:
     """Weighted loss terms (scalars with graph) -> {diag/grad_norm/<term>: L2 norm of d term / d params} (graph kept)."""
     params = [p for p in params if p.requires_grad]
+    if not params:  # a frozen backbone (train.freeze_backbone): no gradient to measure
+        return {}
     out: dict[str, Tensor] = {}
     for key, value in weighted.items():
         if not value.requires_grad:
