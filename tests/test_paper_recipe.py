@@ -7,7 +7,7 @@ checkpoints are written in DA3's (``model.backbone.pretrained.*``) and VGGT's
 """
 from __future__ import annotations
 
-from pathlib import Path
+import re
 
 import pytest
 import torch
@@ -139,8 +139,7 @@ def test_paper_config_dry_run_on_cpu_without_data(capsys):
     """The full-size paper model builds on the meta device; without data roots it trains on the generator."""
     assert uq4r(["train", "uq4r_paper", "--dry-run"]) == 0
     out = capsys.readouterr().out
-    counts = {line.split()[0]: int(line.split()[1].replace(",", "")) for line in out.splitlines()
-              if line.startswith("  ") and line.split()[0] in ("backbone", "decoder")}
+    counts = {m[1]: int(m[2].replace(",", "")) for m in re.finditer(r"^  (backbone|decoder) +([\d,]+) /", out, re.M)}
     assert counts["backbone"] > 1_000_000_000  # DA3-Giant: ~1.1 B parameters
     assert 1_000_000 < counts["decoder"] < counts["backbone"]
     assert "synthetic          p=1.000" in out and "images" in out and "dry run OK" in out
