@@ -161,3 +161,22 @@ def test_load_part_weights_on_a_module(tmp_path):
     report = load_part_weights(head, "camera_head", tmp_path / "c.pt", quiet=True)
     assert report.layout == "vggt" and report.skipped == 0
     assert all(float(v.abs().sum()) == 0 for v in head.state_dict().values())
+
+
+@pytest.mark.parametrize("config, manifest, parts", [
+    ("uq4r_paper", "da3/da3_giant_state_dict_manifest.json", ["backbone"]),
+    ("uq4r_vggt_1b", "vggt/vggt_1b_state_dict_manifest.json", ["backbone", "camera_head"]),
+], ids=["da3_giant", "vggt_1b"])
+def test_published_full_size_layouts_fit_the_shipped_configs(shared_dir, config, manifest, parts):
+    """The released files' {key: shape} manifests select onto our full-size modules (meta device, no data)."""
+    from uq4r.state_dict import check_state_dict
+    from uq4r.weights import select_part
+
+    shapes = json.loads((shared_dir / "fixtures" / manifest).read_text())
+    sd = {k: torch.empty(v, device="meta") for k, v in shapes.items()}
+    with torch.device("meta"):
+        model = create_model(config)
+    for part in parts:
+        sel, layout, skipped = select_part(sd, part)
+        check_state_dict(getattr(model, part), sel, manifest)  # raises naming keys on any mismatch
+        assert skipped > 0 and layout == ("da3" if "da3" in manifest else "vggt")

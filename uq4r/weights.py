@@ -34,6 +34,7 @@ __all__ = [
     "WeightsReport",
     "detect_layout",
     "pop_weights",
+    "select_part",
     "load_part_weights",
     "apply_published_weights",
     "published_weights_skipped",
@@ -109,15 +110,19 @@ def pop_weights(*nodes: Mapping[str, Any] | str | None) -> tuple[Any, ...]:
     return (*out, weights)
 
 
-def _select(sd: Mapping[str, Tensor], part: str, layout: str) -> tuple[dict[str, Tensor], int]:
-    """The part's keys with the layout's prefix removed -> (state dict, number of keys skipped)."""
+def select_part(sd: Mapping[str, Tensor], part: str) -> tuple[dict[str, Tensor], str, int]:
+    """The ``part``'s keys of a published state dict, prefix removed -> (state dict, detected layout, keys skipped)."""
+    layout = detect_layout(sd)
     prefix = LAYOUTS[layout].get(part)
     if prefix is None:
         have = sorted(p for p, parts in LAYOUTS.items() if part in parts and p != "bare")
         raise CheckpointError(f"a {layout}-layout checkpoint holds no weights for model.{part} "
                               f"(layouts that do: {have})")
     sel = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
-    return sel, len(sd) - len(sel)
+    if not sel:
+        raise CheckpointError(f"model.{part}.weights: no keys under '{prefix}' in this {layout}-layout file "
+                              f"(first keys: {list(sd)[:5]})")
+    return sel, layout, len(sd) - len(sel)
 
 
 def load_part_weights(module: nn.Module, part: str, path: str | os.PathLike, quiet: bool = False) -> WeightsReport:
@@ -128,12 +133,7 @@ def load_part_weights(module: nn.Module, part: str, path: str | os.PathLike, qui
     """
     path = Path(path)
     meta = any(p.is_meta for p in module.parameters())
-    sd = read_state_dict(path, shapes_only=meta)
-    layout = detect_layout(sd)
-    sel, skipped = _select(sd, part, layout)
-    if not sel:
-        raise CheckpointError(f"model.{part}.weights {path}: no keys under '{LAYOUTS[layout][part]}' in this "
-                              f"{layout}-layout file (first keys: {list(sd)[:5]})")
+    sel, layout, skipped = select_part(read_state_dict(path, shapes_only=meta), part)
     filter_fn = getattr(module, "checkpoint_filter_fn", None)
     if filter_fn is not None and layout in ("da3", "vggt"):
         sel = filter_fn(sel)  # the family's legacy spellings (e.g. DA3's camera_token_extra)

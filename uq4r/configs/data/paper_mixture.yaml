@@ -4,6 +4,10 @@
 # Members without a public reader here (Kubric-4D, internal, Hypersim, DL3DV, Waymo, VKITTI2,
 # Stereo4D) are left out; add them as registered datasets (plugins) with the weights below:
 #   kubric4d 1.0, internal 1.0, hypersim 0.1, dl3dv 0.1, waymo 1/15, vkitti2 1/15, stereo4d 1/15.
+# dynamic_replica is not in the paper's table: drop it with data.train.datasets.dynamic_replica=null.
+# Initialize from DA3-Giant with model.backbone.weights=/path/to/DA3-GIANT/model.safetensors, and
+# check roots, reader arguments and weights before queueing: uq4r train data/paper_mixture ... --dry-run
+# (docs/paper_recipe.md).
 _base_: ../uq4r_paper.yaml
 data:
   train:
