@@ -5,7 +5,7 @@ import torch
 
 from uq4r.checkpoint import load_model, read_checkpoint
 from uq4r.config import load_config
-from uq4r.lit.train import fit, prepare
+from uq4r.lit.train import FrozenBackboneEval, fit, prepare
 
 TINY = [
     "model.dim=32",
@@ -80,6 +80,9 @@ def test_frozen_backbone_leaves_the_optimizer_and_stays_in_eval_mode(tmp_path):
     groups = {g["name"]: g for g in module.configure_optimizers()["optimizer"].param_groups}
     assert set(groups) == {"new"}  # no backbone group: frozen parameters get no optimizer state
     assert not module.model.backbone.training
+    module.train()  # what Lightning does at every epoch start
+    FrozenBackboneEval().on_train_batch_start(None, module, None, 0)
+    assert not module.model.backbone.training and module.model.decoder.training
     before = {k: v.clone() for k, v in module.model.backbone.state_dict().items()}
     ckpt = fit(_cfg("train.freeze_backbone=true", "train.max_steps=2", "train.grad_norm_every=1"), tmp_path, progress=False)
     after = load_model(ckpt).backbone.state_dict()
