@@ -118,15 +118,21 @@ def test_wrong_file_names_layout_and_keys(tmp_path):
         _model(DA3, backbone=str(tmp_path / "short.pt"))
 
 
-def test_meta_device_checks_shapes_without_loading(tmp_path):
-    path = tmp_path / "da3.safetensors"
+@pytest.mark.parametrize("suffix", [".safetensors", ".pt"])
+def test_meta_device_checks_shapes_without_loading(tmp_path, suffix):
+    path = tmp_path / f"da3{suffix}"
     sd = _published(_model(DA3), "da3")
-    save_file(sd, str(path))
+
+    def save(d):
+        save_file(d, str(path)) if suffix == ".safetensors" else torch.save(d, path)
+
+    save(sd)
     with torch.device("meta"):
         model = _model(DA3, backbone=str(path))
     assert model.published_weights[0].checked_only and model.published_weights[0].loaded == len(sd) - 2
+    assert all(p.is_meta for p in model.backbone.parameters())
     sd["model.backbone.pretrained.pos_embed"] = torch.zeros(1, 3, 24)
-    save_file(sd, str(path))
+    save(sd)
     with torch.device("meta"), pytest.raises(CheckpointError, match="wrong shapes.*pos_embed"):
         _model(DA3, backbone=str(path))
 

@@ -109,7 +109,7 @@ def _read_safetensors(path: Path, shapes_only: bool) -> StateDict:
             dtype = getattr(torch, {"BF16": "bfloat16", "F16": "float16", "F32": "float32", "F64": "float64",
                                     "I64": "int64", "I32": "int32", "I8": "int8", "U8": "uint8",
                                     "BOOL": "bool"}.get(sl.get_dtype(), "float32"))
-            out[k] = torch.empty(sl.get_shape(), dtype=dtype, device="meta")
+            out[k] = torch.empty(sl.get_shape(), dtype=dtype, device="meta")  # only shapes are checked
     return out
 
 
