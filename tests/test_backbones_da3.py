@@ -173,7 +173,7 @@ def test_giant_block_flags_and_eps(manifests):
         blk = m.blocks[f["i"]]
         assert m.is_global(f["i"]) == (f["attn"] == "global")
         assert isinstance(blk.attn.q_norm, torch.nn.LayerNorm) == f["qk_norm"]
-        assert (blk.attn.use_rope and f["i"] >= m.rope_start) == f["rope"]
+        assert m.uses_rope(f["i"]) == f["rope"]
         assert (f["i"] in m.out_layers) == f["out"]
     assert m.blocks[0].norm1.eps == g["eps"]["block_norm1"]
     assert m.norm.eps == g["eps"]["final_norm"]
@@ -261,6 +261,38 @@ def test_bad_inputs_raise_value_error():
         m(torch.rand(1, 3, 3, 28, 28), ref_view_strategy="last")
     with pytest.raises(ValueError, match="out_layers"):
         da3.DA3ViT(depth=6, out_layers=(1, 2, 3, 6))
+
+
+OUT_LAYERS = {1: (5,), 2: (1, 4), 4: (2, 3, 4, 5), 6: (0, 1, 2, 3, 4, 5)}
+
+
+@pytest.mark.parametrize("n", sorted(OUT_LAYERS))
+def test_out_layers_of_any_length(n):
+    """As DINOv2's get_intermediate_layers: any increasing list; block i's output does not depend on the list."""
+    cfg = {k: v for k, v in BACKBONES.test_config("da3_vit").items() if k != "out_layers"}
+    torch.manual_seed(0)
+    every = BACKBONES.build({**cfg, "out_layers": OUT_LAYERS[6]}).eval()
+    m = BACKBONES.build({**cfg, "out_layers": list(OUT_LAYERS[n])}).eval()
+    m.load_state_dict(every.state_dict())
+    assert m.out_layers == OUT_LAYERS[n] and m.num_levels == n and len(m.layer_dims) == n
+    (x,) = m.example_inputs()
+    with torch.no_grad():
+        out, ref = m(x), every(x)
+    assert len(out.layers) == n
+    for layer, i in zip(out.layers, m.out_layers):
+        torch.testing.assert_close(layer, ref.layers[i])
+    # The camera token comes from the last listed block.
+    torch.testing.assert_close(out.camera, m.forward_tokens((x - m.mean) / m.std).cameras[-1])
+
+
+@pytest.mark.parametrize(
+    "bad,msg",
+    [((), "at least one"), ((2, 2, 3), "repeats"), ((3, 2), "increasing"), ((1, 6), r"outside \[0, 6\)"),
+     ("5", "list of block indices"), ((1.5,), "integer")],
+)
+def test_bad_out_layers_name_the_problem(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        da3.DA3ViT(**{**da3._SMALLEST, "out_layers": bad})
 
 
 def test_unknown_override_and_variant_fail_with_hints():

@@ -53,6 +53,34 @@ def test_single_view_and_input_errors():
         VGGTAggregator(**{**TINY, "patch_embed": "resnet"})
 
 
+VGGT_OUT_LAYERS = {1: (5,), 2: (1, 4), 4: (2, 3, 4, 5), 6: (0, 1, 2, 3, 4, 5)}
+
+
+@pytest.mark.parametrize("n", sorted(VGGT_OUT_LAYERS))
+def test_out_layers_of_any_length(n):
+    m = perturbed(VGGTAggregator(**{**TINY, "depth": 6, "out_layers": list(VGGT_OUT_LAYERS[n])}))
+    assert m.out_layers == VGGT_OUT_LAYERS[n] and m.num_levels == n and m.layer_dims == (64,) * n
+    images = torch.rand(1, 2, 3, 28, 42)
+    with torch.no_grad():
+        out = m(images)
+        tokens, psi = m.forward_reference(images)
+    assert len(out.layers) == n
+    for layer, i in zip(out.layers, m.out_layers):
+        torch.testing.assert_close(layer, tokens[i][:, :, psi:].reshape(1, 2, 2, 3, 64))
+    torch.testing.assert_close(out.camera, tokens[-1][:, :, 0])
+
+
+def test_out_layers_errors_and_repeats():
+    for bad, msg in (((), "at least one"), ((0, 3), r"outside \[0, 3\)"), ((-1,), "outside"), ("0", "list")):
+        with pytest.raises(ValueError, match=msg):
+            VGGTAggregator(**{**TINY, "out_layers": bad})
+    # Repeated steps stay valid (configs written before any-length lists pad shallow models that way).
+    m = VGGTAggregator(**{**TINY, "out_layers": (2, 0, 2)}).eval()
+    with torch.no_grad():
+        out = m(torch.rand(1, 2, 3, 28, 28))
+    assert m.num_levels == 3 and torch.equal(out.layers[0], out.layers[2])
+
+
 def test_first_frame_tokens_and_view_permutation():
     """Frame 0 has its own special tokens; the other views are treated symmetrically."""
     m = perturbed(VGGTAggregator(**TINY))

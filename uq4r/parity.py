@@ -161,9 +161,6 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ok else 1
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
-
 
 # ----------------------------------------------------------------------------- VGGT fixtures
 def build_vggt_pair(config: Mapping[str, Any]) -> tuple[Any, Any, int]:
@@ -246,3 +243,7 @@ def make_vggt_fixture(
     fixture["pose_enc_list"] = [outs[f"pose_enc_list.{i}"] for i in range(n)]
     fixture["extrinsic_last"] = outs["extrinsic_last"]
     return fixture
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -2,30 +2,34 @@
 
 A backbone maps a clip ``images (B, T, 3, H, W)`` in [0, 1] to
 
-* ``layers``: a list of 4 tensors ``(B, T, h_l, w_l, C_l)`` ordered shallow/fine -> deep --
-  for the ViT families patch tokens (special tokens removed) from 4 chosen blocks, all at
+* ``layers``: a list of ``num_levels`` tensors ``(B, T, h_l, w_l, C_l)`` ordered shallow/fine
+  -> deep -- for the ViT families patch tokens (special tokens removed) from the blocks named
+  by ``out_layers`` (any non-empty list; 4 in the shipped configs), all at
   ``h = H // patch_size``, ``w = W // patch_size``; a hybrid backbone (``hybrid_vit``) may
   return finer levels first (any resolution: the pyramid and the sampling work in
   normalized coordinates);
 * ``camera``: per-view camera tokens ``(B, T, C_cam)`` read by the camera head.
 
 Each backbone normalizes the [0, 1] input itself (ImageNet mean/std for the DINOv2
-families), exposes ``patch_size``, ``layer_dims`` (``C_l`` per returned layer) and
-``camera_dim``, and must work for any ``T >= 1``.
+families), exposes ``patch_size``, ``layer_dims`` (``C_l`` per returned layer, so
+``num_levels == len(layer_dims)`` is known at build time) and ``camera_dim``, and must work
+for any ``T >= 1``.
 """
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BackboneOutput", "Backbone", "check_images"]
+__all__ = ["BackboneOutput", "Backbone", "check_images", "check_out_layers"]
 
 
 @dataclass
 class BackboneOutput:
-    """Backbone features: ``layers`` 4 x (B, T, h, w, C_l), ``camera`` (B, T, C_cam)."""
+    """Backbone features: ``layers`` num_levels x (B, T, h, w, C_l), ``camera`` (B, T, C_cam)."""
 
     layers: list[Tensor]
     camera: Tensor
@@ -37,6 +41,11 @@ class Backbone(nn.Module):
     patch_size: int = 14
     layer_dims: tuple[int, ...] = ()
     camera_dim: int = 0
+
+    @property
+    def num_levels(self) -> int:
+        """How many feature levels ``forward`` returns (``len(layer_dims)``), known before any forward."""
+        return len(self.layer_dims)
 
     def example_inputs(self, batch_size: int = 1) -> tuple[Tensor]:
         """A small valid clip (batch_size, 2, 3, 2p, 3p) in [0, 1] (the conformance suite's input)."""
@@ -60,3 +69,29 @@ def check_images(images: Tensor, patch_size: int) -> None:
         )
     if not torch.isfinite(images).all():
         raise ValueError("images contain NaN or inf values")
+
+
+def check_out_layers(
+    out_layers: Sequence[int], depth: int, *, unique: bool = True, increasing: bool = False
+) -> tuple[int, ...]:
+    """Validate block indices to return features from -> tuple of ints; ValueError names what is wrong.
+
+    Any non-empty list of indices in ``[0, depth)``; ``unique`` refuses repeats,
+    ``increasing`` also asks for block order (backbones that collect outputs while
+    running the blocks return them in that order, so another order would be silently lost).
+    """
+    if isinstance(out_layers, (str, bytes)) or not isinstance(out_layers, Sequence):
+        raise ValueError(f"out_layers must be a list of block indices, got {out_layers!r}")
+    if any(isinstance(i, bool) or not hasattr(i, "__index__") for i in out_layers):
+        raise ValueError(f"out_layers must hold integer block indices, got {list(out_layers)}")
+    idx = tuple(operator.index(i) for i in out_layers)
+    if not idx:
+        raise ValueError("out_layers must name at least one block, got an empty list")
+    bad = [i for i in idx if not 0 <= i < depth]
+    if bad:
+        raise ValueError(f"out_layers {list(idx)} has indices {bad} outside [0, {depth}) for depth {depth}")
+    if unique and len(set(idx)) != len(idx):
+        raise ValueError(f"out_layers {list(idx)} repeats a block; name each block once")
+    if increasing and list(idx) != sorted(idx):
+        raise ValueError(f"out_layers {list(idx)} must be in increasing block order (outputs come in that order)")
+    return idx

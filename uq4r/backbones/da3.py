@@ -6,7 +6,9 @@ PyPI ``depth-anything-3`` 0.1.1, see ``tests/test_backbones_da3.py``):
 * 14 px conv patch embedding, a cls token and a learned absolute position embedding on a
   square grid (``img_size // patch_size``), resampled to the input grid bicubically with
   DINOv2's 0.1 offset (scale factor ``(h + 0.1) / M``) and no antialias;
-* pre-norm blocks (LayerNorm eps 1e-6, LayerScale, MLP-GELU or fused SwiGLU FFN);
+* pre-norm blocks (LayerNorm eps 1e-6, LayerScale, MLP-GELU or fused SwiGLU FFN), from
+  ``uq4r.layers`` like the attention and the RoPE (``DA3Block`` etc. are aliases kept for
+  old imports);
 * blocks ``i < alt_start`` attend within each view; from ``alt_start`` on, odd blocks attend
   jointly over all views of a clip and even blocks within a view;
 * at block ``alt_start`` token 0 (cls) is replaced by a learned camera token: index 0 for
@@ -15,7 +17,8 @@ PyPI ``depth-anything-3`` 0.1.1, see ``tests/test_backbones_da3.py``):
   (eps 1e-5) and 2D RoPE (rotate-half, first half of each head by row, second by column).
   Per-view blocks place patches at (row + 1, col + 1); joint blocks put every patch at
   (1, 1), i.e. no spatial position across views; token 0 always sits at (0, 0);
-* output layer ``i`` = concat(latest per-view block output (no norm), block ``i`` output
+* ``out_layers``: any non-empty increasing list of block indices (as DINOv2's
+  ``get_intermediate_layers``); output layer ``i`` = concat(latest per-view block output (no norm), block ``i`` output
   through the final LayerNorm (eps 1e-5)); token 0 is dropped from the features and kept,
   un-normed, as that layer's camera token.
 
@@ -42,10 +45,14 @@ from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
-from timm.layers import DropPath, LayerScale, Mlp, PatchEmbed
+from timm.layers import PatchEmbed
 from torch import Tensor, nn
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images
+from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_out_layers
+from uq4r.layers.attention import Attention as DA3Attention
+from uq4r.layers.block import Block as DA3Block
+from uq4r.layers.ffn import SwiGLUFused as DA3SwiGLU
+from uq4r.layers.rope import RopeTables, apply_rope_2d, grid_positions, rope_2d_tables
 from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained
 from uq4r.registry import BACKBONES
 
@@ -80,152 +87,11 @@ REF_VIEW_STRATEGIES = ("first", "middle", "saddle_balanced", "saddle_sim_range")
 # ----------------------------------------------------------------------------- outputs
 @dataclass
 class DA3Tokens:
-    """Raw encoder outputs: ``feats`` 4 x (B, T, N, C_out), ``cameras`` 4 x (B, T, C_out), ``ref_view`` (B,)."""
+    """Raw encoder outputs: ``feats`` / ``cameras`` one per out layer, (B, T, N, C_out) / (B, T, C_out); ``ref_view`` (B,)."""
 
     feats: list[Tensor]
     cameras: list[Tensor]
     ref_view: Tensor
-
-
-# ----------------------------------------------------------------------------- rope
-def rope_2d_tables(
-    pos: Tensor, head_dim: int, base: float = 100.0, dtype: torch.dtype = torch.float32
-) -> tuple[Tensor, Tensor]:
-    """cos/sin tables (L, head_dim) for integer positions ``pos`` (L, 2) = (row, col).
-
-    The first half of each head is rotated by the row, the second by the column; within a
-    half, channel j and j + head_dim/4 form a rotation pair (rotate-half convention). The
-    sign of the rotation is folded into ``sin`` so that ``apply_rope_2d`` needs one flip.
-    """
-    if pos.ndim != 2 or pos.shape[-1] != 2:
-        raise ValueError(f"pos must be (L, 2), got {tuple(pos.shape)}")
-    if head_dim % 4:
-        raise ValueError(f"2D RoPE needs head_dim divisible by 4, got {head_dim}")
-    half = head_dim // 2
-    # Same float32 recipe as DA3 so the angles agree to the last bit.
-    exponents = torch.arange(0, half, 2, device=pos.device).float() / half
-    inv_freq = 1.0 / (base**exponents)  # (head_dim/4,)
-    ang = pos.float()[:, :, None] * inv_freq  # (L, 2, head_dim/4)
-    ang = torch.cat((ang, ang), dim=-1)  # (L, 2, head_dim/2)
-    cos = ang.cos()
-    sign = torch.ones(2, half, device=pos.device)
-    sign[:, : half // 2] = -1.0
-    sin = ang.sin() * sign
-    return cos.flatten(1).to(dtype), sin.flatten(1).to(dtype)
-
-
-def apply_rope_2d(t: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate ``t`` (..., L, head_dim) by tables ``cos``/``sin`` (L, head_dim) from ``rope_2d_tables``."""
-    if t.shape[-2:] != cos.shape or cos.shape != sin.shape:
-        raise ValueError(f"rope tables {tuple(cos.shape)} do not match tokens {tuple(t.shape)}")
-    hd = t.shape[-1]
-    # Swapping the two quarters of each half (the sign lives in ``sin``) is rotate-half.
-    swapped = t.unflatten(-1, (2, 2, hd // 4)).flip(-2).flatten(-3)
-    return torch.addcmul(t * cos, swapped, sin)
-
-
-# ----------------------------------------------------------------------------- layers
-class DA3SwiGLU(nn.Module):
-    """Fused SwiGLU FFN (DINOv2 ``SwiGLUFFNFused`` layout: ``w12`` packs value|gate, ``w3`` projects back)."""
-
-    def __init__(self, in_features: int, hidden_features: int, bias: bool = True) -> None:
-        super().__init__()
-        # DINOv2 keeps the parameter count of a 4x MLP: 2/3 of the hidden width, rounded up to 8.
-        hidden = (int(hidden_features * 2 / 3) + 7) // 8 * 8
-        self.hidden_features = hidden
-        self.w12 = nn.Linear(in_features, 2 * hidden, bias=bias)
-        self.w3 = nn.Linear(hidden, in_features, bias=bias)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(..., C) -> (..., C)."""
-        x1, x2 = self.w12(x).chunk(2, dim=-1)
-        return self.w3(F.silu(x1) * x2)
-
-
-class DA3Attention(nn.Module):
-    """Multi-head self-attention with optional per-head qk LayerNorm and 2D RoPE (SDPA kernel)."""
-
-    def __init__(
-        self,
-        dim: int,
-        num_heads: int,
-        qkv_bias: bool = True,
-        proj_bias: bool = True,
-        qk_norm: bool = False,
-        qk_norm_eps: float = 1e-5,
-        use_rope: bool = False,
-    ) -> None:
-        super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"embed_dim {dim} is not divisible by num_heads {num_heads}")
-        self.num_heads = num_heads
-        self.head_dim = dim // num_heads
-        self.use_rope = use_rope
-        self.qkv = nn.Linear(dim, 3 * dim, bias=qkv_bias)
-        self.q_norm = nn.LayerNorm(self.head_dim, eps=qk_norm_eps) if qk_norm else nn.Identity()
-        self.k_norm = nn.LayerNorm(self.head_dim, eps=qk_norm_eps) if qk_norm else nn.Identity()
-        self.proj = nn.Linear(dim, dim, bias=proj_bias)
-
-    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """x (B, L, C), rope tables 2 x (L, head_dim) or None -> (B, L, C)."""
-        B, L, C = x.shape
-        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-        q, k = self.q_norm(q), self.k_norm(k)
-        if self.use_rope and rope is not None:
-            # Under autocast q/k come out of the linear in low precision; match them.
-            cos, sin = rope[0].to(q.dtype), rope[1].to(q.dtype)
-            q = apply_rope_2d(q, cos, sin)
-            k = apply_rope_2d(k, cos, sin)
-        x = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(x.transpose(1, 2).reshape(B, L, C))
-
-
-class DA3Block(nn.Module):
-    """Pre-norm transformer block: x + ls1(attn(norm1 x)), then x + ls2(ffn(norm2 x))."""
-
-    def __init__(
-        self,
-        dim: int,
-        num_heads: int,
-        mlp_ratio: float = 4.0,
-        ffn_layer: str = "mlp",
-        qkv_bias: bool = True,
-        proj_bias: bool = True,
-        ffn_bias: bool = True,
-        init_values: float | None = 1.0,
-        drop_path: float = 0.0,
-        norm_eps: float = 1e-6,
-        qk_norm: bool = False,
-        qk_norm_eps: float = 1e-5,
-        use_rope: bool = False,
-    ) -> None:
-        super().__init__()
-        hidden = int(dim * mlp_ratio)
-        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
-        self.attn = DA3Attention(dim, num_heads, qkv_bias, proj_bias, qk_norm, qk_norm_eps, use_rope)
-        self.ls1 = LayerScale(dim, init_values=init_values) if init_values else nn.Identity()
-        self.drop_path1 = DropPath(drop_path) if drop_path > 0.0 else nn.Identity()
-        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
-        if ffn_layer == "mlp":
-            self.mlp = Mlp(dim, hidden, act_layer=nn.GELU, bias=ffn_bias)
-        elif ffn_layer == "swiglu":
-            self.mlp = DA3SwiGLU(dim, hidden, bias=ffn_bias)
-        else:
-            raise ValueError(f"ffn_layer must be 'mlp' or 'swiglu', got {ffn_layer!r}")
-        self.ls2 = LayerScale(dim, init_values=init_values) if init_values else nn.Identity()
-        self.drop_path2 = DropPath(drop_path) if drop_path > 0.0 else nn.Identity()
-
-    def _residual(self, x: Tensor, y: Tensor, ls: nn.Module, dp: nn.Module) -> Tensor:
-        gamma = getattr(ls, "gamma", None)
-        if isinstance(dp, nn.Identity) and gamma is not None:
-            # One fused pass for scale + residual instead of two.
-            return torch.addcmul(x, y, gamma)
-        return x + dp(ls(y))
-
-    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """x (B, L, C) -> (B, L, C)."""
-        x = self._residual(x, self.attn(self.norm1(x), rope), self.ls1, self.drop_path1)
-        return self._residual(x, self.mlp(self.norm2(x)), self.ls2, self.drop_path2)
 
 
 # ----------------------------------------------------------------------------- reference view
@@ -278,7 +144,7 @@ def _take_views(x: Tensor, order: Tensor) -> Tensor:
 
 # ----------------------------------------------------------------------------- model
 class DA3ViT(Backbone):
-    """DA3 multi-view ViT: images (B, T, 3, H, W) in [0, 1] -> 4 layers (B, T, h, w, 2C) + camera (B, T, 2C).
+    """DA3 multi-view ViT: images (B, T, 3, H, W) in [0, 1] -> len(out_layers) x (B, T, h, w, 2C) + camera (B, T, 2C).
 
     ``qknorm_start`` / ``rope_start`` default to ``alt_start``; a value >= ``depth``
     switches the feature off. ``rope_freq <= 0`` disables RoPE. See the module docstring
@@ -314,11 +180,7 @@ class DA3ViT(Backbone):
         drop_path_rate: float = 0.0,
     ) -> None:
         super().__init__()
-        out_layers = tuple(int(i) for i in out_layers)
-        if len(out_layers) != 4:
-            raise ValueError(f"out_layers must name 4 blocks, got {out_layers}")
-        if list(out_layers) != sorted(set(out_layers)) or out_layers[0] < 0 or out_layers[-1] >= depth:
-            raise ValueError(f"out_layers must be increasing block indices in [0, {depth}), got {out_layers}")
+        out_layers = check_out_layers(out_layers, depth, unique=True, increasing=True)
         if not 0 <= alt_start < depth:
             raise ValueError(f"alt_start must be in [0, depth={depth}), got {alt_start}")
         if ref_view_strategy not in REF_VIEW_STRATEGIES:
@@ -347,7 +209,7 @@ class DA3ViT(Backbone):
         self.interpolate_antialias = interpolate_antialias
         self.pos_grid = img_size // patch_size
         out_dim = 2 * embed_dim if cat_token else embed_dim
-        self.layer_dims = (out_dim,) * 4
+        self.layer_dims = (out_dim,) * len(out_layers)
         self.camera_dim = out_dim
         self.grad_checkpointing = False
 
@@ -363,16 +225,15 @@ class DA3ViT(Backbone):
                 embed_dim,
                 num_heads,
                 mlp_ratio,
-                ffn_layer,
                 qkv_bias,
                 proj_bias,
                 ffn_bias,
                 init_values,
-                dpr[i],
-                block_norm_eps,
                 qk_norm=i >= qknorm_start,
+                norm_eps=block_norm_eps,
+                drop_path=dpr[i],
+                ffn_layer=ffn_layer,
                 qk_norm_eps=qk_norm_eps,
-                use_rope=i >= self.rope_start,
             )
             for i in range(depth)
         )
@@ -391,6 +252,10 @@ class DA3ViT(Backbone):
     def is_global(self, i: int) -> bool:
         """True when block ``i`` attends jointly over all views (odd blocks from alt_start on)."""
         return i >= self.alt_start and i % 2 == 1
+
+    def uses_rope(self, i: int) -> bool:
+        """True when block ``i`` rotates q and k with 2D RoPE (from ``rope_start`` on)."""
+        return i >= self.rope_start
 
     def set_grad_checkpointing(self, enable: bool = True) -> None:
         """Recompute block activations in backward to save memory (same results)."""
@@ -427,28 +292,27 @@ class DA3ViT(Backbone):
 
     def _rope_tables(
         self, h: int, w: int, T: int, device: torch.device, dtype: torch.dtype
-    ) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor] | None]:
+    ) -> tuple[RopeTables | None, RopeTables | None]:
         """(local, global) rope tables, each 2 x (L, head_dim), or (None, None) without RoPE."""
         if self.rope_start >= self.depth:
             return None, None
         hd = self.embed_dim // self.num_heads
-        rows = torch.arange(h, device=device).repeat_interleave(w)
-        cols = torch.arange(w, device=device).repeat(h)
-        special = torch.zeros(1, 2, dtype=torch.long, device=device)
-        local_pos = torch.cat((special, torch.stack((rows, cols), dim=-1) + 1), dim=0)
-        global_pos = torch.cat((special, torch.ones(h * w, 2, dtype=torch.long, device=device)), dim=0)
+        local_pos = grid_positions(h, w, 1, device)
+        # Joint blocks put every patch at (1, 1): no spatial position across views.
+        global_pos = torch.ones(1 + h * w, 2, dtype=torch.long, device=device)
+        global_pos[0] = 0
         local = rope_2d_tables(local_pos, hd, self.rope_freq, dtype)
         cos_g, sin_g = rope_2d_tables(global_pos, hd, self.rope_freq, dtype)
         return local, (cos_g.repeat(T, 1), sin_g.repeat(T, 1))
 
-    def _run_block(self, blk: DA3Block, x: Tensor, rope: tuple[Tensor, Tensor] | None) -> Tensor:
+    def _run_block(self, blk: DA3Block, x: Tensor, rope: RopeTables | None) -> Tensor:
         if self.grad_checkpointing and torch.is_grad_enabled():
             return torch.utils.checkpoint.checkpoint(blk, x, rope, use_reentrant=False)
         return blk(x, rope)
 
     # -- forward ------------------------------------------------------------------------
     def forward_tokens(self, x: Tensor, ref_view_strategy: str | None = None) -> DA3Tokens:
-        """Already-normalized x (B, T, 3, H, W) -> DA3Tokens (feats 4 x (B, T, h*w, C_out), cameras 4 x (B, T, C_out)).
+        """Already-normalized x (B, T, 3, H, W) -> DA3Tokens (per out layer: feats (B, T, h*w, C_out), cameras (B, T, C_out)).
 
         Outputs are in the caller's view order whatever the reference-view strategy
         (default: the module's ``ref_view_strategy``).
@@ -491,10 +355,10 @@ class DA3ViT(Backbone):
                 # DA3 writes the camera token in place, so the per-view half sees it too.
                 local_x = x
             if self.is_global(i):
-                x = self._run_block(blk, x.reshape(B, T * N, C), rope_global if i >= self.rope_start else None)
+                x = self._run_block(blk, x.reshape(B, T * N, C), rope_global if self.uses_rope(i) else None)
                 x = x.view(B, T, N, C)
             else:
-                x = self._run_block(blk, x.reshape(B * T, N, C), rope_local if i >= self.rope_start else None)
+                x = self._run_block(blk, x.reshape(B * T, N, C), rope_local if self.uses_rope(i) else None)
                 x = x.view(B, T, N, C)
                 local_x = x
             if i in self.out_layers:
@@ -511,7 +375,7 @@ class DA3ViT(Backbone):
         return DA3Tokens(feats, cams, ref_view)
 
     def forward(self, images: Tensor, ref_view_strategy: str | None = None) -> BackboneOutput:
-        """images (B, T, 3, H, W) in [0, 1] -> BackboneOutput(layers 4 x (B, T, h, w, C_out), camera (B, T, C_out))."""
+        """images (B, T, 3, H, W) in [0, 1] -> BackboneOutput(layers num_levels x (B, T, h, w, C_out), camera (B, T, C_out))."""
         check_images(images, self.patch_size)
         B, T, _, H, W = images.shape
         x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)

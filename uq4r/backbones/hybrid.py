@@ -16,12 +16,12 @@ any H, W that are multiples of ``patch_size`` (14, the data pipeline's unit) wor
 from __future__ import annotations
 
 import torch
-from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from uq4r.backbones.base import Backbone, BackboneOutput, check_images
 from uq4r.backbones.tiny_vit import _MEAN, _STD, alternating_block, sincos_2d, with_camera_tokens
+from uq4r.layers.block import Block
 from uq4r.registry import BACKBONES
 
 __all__ = ["HybridViT", "ConvBlock"]
@@ -82,7 +82,8 @@ class HybridViT(Backbone):
         self.to_tokens = nn.Linear(c8, embed_dim)
         self.camera_token = nn.Parameter(torch.randn(2, embed_dim) * 0.02)  # [reference view, other views]
         self.blocks = nn.ModuleList(
-            Block(embed_dim, num_heads, mlp_ratio=mlp_ratio, qkv_bias=True, qk_norm=qk_norm, init_values=init_values)
+            # eps 1e-6: the timm Block this replaced (checkpoints keep its keys and numbers).
+            Block(embed_dim, num_heads, mlp_ratio, qkv_bias=True, qk_norm=qk_norm, init_values=init_values, norm_eps=1e-6)
             for _ in range(depth)
         )
         self.norm = nn.LayerNorm(embed_dim)

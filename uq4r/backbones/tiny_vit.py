@@ -7,13 +7,11 @@ Patches carry a fixed 2D sin-cos embedding so the backbone sees where each token
 """
 from __future__ import annotations
 
-import math
-
 import torch
-from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images
+from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_out_layers
+from uq4r.layers.block import Block
 from uq4r.registry import BACKBONES
 
 __all__ = ["TinyViT", "sincos_2d", "with_camera_tokens", "alternating_block"]
@@ -75,18 +73,18 @@ class TinyViT(Backbone):
         drop_path: float = 0.0,
     ) -> None:
         super().__init__()
-        out_layers = tuple(int(i) for i in out_layers)
-        if len(out_layers) != 4 or any(not 0 <= i < depth for i in out_layers):
-            raise ValueError(f"out_layers must be 4 block indices in [0, {depth}), got {out_layers}")
+        # Outputs are collected while the blocks run, so the list must follow block order.
+        out_layers = check_out_layers(out_layers, depth, unique=True, increasing=True)
         self.patch_size = patch_size
         self.embed_dim = embed_dim
         self.out_layers = out_layers
-        self.layer_dims = (embed_dim,) * 4
+        self.layer_dims = (embed_dim,) * len(out_layers)
         self.camera_dim = embed_dim
         self.patch_embed = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
         # [reference view, other views] camera tokens
         self.camera_token = nn.Parameter(torch.randn(2, embed_dim) * 0.02)
         self.blocks = nn.ModuleList(
+            # eps 1e-6 everywhere: the timm Block this replaced (checkpoints keep its keys and numbers).
             Block(
                 embed_dim,
                 num_heads,
@@ -94,6 +92,7 @@ class TinyViT(Backbone):
                 qkv_bias=True,
                 qk_norm=qk_norm,
                 init_values=init_values,
+                norm_eps=1e-6,
                 drop_path=drop_path,
             )
             for _ in range(depth)
@@ -103,7 +102,7 @@ class TinyViT(Backbone):
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: Tensor) -> BackboneOutput:
-        """images (B, T, 3, H, W) in [0, 1] -> 4 x (B, T, h, w, C) patch tokens + camera (B, T, C)."""
+        """images (B, T, 3, H, W) in [0, 1] -> len(out_layers) x (B, T, h, w, C) patch tokens + camera (B, T, C)."""
         check_images(images, self.patch_size)
         B, T, _, H, W = images.shape
         h, w = H // self.patch_size, W // self.patch_size

@@ -14,9 +14,10 @@ its published checkpoints load after ``checkpoint_filter_fn``):
 * intermediate output ``i`` = ``concat(frame block i output, global block i output)``
   (``2C`` channels), one per depth step.
 
-The registered backbone returns, per the ``Backbone`` contract, the patch tokens of four
-configurable depth steps (VGGT-1B: 4, 11, 17, 23 -> 2048-D) and the camera token (token 0)
-of the last depth step, which is what VGGT's camera head reads.
+The registered backbone returns, per the ``Backbone`` contract, the patch tokens of the
+configurable depth steps ``out_layers`` (any number, VGGT-1B: 4, 11, 17, 23 -> 2048-D) and
+the camera token (token 0) of the last depth step, which is what VGGT's camera head reads.
+Blocks, attention and RoPE come from ``uq4r.layers``.
 
 Key layout: our aggregator's state dict equals VGGT's ``aggregator.*`` keys with the prefix
 removed; our ``CameraHead`` (``uq4r.heads.camera``) equals ``camera_head.*`` with the prefix
@@ -30,12 +31,14 @@ from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
-from timm.layers import DropPath, LayerScale, Mlp
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images
+from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_out_layers
 from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained, strip_prefix
+from uq4r.layers.attention import Attention
+from uq4r.layers.block import Block
+from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, grid_positions
 from uq4r.registry import BACKBONES
 
 __all__ = [
@@ -63,128 +66,7 @@ _DINOV2_SIZES: dict[str, tuple[int, int, int]] = {
     "dinov2_vitl14_reg": (1024, 24, 16),
 }
 
-RopeTables = tuple[Tensor, Tensor, Tensor, Tensor]
-
-
 # ----------------------------------------------------------------------------- layers
-class RotaryEmbedding2D(nn.Module):
-    """2D RoPE: first half of each head rotated by the y position, second half by x."""
-
-    def __init__(self, frequency: float = 100.0) -> None:
-        super().__init__()
-        if frequency <= 0:
-            raise ValueError(f"RoPE frequency must be > 0, got {frequency}")
-        self.frequency = float(frequency)
-
-    def tables(self, positions: Tensor, head_dim: int, dtype: torch.dtype) -> RopeTables:
-        """Integer positions (L, 2) as (y, x) -> (cos_y, sin_y, cos_x, sin_x), each (L, head_dim // 2)."""
-        if positions.ndim != 2 or positions.shape[-1] != 2:
-            raise ValueError(f"positions must be (L, 2), got {tuple(positions.shape)}")
-        if head_dim % 4:
-            raise ValueError(f"2D RoPE needs a head dim divisible by 4, got {head_dim}")
-        half = head_dim // 2
-        inv_freq = 1.0 / (self.frequency ** (torch.arange(0, half, 2, device=positions.device).float() / half))
-        out = []
-        for axis in (0, 1):
-            # Same product and cast order as the reference so results match bit for bit.
-            ang = (positions[:, axis].float()[:, None] * inv_freq[None, :]).to(dtype)
-            ang = torch.cat([ang, ang], dim=-1)
-            out += [ang.cos(), ang.sin()]
-        return tuple(out)  # type: ignore[return-value]
-
-    @staticmethod
-    def apply(x: Tensor, tables: RopeTables) -> Tensor:
-        """Rotate x (N, heads, L, head_dim) with tables from ``tables`` (each (L, head_dim // 2))."""
-        cos_y, sin_y, cos_x, sin_x = tables
-        if x.shape[-2] != cos_y.shape[0] or x.shape[-1] != 2 * cos_y.shape[-1]:
-            raise ValueError(f"RoPE tables {tuple(cos_y.shape)} do not fit tokens {tuple(x.shape)}")
-        # Tables follow x's dtype so that half-precision models stay in one dtype.
-        cos_y, sin_y, cos_x, sin_x = (t.to(x.dtype) for t in tables)
-        y, xx = x.chunk(2, dim=-1)
-        return torch.cat([_rope1d(y, cos_y, sin_y), _rope1d(xx, cos_x, sin_x)], dim=-1)
-
-
-def _rotate_half(x: Tensor) -> Tensor:
-    a, b = x.chunk(2, dim=-1)
-    return torch.cat([-b, a], dim=-1)
-
-
-def _rope1d(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    return x * cos + _rotate_half(x) * sin
-
-
-class Attention(nn.Module):
-    """Multi-head self-attention with optional qk-norm and 2D RoPE (SDPA kernel)."""
-
-    def __init__(
-        self,
-        dim: int,
-        num_heads: int = 8,
-        qkv_bias: bool = True,
-        proj_bias: bool = True,
-        qk_norm: bool = False,
-        norm_eps: float = 1e-5,
-        attn_drop: float = 0.0,
-        proj_drop: float = 0.0,
-    ) -> None:
-        super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"dim {dim} is not divisible by num_heads {num_heads}")
-        self.num_heads = num_heads
-        self.head_dim = dim // num_heads
-        self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
-        self.q_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
-        self.k_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
-        self.attn_drop = attn_drop
-        self.proj = nn.Linear(dim, dim, bias=proj_bias)
-        self.proj_drop = nn.Dropout(proj_drop)
-
-    def forward(self, x: Tensor, rope: RopeTables | None = None) -> Tensor:
-        """x (N, L, C) -> (N, L, C); ``rope`` tables cover the L tokens."""
-        N, L, C = x.shape
-        qkv = self.qkv(x).reshape(N, L, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)
-        q, k = self.q_norm(q), self.k_norm(k)
-        if rope is not None:
-            q = RotaryEmbedding2D.apply(q, rope)
-            k = RotaryEmbedding2D.apply(k, rope)
-        x = F.scaled_dot_product_attention(q, k, v, dropout_p=self.attn_drop if self.training else 0.0)
-        x = x.transpose(1, 2).reshape(N, L, C)
-        return self.proj_drop(self.proj(x))
-
-
-class Block(nn.Module):
-    """Pre-norm transformer block: x + ls1(attn(norm1 x)), then x + ls2(mlp(norm2 x))."""
-
-    def __init__(
-        self,
-        dim: int,
-        num_heads: int,
-        mlp_ratio: float = 4.0,
-        qkv_bias: bool = True,
-        proj_bias: bool = True,
-        ffn_bias: bool = True,
-        init_values: float | None = None,
-        qk_norm: bool = False,
-        norm_eps: float = 1e-5,
-        drop_path: float = 0.0,
-    ) -> None:
-        super().__init__()
-        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
-        self.attn = Attention(dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm, norm_eps=norm_eps)
-        self.ls1 = LayerScale(dim, init_values) if init_values else nn.Identity()
-        self.drop_path1 = DropPath(drop_path) if drop_path > 0 else nn.Identity()
-        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio), act_layer=nn.GELU, bias=ffn_bias)
-        self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
-        self.drop_path2 = DropPath(drop_path) if drop_path > 0 else nn.Identity()
-
-    def forward(self, x: Tensor, rope: RopeTables | None = None) -> Tensor:
-        """x (N, L, C) -> (N, L, C)."""
-        x = x + self.drop_path1(self.ls1(self.attn(self.norm1(x), rope)))
-        return x + self.drop_path2(self.ls2(self.mlp(self.norm2(x))))
-
-
 class ConvPatchEmbed(nn.Module):
     """Non-overlapping conv patch embedding: (N, 3, H, W) -> (N, h*w, C), row-major."""
 
@@ -298,16 +180,15 @@ class VGGTAggregator(Backbone):
             raise ValueError(f"depth {depth} must be a positive multiple of aa_block_size {aa_block_size}")
         if out_layers is None:
             out_layers = (4, 11, 17, 23) if depth == 24 else tuple(max(0, (i + 1) * depth // 4 - 1) for i in range(4))
-        out_layers = tuple(int(i) for i in out_layers)
-        if len(out_layers) != 4 or any(not 0 <= i < depth for i in out_layers):
-            raise ValueError(f"out_layers must be 4 indices in [0, {depth}), got {out_layers}")
+        # Repeats stay allowed: configs written before any-length lists repeat steps of shallow models.
+        out_layers = check_out_layers(out_layers, depth, unique=False)
         self.patch_size = patch_size
         self.embed_dim = embed_dim
         self.depth = depth
         self.aa_order = tuple(aa_order)
         self.aa_block_size = aa_block_size
         self.out_layers = out_layers
-        self.layer_dims = (2 * embed_dim,) * 4
+        self.layer_dims = (2 * embed_dim,) * len(out_layers)
         self.camera_dim = 2 * embed_dim
         self.patch_start_idx = 1 + num_register_tokens
         self.grad_checkpointing = False
@@ -369,10 +250,8 @@ class VGGTAggregator(Backbone):
     def _rope_tables(self, h: int, w: int, device: torch.device, dtype: torch.dtype) -> RopeTables | None:
         if self.rope is None:
             return None
-        ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
-        patches = torch.stack([ys, xs], dim=-1).reshape(h * w, 2) + 1
-        special = torch.zeros(self.patch_start_idx, 2, dtype=patches.dtype, device=device)
-        return self.rope.tables(torch.cat([special, patches]), self.embed_dim // self.frame_blocks[0].attn.num_heads, dtype)
+        pos = grid_positions(h, w, self.patch_start_idx, device)
+        return self.rope.tables(pos, self.embed_dim // self.frame_blocks[0].attn.num_heads, dtype)
 
     def _run_block(self, blk: Block, x: Tensor, rope: RopeTables | None) -> Tensor:
         if self.grad_checkpointing and torch.is_grad_enabled():
@@ -421,7 +300,7 @@ class VGGTAggregator(Backbone):
         return [out[i] for i in range(self.depth)], self.patch_start_idx
 
     def forward(self, images: Tensor) -> BackboneOutput:
-        """images (B, T, 3, H, W) in [0, 1] -> layers 4 x (B, T, h, w, 2C), camera (B, T, 2C)."""
+        """images (B, T, 3, H, W) in [0, 1] -> layers len(out_layers) x (B, T, h, w, 2C), camera (B, T, 2C)."""
         check_images(images, self.patch_size)
         B, T, _, H, W = images.shape
         h, w = H // self.patch_size, W // self.patch_size

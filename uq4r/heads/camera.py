@@ -17,39 +17,34 @@ only flows through its own delta (the paper applies the camera loss to every ste
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Mapping
 
 import torch
-import torch.nn.functional as F
-from timm.layers import Mlp
 from torch import Tensor, nn
 
 from uq4r.backbones.pretrained import strip_prefix
-from uq4r.backbones.vggt import Block
+from uq4r.layers.activations import ACTIVATIONS, get_activation
+from uq4r.layers.block import Block
+from uq4r.layers.ffn import Mlp
 from uq4r.registry import HEADS
 
 __all__ = ["CameraHead", "activate_pose", "POSE_ACTS"]
 
+# VGGT's camera head accepts these activations only; they come from the shared table.
+POSE_ACT_NAMES = ("linear", "relu", "exp", "inv_log")
+POSE_ACTS = {name: ACTIVATIONS[name] for name in POSE_ACT_NAMES}
 
-def _inv_log(x: Tensor) -> Tensor:
-    return torch.sign(x) * torch.expm1(x.abs())
 
-
-POSE_ACTS = {
-    "linear": lambda x: x,
-    "relu": F.relu,
-    "exp": torch.exp,
-    "inv_log": _inv_log,
-}
+def _check_acts(**acts: str) -> None:
+    for name, act in acts.items():
+        get_activation(act, POSE_ACT_NAMES, what=name)
 
 
 def activate_pose(raw: Tensor, trans_act: str = "linear", quat_act: str = "linear", fl_act: str = "relu") -> Tensor:
     """Raw encodings (..., 9) -> activated (..., 9): translation, quaternion and FoV activations."""
     if raw.shape[-1] != 9:
         raise ValueError(f"camera encodings must have last dimension 9, got shape {tuple(raw.shape)}")
-    for name, act in (("trans_act", trans_act), ("quat_act", quat_act), ("fl_act", fl_act)):
-        if act not in POSE_ACTS:
-            raise KeyError(f"unknown {name} '{act}'; choose from {sorted(POSE_ACTS)}")
+    _check_acts(trans_act=trans_act, quat_act=quat_act, fl_act=fl_act)
     return torch.cat(
         [POSE_ACTS[trans_act](raw[..., :3]), POSE_ACTS[quat_act](raw[..., 3:7]), POSE_ACTS[fl_act](raw[..., 7:])],
         dim=-1,
@@ -80,9 +75,7 @@ class CameraHead(nn.Module):
             raise ValueError(f"only the 'absT_quaR_FoV' pose encoding is supported, got '{pose_encoding_type}'")
         if num_iterations < 1:
             raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
-        for name, act in (("trans_act", trans_act), ("quat_act", quat_act), ("fl_act", fl_act)):
-            if act not in POSE_ACTS:
-                raise KeyError(f"unknown {name} '{act}'; choose from {sorted(POSE_ACTS)}")
+        _check_acts(trans_act=trans_act, quat_act=quat_act, fl_act=fl_act)
         if dim_in % num_heads:
             raise ValueError(f"dim_in {dim_in} is not divisible by num_heads {num_heads}")
         self.dim_in = dim_in
@@ -97,7 +90,7 @@ class CameraHead(nn.Module):
         self.embed_pose = nn.Linear(self.target_dim, dim_in)
         self.poseLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim_in, 3 * dim_in))
         self.adaln_norm = nn.LayerNorm(dim_in, elementwise_affine=False, eps=1e-6)
-        self.pose_branch = Mlp(dim_in, dim_in // 2, self.target_dim, act_layer=nn.GELU)
+        self.pose_branch = Mlp(dim_in, dim_in // 2, self.target_dim)
 
     @staticmethod
     def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:

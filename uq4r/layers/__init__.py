@@ -1,0 +1,21 @@
+"""Shared building blocks of the backbones and heads: one concept per file, no imports from the rest of uq4r.
+
+* ``rope``: 2D rotary position embedding (VGGT / DA3 convention);
+* ``attention``: the one attention kernel call and the self-attention module;
+* ``ffn``: GELU MLP and fused SwiGLU;
+* ``block``: the pre-norm transformer block with LayerScale / drop path / qk-norm;
+* ``activations``: output activations picked by name.
+"""
+from uq4r.layers.activations import ACTIVATIONS, expp1, get_activation, inv_log
+from uq4r.layers.attention import Attention, attention
+from uq4r.layers.block import Block, DropPath, LayerScale
+from uq4r.layers.ffn import FFN_LAYERS, Mlp, SwiGLUFused, make_ffn
+from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, apply_rope_2d, grid_positions, rope_2d_tables
+
+__all__ = [
+    "ACTIVATIONS", "get_activation", "inv_log", "expp1",
+    "attention", "Attention",
+    "Block", "DropPath", "LayerScale",
+    "Mlp", "SwiGLUFused", "FFN_LAYERS", "make_ffn",
+    "RopeTables", "RotaryEmbedding2D", "apply_rope_2d", "grid_positions", "rope_2d_tables",
+]
