@@ -23,6 +23,7 @@ from uq4r.layers import (
     attention,
     get_activation,
     grid_positions,
+    resample_abs_pos_embed,
     rope_2d_tables,
 )
 from uq4r.registry import BACKBONES, HEADS
@@ -157,6 +158,22 @@ def test_block_drop_path_only_in_training():
     assert 0.4 < kept < 0.6 and set(dp(torch.ones(100, 1)).unique().tolist()) <= {0.0, 2.0}
     with pytest.raises(ValueError, match="drop path"):
         DropPath(1.0)
+
+
+# ----------------------------------------------------------------------------- position embedding
+def test_resample_abs_pos_embed():
+    pe = torch.randn(1, 1 + 3 * 3, 8)
+    assert resample_abs_pos_embed(pe, 3, 3) is pe  # the trained grid is used as is
+    plain = resample_abs_pos_embed(pe, 2, 5)
+    offset = resample_abs_pos_embed(pe, 2, 5, offset=0.1)
+    assert plain.shape == offset.shape == (1, 1 + 10, 8)
+    assert torch.equal(plain[:, 0], pe[:, 0])  # the cls entry is not resampled
+    assert not torch.allclose(plain, offset)  # DINOv2's offset moves the sample points
+    # A constant grid stays constant whatever the resampling.
+    flat = torch.cat([pe[:, :1], torch.ones(1, 9, 8)], dim=1)
+    torch.testing.assert_close(resample_abs_pos_embed(flat, 4, 6, antialias=True)[:, 1:], torch.ones(1, 24, 8))
+    with pytest.raises(ValueError, match="square grid"):
+        resample_abs_pos_embed(torch.randn(1, 1 + 6, 8), 2, 2)
 
 
 # ----------------------------------------------------------------------------- activations

@@ -44,7 +44,6 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import torch
-import torch.nn.functional as F
 from timm.layers import PatchEmbed
 from torch import Tensor, nn
 
@@ -52,6 +51,7 @@ from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_ou
 from uq4r.layers.attention import Attention as DA3Attention
 from uq4r.layers.block import Block as DA3Block
 from uq4r.layers.ffn import SwiGLUFused as DA3SwiGLU
+from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, apply_rope_2d, grid_positions, rope_2d_tables
 from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained
 from uq4r.registry import BACKBONES
@@ -272,23 +272,7 @@ class DA3ViT(Backbone):
 
     def interpolate_pos_embed(self, h: int, w: int) -> Tensor:
         """Position embedding (1, 1 + h*w, C) for an h x w patch grid (cls entry first)."""
-        M = self.pos_grid
-        if h * w == M * M and h == w:
-            return self.pos_embed
-        dtype = self.pos_embed.dtype
-        pe = self.pos_embed.float()
-        grid = pe[:, 1:].reshape(1, M, M, -1).permute(0, 3, 1, 2)
-        if self.interpolate_offset:
-            # DINOv2's offset kludge: the kernel then uses the given scale, not the output size.
-            kw: dict[str, Any] = {
-                "scale_factor": ((h + self.interpolate_offset) / M, (w + self.interpolate_offset) / M)
-            }
-        else:
-            kw = {"size": (h, w)}
-        grid = F.interpolate(grid, mode="bicubic", antialias=self.interpolate_antialias, **kw)
-        if tuple(grid.shape[-2:]) != (h, w):
-            raise ValueError(f"position embedding resampled to {tuple(grid.shape[-2:])}, expected {(h, w)}")
-        return torch.cat((pe[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h * w, -1)), dim=1).to(dtype)
+        return resample_abs_pos_embed(self.pos_embed, h, w, self.interpolate_offset, self.interpolate_antialias)
 
     def _rope_tables(
         self, h: int, w: int, T: int, device: torch.device, dtype: torch.dtype

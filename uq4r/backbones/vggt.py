@@ -26,11 +26,9 @@ removed. Point/depth/track heads of a VGGT checkpoint are dropped by the filters
 from __future__ import annotations
 
 import contextlib
-import math
 from typing import Any, Mapping, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
@@ -38,6 +36,7 @@ from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_ou
 from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained, strip_prefix
 from uq4r.layers.attention import Attention
 from uq4r.layers.block import Block
+from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, grid_positions
 from uq4r.registry import BACKBONES
 
@@ -117,15 +116,8 @@ class DinoV2Embed(nn.Module):
             nn.init.normal_(self.register_tokens, std=1e-6)
 
     def _pos_embed(self, h: int, w: int) -> Tensor:
-        n = self.pos_embed.shape[1] - 1
-        if n == h * w and h == w:
-            return self.pos_embed
-        m = int(math.isqrt(n))
-        pe = self.pos_embed.float()
-        grid = pe[:, 1:].reshape(1, m, m, -1).permute(0, 3, 1, 2)
-        grid = F.interpolate(grid, size=(h, w), mode="bicubic", antialias=True)
-        grid = grid.permute(0, 2, 3, 1).reshape(1, h * w, -1)
-        return torch.cat([pe[:, :1], grid], dim=1).to(self.pos_embed.dtype)
+        """Position embedding (1, 1 + h*w, C) for an h x w patch grid (cls entry first)."""
+        return resample_abs_pos_embed(self.pos_embed, h, w, offset=0.0, antialias=True)
 
     def forward(self, x: Tensor, grad_checkpointing: bool = False) -> Tensor:
         """x (N, 3, H, W) normalized -> final-norm patch tokens (N, h*w, C)."""

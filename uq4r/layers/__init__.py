@@ -3,6 +3,7 @@
 * ``rope``: 2D rotary position embedding (VGGT / DA3 convention);
 * ``attention``: the one attention kernel call and the self-attention module;
 * ``ffn``: GELU MLP and fused SwiGLU;
+* ``pos_embed``: resampling a learned absolute position grid;
 * ``block``: the pre-norm transformer block with LayerScale / drop path / qk-norm;
 * ``activations``: output activations picked by name.
 """
@@ -10,6 +11,7 @@ from uq4r.layers.activations import ACTIVATIONS, expp1, get_activation, inv_log
 from uq4r.layers.attention import Attention, attention
 from uq4r.layers.block import Block, DropPath, LayerScale
 from uq4r.layers.ffn import FFN_LAYERS, Mlp, SwiGLUFused, make_ffn
+from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, apply_rope_2d, grid_positions, rope_2d_tables
 
 __all__ = [
@@ -17,5 +19,6 @@ __all__ = [
     "attention", "Attention",
     "Block", "DropPath", "LayerScale",
     "Mlp", "SwiGLUFused", "FFN_LAYERS", "make_ffn",
+    "resample_abs_pos_embed",
     "RopeTables", "RotaryEmbedding2D", "apply_rope_2d", "grid_positions", "rope_2d_tables",
 ]
