@@ -24,3 +24,15 @@ def test_paper_sized_configs_build_on_meta(config, backbone_params):
     n = sum(p.numel() for p in model.backbone.parameters())
     assert n > backbone_params
     assert model.pyramid.proj[0].in_features == model.backbone.layer_dims[0]
+
+
+@pytest.mark.parametrize("name", uq4r.BACKBONES.list())
+@torch.no_grad()
+def test_every_backbone_says_how_many_levels_it_returns(name):
+    """``num_levels`` / ``layer_dims`` are known at build time (the pyramid checks against them) and hold."""
+    m = uq4r.BACKBONES.build(uq4r.BACKBONES.test_config(name)).eval()
+    (x,) = m.example_inputs(batch_size=1)
+    out = m(x)
+    assert m.num_levels == len(m.layer_dims) == len(out.layers) >= 1
+    assert [t.shape[-1] for t in out.layers] == list(m.layer_dims)
+    assert out.camera.shape[-1] == m.camera_dim
