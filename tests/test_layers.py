@@ -23,6 +23,7 @@ from uq4r.layers import (
     attention,
     get_activation,
     grid_positions,
+    maybe_checkpoint,
     resample_abs_pos_embed,
     rope_2d_tables,
 )
@@ -174,6 +175,19 @@ def test_resample_abs_pos_embed():
     torch.testing.assert_close(resample_abs_pos_embed(flat, 4, 6, antialias=True)[:, 1:], torch.ones(1, 24, 8))
     with pytest.raises(ValueError, match="square grid"):
         resample_abs_pos_embed(torch.randn(1, 1 + 6, 8), 2, 2)
+
+
+def test_maybe_checkpoint_same_value_and_gradient():
+    torch.manual_seed(0)
+    blk = Block(16, 2, init_values=0.5)
+    x = torch.randn(2, 5, 16, requires_grad=True)
+    grads = []
+    for enabled in (False, True):
+        y = maybe_checkpoint(blk, x, None, enabled=enabled)
+        grads.append(torch.autograd.grad(y.square().sum(), x)[0])
+    torch.testing.assert_close(grads[0], grads[1])
+    with torch.no_grad():  # nothing to recompute without autograd: a plain call
+        torch.testing.assert_close(maybe_checkpoint(blk, x, enabled=True), blk(x))
 
 
 # ----------------------------------------------------------------------------- activations

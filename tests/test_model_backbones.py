@@ -36,3 +36,15 @@ def test_every_backbone_says_how_many_levels_it_returns(name):
     assert m.num_levels == len(m.layer_dims) == len(out.layers) >= 1
     assert [t.shape[-1] for t in out.layers] == list(m.layer_dims)
     assert out.camera.shape[-1] == m.camera_dim
+
+
+def test_per_view_tokens_reference_view_first():
+    from uq4r.backbones.base import per_view_tokens
+
+    pair = torch.randn(2, 3, 4)
+    out = per_view_tokens(pair, 4)
+    assert out.shape == (4, 3, 4)
+    assert torch.equal(out[0], pair[0]) and all(torch.equal(out[t], pair[1]) for t in (1, 2, 3))
+    assert torch.equal(per_view_tokens(pair, 1), pair[:1])
+    with pytest.raises(ValueError, match=r"\(2, \.\.\.\) pair"):
+        per_view_tokens(torch.randn(3, 4), 2)

@@ -24,7 +24,12 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BackboneOutput", "Backbone", "check_images", "check_out_layers"]
+__all__ = ["BackboneOutput", "Backbone", "check_images", "check_out_layers", "per_view_tokens",
+           "IMAGENET_MEAN", "IMAGENET_STD"]
+
+# The DINOv2 families normalize [0, 1] input with these (so do our from-scratch ViTs).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
@@ -95,3 +100,16 @@ def check_out_layers(
     if increasing and list(idx) != sorted(idx):
         raise ValueError(f"out_layers {list(idx)} must be in increasing block order (outputs come in that order)")
     return idx
+
+
+def per_view_tokens(pair: Tensor, num_views: int) -> Tensor:
+    """Learned tokens (2, ...) [reference view, other views] -> (num_views, ...): view 0 takes the first.
+
+    VGGT's convention, shared by every multi-view family here: the reference view
+    (view 0, the world frame) has its own camera/register tokens, all others share one.
+    """
+    if pair.shape[0] != 2:
+        raise ValueError(f"expected a (2, ...) pair of [reference, other] tokens, got {tuple(pair.shape)}")
+    if num_views < 1:
+        raise ValueError(f"num_views must be >= 1, got {num_views}")
+    return torch.cat([pair[:1], pair[1:].expand(num_views - 1, *pair.shape[1:])], dim=0)

@@ -47,9 +47,17 @@ import torch
 from timm.layers import PatchEmbed
 from torch import Tensor, nn
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_out_layers
+from uq4r.backbones.base import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backbone,
+    BackboneOutput,
+    check_images,
+    check_out_layers,
+    per_view_tokens,
+)
 from uq4r.layers.attention import Attention as DA3Attention
-from uq4r.layers.block import Block as DA3Block
+from uq4r.layers.block import Block as DA3Block, maybe_checkpoint
 from uq4r.layers.ffn import SwiGLUFused as DA3SwiGLU
 from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, apply_rope_2d, grid_positions, rope_2d_tables
@@ -79,8 +87,6 @@ __all__ = [
     "da3_tiny",
 ]
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 REF_VIEW_STRATEGIES = ("first", "middle", "saddle_balanced", "saddle_sim_range")
 
 
@@ -290,9 +296,7 @@ class DA3ViT(Backbone):
         return local, (cos_g.repeat(T, 1), sin_g.repeat(T, 1))
 
     def _run_block(self, blk: DA3Block, x: Tensor, rope: RopeTables | None) -> Tensor:
-        if self.grad_checkpointing and torch.is_grad_enabled():
-            return torch.utils.checkpoint.checkpoint(blk, x, rope, use_reentrant=False)
-        return blk(x, rope)
+        return maybe_checkpoint(blk, x, rope, enabled=self.grad_checkpointing)
 
     # -- forward ------------------------------------------------------------------------
     def forward_tokens(self, x: Tensor, ref_view_strategy: str | None = None) -> DA3Tokens:
@@ -334,8 +338,8 @@ class DA3ViT(Backbone):
                 inverse = order.argsort(dim=1)
                 x, local_x = _take_views(x, order), _take_views(local_x, order)
             if i == self.alt_start:
-                cam = torch.cat((self.camera_token[:, :1], self.camera_token[:, 1:].expand(-1, T - 1, -1)), dim=1)
-                x = torch.cat((cam.to(x.dtype).expand(B, -1, -1).unsqueeze(2), x[:, :, 1:]), dim=2)
+                cam = per_view_tokens(self.camera_token[0], T).to(x.dtype)  # (T, C)
+                x = torch.cat((cam.expand(B, -1, -1).unsqueeze(2), x[:, :, 1:]), dim=2)
                 # DA3 writes the camera token in place, so the per-view half sees it too.
                 local_x = x
             if self.is_global(i):

@@ -19,8 +19,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images
-from uq4r.backbones.tiny_vit import _MEAN, _STD, alternating_block, sincos_2d, with_camera_tokens
+from uq4r.backbones.base import IMAGENET_MEAN, IMAGENET_STD, Backbone, BackboneOutput, check_images
+from uq4r.backbones.tiny_vit import alternating_block, sincos_2d, with_camera_tokens
 from uq4r.layers.block import Block
 from uq4r.registry import BACKBONES
 
@@ -94,8 +94,8 @@ class HybridViT(Backbone):
         self.lat2 = nn.Conv2d(c2, out_dim, 1)
         self.smooth4 = nn.Sequential(nn.Conv2d(out_dim, out_dim, 3, 1, 1), nn.GELU())
         self.smooth2 = nn.Sequential(nn.Conv2d(out_dim, out_dim, 3, 1, 1), nn.GELU())
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: Tensor) -> BackboneOutput:
         """images (B, T, 3, H, W) in [0, 1] -> layers [s2, s4, s8 mid, s8 last] (B, T, h_l, w_l, out_dim) + camera (B, T, C)."""

@@ -10,14 +10,21 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_out_layers
+from uq4r.backbones.base import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backbone,
+    BackboneOutput,
+    check_images,
+    check_out_layers,
+    per_view_tokens,
+)
 from uq4r.layers.block import Block
 from uq4r.registry import BACKBONES
 
 __all__ = ["TinyViT", "sincos_2d", "with_camera_tokens", "alternating_block"]
 
-_MEAN = (0.485, 0.456, 0.406)
-_STD = (0.229, 0.224, 0.225)
+_MEAN, _STD = IMAGENET_MEAN, IMAGENET_STD  # old private names, imported by earlier plugins
 
 
 def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Tensor:
@@ -40,8 +47,7 @@ def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Ten
 
 def with_camera_tokens(camera_token: Tensor, x: Tensor, B: int, T: int) -> Tensor:
     """camera_token (2, C) [reference view, other views], patch tokens x (B*T, N, C) -> (B*T, 1+N, C)."""
-    cam = camera_token[torch.tensor([0] + [1] * (T - 1), device=x.device)]  # (T, C)
-    cam = cam[None].expand(B, T, -1).reshape(B * T, 1, -1)
+    cam = per_view_tokens(camera_token, T)[None].expand(B, T, -1).reshape(B * T, 1, -1)
     return torch.cat([cam, x], dim=1)
 
 
@@ -98,8 +104,8 @@ class TinyViT(Backbone):
             for _ in range(depth)
         )
         self.norm = nn.LayerNorm(embed_dim)
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: Tensor) -> BackboneOutput:
         """images (B, T, 3, H, W) in [0, 1] -> len(out_layers) x (B, T, h, w, C) patch tokens + camera (B, T, C)."""

@@ -30,12 +30,19 @@ from typing import Any, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images, check_out_layers
+from uq4r.backbones.base import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backbone,
+    BackboneOutput,
+    check_images,
+    check_out_layers,
+    per_view_tokens,
+)
 from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained, strip_prefix
 from uq4r.layers.attention import Attention
-from uq4r.layers.block import Block
+from uq4r.layers.block import Block, maybe_checkpoint
 from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, grid_positions
 from uq4r.registry import BACKBONES
@@ -54,9 +61,6 @@ __all__ = [
     "vggt_1b",
     "vggt_tiny",
 ]
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 # DINOv2-with-registers embedding ViTs VGGT can use: name -> (width, depth, heads).
 _DINOV2_SIZES: dict[str, tuple[int, int, int]] = {
@@ -128,7 +132,7 @@ class DinoV2Embed(nn.Module):
         t = t + self._pos_embed(h, w)
         t = torch.cat([t[:, :1], self.register_tokens.expand(N, -1, -1), t[:, 1:]], dim=1)
         for blk in self.blocks:
-            t = checkpoint(blk, t, use_reentrant=False) if grad_checkpointing else blk(t)
+            t = maybe_checkpoint(blk, t, enabled=grad_checkpointing)
         return self.norm(t)[:, 1 + self.num_register_tokens:]
 
 
@@ -234,10 +238,8 @@ class VGGTAggregator(Backbone):
 
     def _special_tokens(self, B: int, S: int) -> Tensor:
         """(B*S, 1 + R, C): frame 0 gets the first camera/register pair, the others the second."""
-        special = torch.cat([self.camera_token, self.register_token], dim=2)  # (1, 2, 1+R, C)
-        first = special[:, :1].expand(B, 1, -1, -1)
-        rest = special[:, 1:].expand(B, S - 1, -1, -1)
-        return torch.cat([first, rest], dim=1).reshape(B * S, special.shape[2], -1)
+        special = torch.cat([self.camera_token, self.register_token], dim=2)[0]  # (2, 1+R, C)
+        return per_view_tokens(special, S).expand(B, -1, -1, -1).reshape(B * S, special.shape[1], -1)
 
     def _rope_tables(self, h: int, w: int, device: torch.device, dtype: torch.dtype) -> RopeTables | None:
         if self.rope is None:
@@ -246,9 +248,7 @@ class VGGTAggregator(Backbone):
         return self.rope.tables(pos, self.embed_dim // self.frame_blocks[0].attn.num_heads, dtype)
 
     def _run_block(self, blk: Block, x: Tensor, rope: RopeTables | None) -> Tensor:
-        if self.grad_checkpointing and torch.is_grad_enabled():
-            return checkpoint(blk, x, rope, use_reentrant=False)
-        return blk(x, rope)
+        return maybe_checkpoint(blk, x, rope, enabled=self.grad_checkpointing)
 
     def _aggregate(self, images: Tensor, keep: set[int] | None) -> dict[int, Tensor]:
         """Run the aggregator; returns {depth step: (B, T, P, 2C)} for the steps in ``keep`` (None: all)."""

@@ -9,7 +9,7 @@
 """
 from uq4r.layers.activations import ACTIVATIONS, expp1, get_activation, inv_log
 from uq4r.layers.attention import Attention, attention
-from uq4r.layers.block import Block, DropPath, LayerScale
+from uq4r.layers.block import Block, DropPath, LayerScale, maybe_checkpoint
 from uq4r.layers.ffn import FFN_LAYERS, Mlp, SwiGLUFused, make_ffn
 from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, apply_rope_2d, grid_positions, rope_2d_tables
@@ -17,7 +17,7 @@ from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, apply_rope_2d, grid_
 __all__ = [
     "ACTIVATIONS", "get_activation", "inv_log", "expp1",
     "attention", "Attention",
-    "Block", "DropPath", "LayerScale",
+    "Block", "DropPath", "LayerScale", "maybe_checkpoint",
     "Mlp", "SwiGLUFused", "FFN_LAYERS", "make_ffn",
     "resample_abs_pos_embed",
     "RopeTables", "RotaryEmbedding2D", "apply_rope_2d", "grid_positions", "rope_2d_tables",

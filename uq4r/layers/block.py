@@ -1,14 +1,17 @@
 """Pre-norm transformer block (DINOv2 / VGGT / DA3 layout) with LayerScale, stochastic depth and qk-norm."""
 from __future__ import annotations
 
+from typing import Any, Callable
+
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from uq4r.layers.attention import Attention
 from uq4r.layers.ffn import make_ffn
 from uq4r.layers.rope import RopeTables
 
-__all__ = ["LayerScale", "DropPath", "Block"]
+__all__ = ["LayerScale", "DropPath", "Block", "maybe_checkpoint"]
 
 
 class LayerScale(nn.Module):
@@ -87,3 +90,10 @@ class Block(nn.Module):
         """x (N, L, C), optional RoPE tables 2 x (L, head_dim) -> (N, L, C)."""
         x = self._residual(x, self.attn(self.norm1(x), rope), self.ls1, self.drop_path1)
         return self._residual(x, self.mlp(self.norm2(x)), self.ls2, self.drop_path2)
+
+
+def maybe_checkpoint(fn: Callable[..., Tensor], *args: Any, enabled: bool) -> Tensor:
+    """fn(*args), recomputed in backward instead of stored when ``enabled`` and autograd is recording."""
+    if enabled and torch.is_grad_enabled():
+        return checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)
