@@ -7,19 +7,24 @@ Patches carry a fixed 2D sin-cos embedding so the backbone sees where each token
 """
 from __future__ import annotations
 
-import math
-
 import torch
-from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
-from uq4r.backbones.base import Backbone, BackboneOutput, check_images
+from uq4r.backbones.base import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backbone,
+    BackboneOutput,
+    check_images,
+    check_out_layers,
+    per_view_tokens,
+)
+from uq4r.layers.block import Block
 from uq4r.registry import BACKBONES
 
 __all__ = ["TinyViT", "sincos_2d", "with_camera_tokens", "alternating_block"]
 
-_MEAN = (0.485, 0.456, 0.406)
-_STD = (0.229, 0.224, 0.225)
+_MEAN, _STD = IMAGENET_MEAN, IMAGENET_STD  # old private names, imported by earlier plugins
 
 
 def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Tensor:
@@ -42,8 +47,7 @@ def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Ten
 
 def with_camera_tokens(camera_token: Tensor, x: Tensor, B: int, T: int) -> Tensor:
     """camera_token (2, C) [reference view, other views], patch tokens x (B*T, N, C) -> (B*T, 1+N, C)."""
-    cam = camera_token[torch.tensor([0] + [1] * (T - 1), device=x.device)]  # (T, C)
-    cam = cam[None].expand(B, T, -1).reshape(B * T, 1, -1)
+    cam = per_view_tokens(camera_token, T)[None].expand(B, T, -1).reshape(B * T, 1, -1)
     return torch.cat([cam, x], dim=1)
 
 
@@ -75,18 +79,18 @@ class TinyViT(Backbone):
         drop_path: float = 0.0,
     ) -> None:
         super().__init__()
-        out_layers = tuple(int(i) for i in out_layers)
-        if len(out_layers) != 4 or any(not 0 <= i < depth for i in out_layers):
-            raise ValueError(f"out_layers must be 4 block indices in [0, {depth}), got {out_layers}")
+        # Outputs are collected while the blocks run, so the list must follow block order.
+        out_layers = check_out_layers(out_layers, depth, unique=True, increasing=True)
         self.patch_size = patch_size
         self.embed_dim = embed_dim
         self.out_layers = out_layers
-        self.layer_dims = (embed_dim,) * 4
+        self.layer_dims = (embed_dim,) * len(out_layers)
         self.camera_dim = embed_dim
         self.patch_embed = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
         # [reference view, other views] camera tokens
         self.camera_token = nn.Parameter(torch.randn(2, embed_dim) * 0.02)
         self.blocks = nn.ModuleList(
+            # eps 1e-6 everywhere: the timm Block this replaced (checkpoints keep its keys and numbers).
             Block(
                 embed_dim,
                 num_heads,
@@ -94,16 +98,17 @@ class TinyViT(Backbone):
                 qkv_bias=True,
                 qk_norm=qk_norm,
                 init_values=init_values,
+                norm_eps=1e-6,
                 drop_path=drop_path,
             )
             for _ in range(depth)
         )
         self.norm = nn.LayerNorm(embed_dim)
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: Tensor) -> BackboneOutput:
-        """images (B, T, 3, H, W) in [0, 1] -> 4 x (B, T, h, w, C) patch tokens + camera (B, T, C)."""
+        """images (B, T, 3, H, W) in [0, 1] -> len(out_layers) x (B, T, h, w, C) patch tokens + camera (B, T, C)."""
         check_images(images, self.patch_size)
         B, T, _, H, W = images.shape
         h, w = H // self.patch_size, W // self.patch_size
