@@ -26,7 +26,7 @@ from uq4r.registry import (  # noqa: F401  (stdlib only: cheap)
     METRICS,
 )
 
-__version__ = "0.1.0"
+from uq4r._version import __version__  # noqa: F401
 
 __all__ = [
     "create_model",
@@ -48,7 +48,7 @@ __all__ = [
 
 # public name -> module that defines it, imported on first access
 _LAZY = {
-    "create_model": "uq4r.config",
+    "create_model": "uq4r.factory",
     "list_configs": "uq4r.config",
     "load_config": "uq4r.config",
     "UniQuery4R": "uq4r.model",

@@ -51,7 +51,7 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
 
 def save_model_checkpoint(model: torch.nn.Module, path: str | os.PathLike, config: DictConfig | Mapping | None = None) -> Path:
     """Write an inference checkpoint {state_dict, config_yaml, uq4r_version} atomically."""
-    from uq4r import __version__
+    from uq4r._version import __version__
 
     cfg = config if config is not None else getattr(model, "config", None)
     if cfg is None:
@@ -149,14 +149,34 @@ def model_state_dict(ckpt: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     return dict(sd)
 
 
-def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu"):
-    """Rebuild the model from a checkpoint's config and load its weights strictly -> UniQuery4R."""
+def load_model(
+    path: str | os.PathLike,
+    map_location: str | torch.device = "cpu",
+    *,
+    config: Any = None,
+    overrides: list[str] | tuple[str, ...] = (),
+):
+    """Rebuild the model from a checkpoint's config (or ``config``) and load its weights strictly -> UniQuery4R.
+
+    The one model loader of the package (prediction, evaluation, sweeps and quickstart use it).
+    ``overrides`` (dotlist) apply to that config; one that changes the architecture cannot apply to the
+    weights and fails with a UserError naming it.
+    """
+    from uq4r.config import load_config
+    from uq4r.factory import create_model
     from uq4r.state_dict import check_state_dict
-    from uq4r.config import create_model
 
     ckpt = read_checkpoint(path)
-    model = create_model(checkpoint_config(ckpt))
+    cfg = load_config(checkpoint_config(ckpt) if config is None else config, list(overrides))
+    model = create_model(cfg)
     sd = model_state_dict(ckpt)
-    check_state_dict(model, sd, f"checkpoint {path}")
+    if overrides:
+        own = model.state_dict()
+        bad = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [k for k in sd if k not in own]
+        if bad:
+            raise UserError(f"--override {' '.join(overrides)} does not fit the weights of checkpoint {path} "
+                            f"({len(bad)} tensors differ, e.g. {bad[0]}); drop it or evaluate a matching checkpoint")
+    src = f"checkpoint {path}" + (f" (loaded into config {config!r})" if config is not None else "")
+    check_state_dict(model, sd, src)
     model.load_state_dict(sd, strict=True)
     return model.to(map_location)

@@ -81,7 +81,7 @@ def demo_main(argv: list[str]) -> int:
 
     import torch
 
-    from uq4r.config import create_model
+    from uq4r.factory import create_model
 
     p = argparse.ArgumentParser(prog="uq4r demo", description=demo_main.__doc__)
     p.add_argument("--config", default="uq4r_tiny")

@@ -1,4 +1,4 @@
-"""YAML configs: shipped files, ``_base_`` composition, checked dotlist overrides, ``create_model``.
+"""YAML configs: shipped files, ``_base_`` composition, checked dotlist overrides (``create_model``: uq4r.factory).
 
 A config has top-level sections (``model``, ``data``, ``loss``, ``train``, ``eval``, ...).
 ``_base_`` (a shipped name or a path relative to the file, or a list of them) is merged
@@ -24,7 +24,6 @@ __all__ = [
     "resolve_config_path",
     "load_config",
     "apply_overrides",
-    "create_model",
     "to_yaml",
 ]
 
@@ -199,23 +198,14 @@ def load_config(
     return cfg
 
 
-def create_model(name_or_path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig = "uq4r_tiny", **overrides: Any):
-    """timm-style entry point: build UniQuery4R from a shipped name, YAML path or config.
+def __getattr__(name: str) -> Any:
+    # deprecation alias: ``create_model`` moved to ``uq4r.factory`` (above this module); resolved on
+    # first access only, so loading the config layer never imports the model
+    if name == "create_model":
+        import importlib
 
-    ``overrides`` address the ``model`` section: ``create_model("uq4r_tiny", dim=32)`` or
-    ``create_model("uq4r_tiny", **{"decoder.num_blocks": 1})``. The resolved config is kept
-    as ``model.config`` (and saved with every checkpoint).
-    """
-    from uq4r.model import UniQuery4R
-
-    cfg = load_config(name_or_path_or_cfg)
-    if "model" not in cfg:
-        # a bare model node was passed
-        cfg = OmegaConf.create({"model": cfg})
-    cfg = apply_overrides(cfg, {f"model.{k}": v for k, v in overrides.items()})
-    model = UniQuery4R.from_config(cfg.model)
-    model.config = cfg
-    return model
+        return importlib.import_module("uq4r.factory").create_model
+    raise AttributeError(f"module 'uq4r.config' has no attribute '{name}'")
 
 
 def to_yaml(cfg: DictConfig | Mapping[str, Any]) -> str:

@@ -77,7 +77,7 @@ def has_marker(folder: str | os.PathLike) -> bool:
 
 def write_marker(folder: str | os.PathLike, command: str) -> Path:
     """Write the marker that lets a later ``--overwrite`` replace this folder."""
-    from uq4r import __version__
+    from uq4r._version import __version__
 
     path = Path(folder) / MARKER
     info = {"written_by": f"uq4r {command}", "uq4r_version": __version__, "pid": os.getpid(),

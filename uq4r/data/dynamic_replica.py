@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import gzip
 import json
-import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.exporters import P3D_FLIP, resolve_root
+from uq4r.data.formats import P3D_FLIP, resolve_root, scan_sequences
 from uq4r.data.sampler import ClipDataset, RawClip
 from uq4r.data.video import read_image
 from uq4r.registry import DATASETS
@@ -90,7 +89,8 @@ class DynamicReplicaDataset(ClipDataset):
         for r in records:
             if r.get("camera_name", camera) == camera and "sequence_name" in r:
                 by_seq[r["sequence_name"]].append(r)
-        for name in sorted(by_seq):
+
+        def read(name: str) -> tuple[str, list[dict[str, Any]]]:
             frames = sorted(by_seq[name], key=lambda r: r.get("frame_number", 0))
             try:
                 for r in frames:
@@ -99,13 +99,12 @@ class DynamicReplicaDataset(ClipDataset):
                             raise KeyError(f"frame {r.get('frame_number')} has no '{k}'")
                     pytorch3d_to_opencv(r["viewpoint"], *r["image"]["size"])
             except (KeyError, ValueError, TypeError) as e:
-                if strict:
-                    raise ValueError(f"dynamic_replica: sequence {name}: {e}") from e
-                warnings.warn(f"dynamic_replica: skipping sequence {name}: {e}", stacklevel=2)
-                continue
-            self.sequences.append((name, frames))
-        if not self.sequences:
-            raise ValueError(f"no readable Dynamic Replica sequences in {ann_path}")
+                # one error type whatever broke, naming the sequence (a KeyError would quote the message)
+                raise ValueError(f"sequence {name}: {e}") from e
+            return name, frames
+
+        self.sequences.extend(scan_sequences("dynamic_replica", sorted(by_seq), read, strict,
+                                             f"no readable Dynamic Replica sequences in {ann_path}", errors=(ValueError,)))
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""

@@ -2,23 +2,26 @@
 
 ``synthetic_raw_clip`` renders a procedural clip as a :class:`RawClip` with dense tracks; the
 ``export_*`` functions write it as PointOdyssey, TAPVid-3D, CoTracker3-Kubric, Dynamic Replica,
-Sintel or plain-folder data. ``resolve_root(root, fmt)`` lets a reader's ``root`` be the string
-``"synthetic"``: a tiny clip is exported once into a cache folder under the system temp dir
+Sintel or plain-folder data. Each format registers a tiny-clip writer with
+``uq4r.data.formats.resolve_root``, which lets a reader's ``root`` be the string ``"synthetic"``
 (this is how registered readers get a smallest test config without any downloaded data).
+``resolve_root``, ``SINTEL_TAG`` and ``P3D_FLIP`` are re-exported here for older imports.
 """
 from __future__ import annotations
 
+import functools
 import gzip
 import json
 import struct
-import tempfile
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
+from uq4r.data.formats import P3D_FLIP, SINTEL_TAG, register_synthetic_writer, resolve_root
 from uq4r.data.sampler import RawClip
 from uq4r.data.synthetic import SyntheticScene
 from uq4r.geometry import invert_extrinsics, transform_points
@@ -37,8 +40,6 @@ __all__ = [
     "P3D_FLIP",
 ]
 
-SINTEL_TAG = 202021.25
-P3D_FLIP = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # OpenCV <-> PyTorch3D camera axes
 
 
 def synthetic_raw_clip(seed: int = 0, num_views: int = 4, height: int = 32, width: int = 40,
@@ -216,20 +217,10 @@ _EXPORTERS = {
 }
 
 
-def resolve_root(root: str | Path, fmt: str) -> Path:
-    """``root`` as a Path; the string "synthetic" exports a tiny clip in format ``fmt`` to a cache dir."""
-    if str(root) != "synthetic":
-        return Path(root)
-    if fmt not in _EXPORTERS:
-        raise KeyError(f"no exporter for format '{fmt}'; known: {sorted(_EXPORTERS)}")
-    out = Path(tempfile.gettempdir()) / f"uq4r_synthetic_{fmt}_v1"
-    done = out / ".complete"
-    if not done.exists():
-        tmp = Path(tempfile.mkdtemp(prefix=f"uq4r_{fmt}_", dir=tempfile.gettempdir()))
-        _EXPORTERS[fmt](synthetic_raw_clip(seed=0, num_views=4, height=28, width=28, num_tracks=48), tmp)
-        (tmp / ".complete").write_text("ok")
-        try:
-            tmp.rename(out)
-        except OSError:  # another process won the race: use its copy
-            pass
-    return out
+def _write_tiny(export: Callable[[RawClip, Path], Path], root: Path) -> Path:
+    """The smallest clip the registered readers' test configs use, written by ``export``."""
+    return export(synthetic_raw_clip(seed=0, num_views=4, height=28, width=28, num_tracks=48), root)
+
+
+for _fmt, _export in _EXPORTERS.items():
+    register_synthetic_writer(_fmt, functools.partial(_write_tiny, _export))

@@ -11,7 +11,6 @@ cameras default to identity poses and a 60 degree horizontal FoV centred princip
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.exporters import resolve_root
+from uq4r.data.formats import resolve_root, scan_sequences
 from uq4r.data.sampler import ClipDataset, RawClip
 from uq4r.data.video import list_images, read_image
 from uq4r.geometry import invert_extrinsics
@@ -79,22 +78,17 @@ class FolderDataset(ClipDataset):
             raise ValueError(f"folder dataset root {root_p} is not a directory")
         self.static_scene = bool(static_scene)
         candidates = [root_p] if self._images_dir(root_p) else sorted(p for p in root_p.iterdir() if p.is_dir())
-        for scene in candidates:
+
+        def read(scene: Path) -> tuple[Path, list[Path], dict] | None:
             img_dir = self._images_dir(scene)
             if img_dir is None:
-                continue
-            try:
-                files = list_images(img_dir)
-                first = read_image(files[0])
-                cond = read_condition(scene / "condition.npz", len(files), first.shape[1], first.shape[2])
-            except (ValueError, OSError, KeyError) as e:
-                if strict:
-                    raise
-                warnings.warn(f"folder dataset: skipping {scene}: {e}", stacklevel=2)
-                continue
-            self.sequences.append((scene, files, cond))
-        if not self.sequences:
-            raise ValueError(f"no readable image folders under {root_p}")
+                return None  # not a scene folder: nothing to warn about
+            files = list_images(img_dir)
+            first = read_image(files[0])
+            return scene, files, read_condition(scene / "condition.npz", len(files), first.shape[1], first.shape[2])
+
+        self.sequences.extend(scan_sequences("folder dataset", candidates, read, strict,
+                                             f"no readable image folders under {root_p}"))
 
     @staticmethod
     def _images_dir(p: Path) -> Path | None:

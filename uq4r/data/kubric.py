@@ -9,7 +9,6 @@ from the depth map at its (rounded) 2-D position where it is visible, and is inv
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.exporters import resolve_root
+from uq4r.data.formats import resolve_root, scan_sequences
 from uq4r.data.sampler import ClipDataset, RawClip, unproject_pixels
 from uq4r.data.video import list_images, read_image
 from uq4r.geometry import invert_extrinsics, transform_points
@@ -58,20 +57,15 @@ class KubricDataset(ClipDataset):
         self.visibility_is_occlusion = bool(visibility_is_occlusion)
         seqs = [root_p] if (root_p / f"{root_p.name}.npy").exists() else sorted(
             p for p in root_p.iterdir() if p.is_dir() and (p / f"{p.name}.npy").exists())
-        for seq in seqs:
-            try:
-                ann = read_kubric_annotation(seq / f"{seq.name}.npy")
-                frames = list_images(seq / "frames")
-                if len(frames) != ann["coords"].shape[1]:
-                    raise ValueError(f"{seq}: {len(frames)} frames but tracks for {ann['coords'].shape[1]}")
-            except (KeyError, ValueError, OSError) as e:
-                if strict:
-                    raise
-                warnings.warn(f"kubric: skipping {seq}: {e}", stacklevel=2)
-                continue
-            self.sequences.append((seq, frames, ann))
-        if not self.sequences:
-            raise ValueError(f"no readable Kubric sequences under {root_p}")
+
+        def read(seq: Path) -> tuple[Path, list[Path], dict]:
+            ann = read_kubric_annotation(seq / f"{seq.name}.npy")
+            frames = list_images(seq / "frames")
+            if len(frames) != ann["coords"].shape[1]:
+                raise ValueError(f"{seq}: {len(frames)} frames but tracks for {ann['coords'].shape[1]}")
+            return seq, frames, ann
+
+        self.sequences.extend(scan_sequences("kubric", seqs, read, strict, f"no readable Kubric sequences under {root_p}"))
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.exporters import resolve_root
+from uq4r.data.formats import resolve_root, scan_sequences
 from uq4r.data.sampler import ClipDataset, RawClip
 from uq4r.data.video import read_image
 from uq4r.registry import DATASETS
@@ -62,27 +62,23 @@ class PointOdysseyDataset(ClipDataset):
         super().__init__(**kwargs)
         root_p = resolve_root(root, "pointodyssey")
         seqs = [root_p] if (root_p / "anno.npz").exists() else sorted(p.parent for p in root_p.glob("*/anno.npz"))
-        for seq in seqs:
-            try:
-                anno = read_pointodyssey_anno(seq / "anno.npz")
-                rgbs = sorted((seq / "rgbs").glob("rgb_*.*"))
-                T = anno["trajs_3d"].shape[0]
-                if len(rgbs) != T:
-                    raise ValueError(f"{seq}: {len(rgbs)} images in rgbs/ but annotations for {T} frames")
-                bad = ~np.isfinite(anno["trajs_3d"]).all(-1)
-                if bad.any():
-                    warnings.warn(f"{seq}: {int(bad.any(0).sum())} trajectories contain NaN/inf; masked as invalid",
-                                  stacklevel=2)
-                if bad.all():
-                    raise ValueError(f"{seq}: every trajectory is NaN")
-            except (KeyError, ValueError, OSError) as e:
-                if strict:
-                    raise
-                warnings.warn(f"pointodyssey: skipping {seq}: {e}", stacklevel=2)
-                continue
-            self.sequences.append((seq, rgbs, anno))
-        if not self.sequences:
-            raise ValueError(f"no readable PointOdyssey sequences under {root_p}")
+
+        def read(seq: Path) -> tuple[Path, list[Path], dict]:
+            anno = read_pointodyssey_anno(seq / "anno.npz")
+            rgbs = sorted((seq / "rgbs").glob("rgb_*.*"))
+            T = anno["trajs_3d"].shape[0]
+            if len(rgbs) != T:
+                raise ValueError(f"{seq}: {len(rgbs)} images in rgbs/ but annotations for {T} frames")
+            bad = ~np.isfinite(anno["trajs_3d"]).all(-1)
+            if bad.any():
+                warnings.warn(f"{seq}: {int(bad.any(0).sum())} trajectories contain NaN/inf; masked as invalid",
+                              stacklevel=4)
+            if bad.all():
+                raise ValueError(f"{seq}: every trajectory is NaN")
+            return seq, rgbs, anno
+
+        self.sequences.extend(scan_sequences("pointodyssey", seqs, read, strict,
+                                             f"no readable PointOdyssey sequences under {root_p}"))
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""

@@ -8,7 +8,6 @@ world-to-camera). Sintel's intrinsics already put pixel centres at integers (cx 
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.exporters import SINTEL_TAG, resolve_root
+from uq4r.data.formats import SINTEL_TAG, resolve_root, scan_sequences
 from uq4r.data.sampler import ClipDataset, RawClip
 from uq4r.data.video import read_image
 from uq4r.registry import DATASETS
@@ -63,20 +62,18 @@ class SintelDataset(ClipDataset):
         img_root = tr / pass_name
         if not img_root.is_dir():
             raise ValueError(f"sintel: {img_root} not found")
-        for scene in sorted(p for p in img_root.iterdir() if p.is_dir()):
+
+        def read(scene: Path) -> tuple[str, list[Path], list[Path], list[Path]]:
             imgs = sorted(scene.glob("frame_*.png"))
             deps = [tr / "depth" / scene.name / f"{p.stem}.dpt" for p in imgs]
             cams = [tr / "camdata_left" / scene.name / f"{p.stem}.cam" for p in imgs]
             missing = [str(p) for p in deps + cams if not p.exists()]
             if not imgs or missing:
-                msg = f"sintel: scene {scene.name}: " + ("no frames" if not imgs else f"missing {missing[:3]}")
-                if strict:
-                    raise ValueError(msg)
-                warnings.warn(msg + "; skipped", stacklevel=2)
-                continue
-            self.sequences.append((scene.name, imgs, deps, cams))
-        if not self.sequences:
-            raise ValueError(f"no readable Sintel scenes under {img_root}")
+                raise ValueError(f"scene {scene.name}: " + ("no frames" if not imgs else f"missing {missing[:3]}"))
+            return scene.name, imgs, deps, cams
+
+        scenes = sorted(p for p in img_root.iterdir() if p.is_dir())
+        self.sequences.extend(scan_sequences("sintel", scenes, read, strict, f"no readable Sintel scenes under {img_root}"))
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of scene i."""

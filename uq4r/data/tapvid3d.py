@@ -9,7 +9,6 @@ pixel centres).
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.exporters import resolve_root
+from uq4r.data.formats import resolve_root, scan_sequences
 from uq4r.data.sampler import ClipDataset, RawClip
 from uq4r.geometry import invert_extrinsics, transform_points
 from uq4r.registry import DATASETS
@@ -86,21 +85,16 @@ class TapVid3DDataset(ClipDataset):
         super().__init__(**kwargs)
         root_p = resolve_root(root, "tapvid3d")
         files = [root_p] if root_p.is_file() else sorted(root_p.rglob("*.npz"))
-        for p in files:
-            try:
-                with np.load(p, allow_pickle=True) as d:
-                    missing = [k for k in _REQUIRED if k not in d.files]
-                    if missing:
-                        raise KeyError(f"{p}: missing key(s) {missing}")
-                    n = len(d["images_jpeg_bytes"])
-            except (KeyError, ValueError, OSError) as e:
-                if strict:
-                    raise
-                warnings.warn(f"tapvid3d: skipping {p}: {e}", stacklevel=2)
-                continue
-            self.sequences.append((p, n))
-        if not self.sequences:
-            raise ValueError(f"no readable TAPVid-3D npz files under {root_p}")
+
+        def read(p: Path) -> tuple[Path, int]:
+            with np.load(p, allow_pickle=True) as d:
+                missing = [k for k in _REQUIRED if k not in d.files]
+                if missing:
+                    raise KeyError(f"{p}: missing key(s) {missing}")
+                return p, len(d["images_jpeg_bytes"])
+
+        self.sequences.extend(scan_sequences("tapvid3d", files, read, strict,
+                                             f"no readable TAPVid-3D npz files under {root_p}"))
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of clip i."""

@@ -166,7 +166,7 @@ class UQ4RModule(pl.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Keep the resolved config and version beside Lightning's state (uq4r.checkpoint format)."""
-        from uq4r import __version__
+        from uq4r._version import __version__
 
         checkpoint["config_yaml"] = OmegaConf.to_yaml(self.cfg, resolve=True)
         checkpoint["uq4r_version"] = __version__

@@ -1,0 +1,194 @@
+"""Import hygiene of the package, read with ``ast``: no cycles, no arrow from a lower module upwards."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parents[1] / "uq4r"
+
+
+def _module_name(path: Path) -> str:
+    """Dotted name of a package file (``uq4r/eval/__init__.py`` -> ``uq4r.eval``)."""
+    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _all_modules() -> dict[str, Path]:
+    """Every module of the package: dotted name -> file."""
+    return {_module_name(p): p for p in sorted(PKG.rglob("*.py"))}
+
+
+MODULES = _all_modules()
+
+
+def _resolve(module: str, node: ast.ImportFrom) -> str:
+    """Absolute target of a (possibly relative) ``from ... import``."""
+    if not node.level:
+        return node.module or ""
+    is_pkg = MODULES.get(module, Path()).name == "__init__.py"
+    base = module.split(".")
+    base = base if is_pkg else base[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _owner(name: str) -> str | None:
+    """The package module a dotted import name lands in (longest known prefix)."""
+    parts = name.split(".")
+    for i in range(len(parts), 0, -1):
+        cand = ".".join(parts[:i])
+        if cand in MODULES:
+            return cand
+    return None
+
+
+def imports_of(module: str) -> list[tuple[str, bool]]:
+    """(imported uq4r module, is_front_door) for every import in the file, nested ones included."""
+    tree = ast.parse(MODULES[module].read_text(), filename=str(MODULES[module]))
+    out: list[tuple[str, bool]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name == "uq4r" or alias.name.startswith("uq4r."):
+                    target = _owner(alias.name)
+                    if target:
+                        out.append((target, target == "uq4r"))
+        elif isinstance(node, ast.ImportFrom):
+            src = _resolve(module, node)
+            if not (src == "uq4r" or src.startswith("uq4r.")):
+                continue
+            for alias in node.names:
+                sub = f"{src}.{alias.name}"
+                if sub in MODULES:  # `from uq4r.eval import metrics` imports a submodule
+                    out.append((sub, False))
+                else:
+                    target = _owner(src)
+                    if target:
+                        out.append((target, target == "uq4r"))
+    return out
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the uq4r modules it imports (the package front door is not an edge target here)."""
+    return {m: {t for t, _ in imports_of(m) if t != m} for m in MODULES}
+
+
+def _is_upper(module: str) -> bool:
+    """Modules allowed to import the front door / lit / cli / sweep: the entry points themselves."""
+    return (
+        module in ("uq4r", "uq4r.cli", "uq4r.__main__", "uq4r.predict")
+        or module == "uq4r.lit"
+        or module.startswith("uq4r.lit.")
+        or module == "uq4r.sweep"
+        or module.startswith("uq4r.sweep")
+        or module.startswith("uq4r.benchmarks")
+    )
+
+
+def _find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    sccs: list[list[str]] = []
+    counter = 0
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter
+        counter += 1
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, it = work[-1]
+            nxt = next(it, None)
+            if nxt is None:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[node])
+                if low[node] == index[node]:
+                    comp = []
+                    while True:
+                        w = stack.pop()
+                        on_stack.discard(w)
+                        comp.append(w)
+                        if w == node:
+                            break
+                    if len(comp) > 1:
+                        sccs.append(sorted(comp))
+                continue
+            if nxt not in graph:
+                continue
+            if nxt not in index:
+                index[nxt] = low[nxt] = counter
+                counter += 1
+                stack.append(nxt)
+                on_stack.add(nxt)
+                work.append((nxt, iter(sorted(graph[nxt]))))
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+    return sccs
+
+
+def _is_package_init(module: str) -> bool:
+    return MODULES[module].name == "__init__.py"
+
+
+def test_graph_sees_nested_and_relative_imports() -> None:
+    """The walker finds imports inside functions (config -> registry is at the top, checkpoint nests)."""
+    graph = import_graph()
+    assert "uq4r.registry" in graph["uq4r.config"]
+    assert "uq4r.state_dict" in graph["uq4r.checkpoint"]  # imported inside load_model
+    assert len(MODULES) > 40
+
+
+def test_no_import_cycles() -> None:
+    """No two uq4r modules import each other, directly or through others.
+
+    A package's ``__init__`` importing its own submodules is not a cycle arrow back up: an edge into
+    a package ``__init__`` from inside that package is dropped (Python loads the parent first anyway).
+    """
+    graph = import_graph()
+    for mod, targets in graph.items():
+        graph[mod] = {
+            t
+            for t in targets
+            if not (_is_package_init(t) and mod.startswith(t + ".")) and t != "uq4r"
+        }
+    cycles = _find_cycles(graph)
+    assert not cycles, "import cycles between uq4r modules: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+def test_lower_modules_do_not_import_upwards() -> None:
+    """Below lit/, cli, sweep and the entry points nothing imports the front door or those upper modules."""
+    bad = []
+    for mod in MODULES:
+        if _is_upper(mod):
+            continue
+        for target, front_door in imports_of(mod):
+            if front_door:
+                bad.append(f"{mod} imports the package front door `uq4r`")
+            elif target == "uq4r.cli" or target.split(".")[:2] in (["uq4r", "lit"], ["uq4r", "sweep"]):
+                bad.append(f"{mod} imports {target}")
+    assert not bad, "arrows from a lower module upwards:\n" + "\n".join(sorted(set(bad)))
+
+
+@pytest.mark.parametrize(
+    "module, node_src, expect",
+    [
+        ("uq4r.eval.protocols", "from ..config import load_config", "uq4r.config"),
+        ("uq4r.eval", "from .metrics import x", "uq4r.eval.metrics"),
+        ("uq4r.data.sintel", "from . import sample", "uq4r.data"),
+    ],
+)
+def test_relative_import_resolution(module: str, node_src: str, expect: str) -> None:
+    """Relative imports resolve against the importing module's package."""
+    node = ast.parse(node_src).body[0]
+    assert isinstance(node, ast.ImportFrom)
+    assert _resolve(module, node) == expect
