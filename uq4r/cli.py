@@ -19,7 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "check-parity": ("uq4r.parity:main", "compare our backbone with a reference parity fixture"),
     "train": ("uq4r.lit.train:main", "train a model from a config"),
     "quickstart": ("uq4r.lit.quickstart:main", "train the tiny model on synthetic data, evaluate, write pictures"),
-    "eval": ("uq4r.eval.protocols:main", "evaluate a checkpoint (WorldTrack, camera, video depth)"),
+    "eval": ("uq4r.eval.cli:main", "evaluate a checkpoint (WorldTrack, camera, video depth)"),
     "sweep": ("uq4r.sweep:main", "run an ablation grid and collect a results table"),
     "predict": ("uq4r.predict:main", "predict cameras, depth, tracks, flow and motion masks for a video"),
     "view": ("uq4r.viewer:main", "open a 3D viewer on a predict output folder"),

@@ -129,14 +129,21 @@ def sample_clip_frames(num_frames: int, num_views: Sequence[int] | int, generato
     return start + stride * torch.arange(L)
 
 
-def resize_clip(clip: RawClip, max_side: int | None = 504, multiple: int = 14) -> RawClip:
+def resize_clip(clip: RawClip, max_side: int | None = 504, multiple: int = 14,
+                size: tuple[int, int] | None = None) -> RawClip:
     """Resize keeping the aspect ratio so the longer side is <= max_side and both sides are multiples.
 
+    ``size`` (H, W), when given, is the exact output size instead (aspect not kept).
     Images are resized bilinearly (antialiased), depth and validity by nearest neighbour;
     intrinsics follow the pixel-centre convention; normalized uv are unchanged by construction.
     """
     T, _, H, W = clip.images.shape
-    h, w = target_size(H, W, max_side, multiple)
+    if size is not None:
+        h, w = int(size[0]), int(size[1])
+        if h < 1 or w < 1:
+            raise ValueError(f"size must be positive (H, W), got {tuple(size)}")
+    else:
+        h, w = target_size(H, W, max_side, multiple)
     if (h, w) == (H, W):
         return clip
     sx, sy = w / W, h / H

@@ -38,7 +38,7 @@ def comparison_figure(model: torch.nn.Module, clip: dict[str, Any], path: str | 
 
     from uq4r.eval.align import align_trajectory
     from uq4r.eval.diagnostics import gt_track_uv
-    from uq4r.eval.protocols import dense_source_depth
+    from uq4r.eval.scoring import dense_source_depth
     from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
     from uq4r.geometry import invert_extrinsics, normalized_to_pixel, pixel_grid
 
