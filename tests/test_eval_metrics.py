@@ -4,18 +4,13 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
-import socket
 
 import numpy as np
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from uq4r.eval import metrics as M
 from uq4r.eval.motion import dynamic_track_mask
-from uq4r.registry import METRICS
 
 TRAJ = "data/trajectories"
 
@@ -227,9 +222,9 @@ def test_worldtrack_points_scale_alignment_and_dynamic_subset():
     assert res["scale_dynamic"] == pytest.approx(sd) and sd != pytest.approx(s)
     err_d = np.linalg.norm(sd * pred[dyn] - gt[dyn], axis=1)
     assert res["epe_dynamic"] == pytest.approx(err_d.mean())
-    # the accumulating object derives the same dynamic subset from GT path length
-    m = METRICS.build({"name": "worldtrack_points"})
-    got = m.update(torch.from_numpy(pred), torch.from_numpy(gt))
+    # the dynamic subset evaluation derives from GT path length is the one given here
+    auto = dynamic_track_mask(torch.from_numpy(gt))[None].expand(2, 4).numpy()
+    got = M.worldtrack_points(pred, gt, dynamic=auto)
     assert got["epe_dynamic"] == pytest.approx(res["epe_dynamic"]) and got["apd"] == pytest.approx(res["apd"])
     with pytest.raises(ValueError, match="dynamic subset is empty"):
         M.worldtrack_points(pred, gt, dynamic=np.zeros(4, bool))
@@ -265,109 +260,14 @@ def test_depth_metrics_alignments():
         M.depth_metrics(np.ones((2, 2)), gt, align="scale_shift")
 
 
-# ----------------------------------------------------------------------------- accumulation
-def _sequences(n: int, seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    for _ in range(n):
-        gt = torch.randn(5, 8, 3, generator=g, dtype=torch.float64)
-        gt[1:, 4:] = gt[:1, 4:]  # half the queries never move
-        yield 1.7 * gt + 0.05 * torch.randn(5, 8, 3, generator=g, dtype=torch.float64), gt
+# ----------------------------------------------------------------------------- directions
+def test_every_reported_metric_has_one_declared_direction():
+    from uq4r.eval.diagnostics import DIAGNOSTIC_KEYS
+    from uq4r.eval.directions import HIGHER_IS_BETTER, higher_is_better
+    from uq4r.eval.scoring import CAMERA_KEYS, DEPTH_KEYS, TRACK_KEYS
 
-
-def test_objects_equal_functional_means():
-    seqs = list(_sequences(3))
-    m = METRICS.build({"name": "worldtrack_points"})
-    f = METRICS.build({"name": "worldtrack_flow", "threshold": 0.05})
-    per = []
-    for pred, gt in seqs:
-        m.update(pred, gt)
-        f.update(pred[1:] - pred[:1], gt[1:] - gt[:1])
-        dyn = dynamic_track_mask(gt)[None, :]
-        per.append((M.worldtrack_points(pred, gt, dynamic=dyn), M.scene_flow_metrics(pred[1:] - pred[:1], gt[1:] - gt[:1], threshold=0.05)))
-    out, fo = m.compute(), f.compute()
-    assert out["num_sequences"] == 3.0
-    for k in ("apd", "epe", "apd_dynamic", "epe_dynamic"):
-        assert out[k] == pytest.approx(np.mean([p[0][k] for p in per]))
-    assert fo["tau"] == pytest.approx(np.mean([p[1]["tau"] for p in per]))
-    m.reset()
-    assert math.isnan(m.compute()["apd"])
-
-
-def test_all_static_sequence_is_skipped_with_warning():
-    m = METRICS.build("worldtrack_points")
-    gt = torch.ones(3, 4, 3, dtype=torch.float64)
-    with pytest.warns(RuntimeWarning, match="no dynamic point"):
-        m.update(2 * gt, gt)
-    out = m.compute()
-    assert out["epe"] == pytest.approx(0, abs=1e-12)
-    assert math.isnan(out["epe_dynamic"]) and out["num_dynamic_sequences"] == 0.0
-
-
-def test_camera_and_depth_objects(shared_dir):
-    fx = torch.load(shared_dir / "fixtures/vggt/vggt_auc_fixture.pt", weights_only=False)
-    P, G = fx["pred_w2c_4x4"], fx["gt_w2c_4x4"]
-    pooled = METRICS.build({"name": "camera_pose"})
-    per_seq = METRICS.build({"name": "camera_pose", "auc_pooling": "sequences"})
-    for sl in (slice(0, 10), slice(0, 6)):
-        pooled.update(P[sl], G[sl])
-        per_seq.update(P[sl], G[sl])
-    pe = [M.camera_pair_errors(P[sl], G[sl]) for sl in (slice(0, 10), slice(0, 6))]
-    r = torch.cat([p["rot_deg"] for p in pe])
-    t = torch.cat([p["trans_deg"] for p in pe])
-    assert pooled.compute()["auc@30"] == pytest.approx(M.auc_from_errors(r, t)["auc@30"])
-    assert per_seq.compute()["auc@5"] == pytest.approx(np.mean([M.camera_auc(P[sl], G[sl])["auc@5"] for sl in (slice(0, 10), slice(0, 6))]))
-    Pc = torch.linalg.inv(P)
-    Gc = torch.linalg.inv(G)
-    assert pooled.compute()["ate"] == pytest.approx(np.mean([M.ate(Pc, Gc), M.ate(Pc[:6], Gc[:6])]), rel=1e-9)
-    d = METRICS.build({"name": "video_depth", "align": "none"})
-    d.update(np.array([[1.0, 3.0], [4.0, 7.0]]), np.array([[1.0, 2.0], [4.0, 0.0]]))
-    d.update(np.ones((2, 2)), np.ones((2, 2)))
-    assert d.compute()["abs_rel"] == pytest.approx(1 / 12)
-    with pytest.raises(ValueError, match="auc_pooling"):
-        METRICS.build({"name": "camera_pose", "auc_pooling": "median"})
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ddp_body(rank: int, world: int, port: int) -> tuple[dict, dict]:
-    """Join a gloo group, update on this rank's share of the sequences, return the synced results."""
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=world)
-    try:
-        seqs = list(_sequences(3))
-        m = METRICS.build("worldtrack_points")
-        c = METRICS.build("camera_pose")
-        T = torch.eye(4, dtype=torch.float64).repeat(4, 1, 1)
-        T[:, :3, 3] = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 1.0]], dtype=torch.float64)
-        for k in [k for k in range(3) if k % world == rank]:  # uneven split: 2 + 1 sequences
-            m.update(*seqs[k])
-            c.update(T[: 3 + (k % 2)], T[: 3 + (k % 2)])  # 3 and 4 views: uneven pair counts
-        return m.compute(), c.compute()
-    finally:
-        dist.destroy_process_group()
-
-
-def _ddp_child(index: int, world: int, port: int) -> None:
-    _ddp_body(index + 1, world, port)
-
-
-@pytest.mark.slow  # the spawned rank imports the whole package: 6-20 s on 2 busy cores
-def test_ddp_reduction_equals_single_process():
-    single = METRICS.build("worldtrack_points")
-    for pred, gt in _sequences(3):
-        single.update(pred, gt)
-    ref = single.compute()
-    port = _free_port()
-    ctx = mp.start_processes(_ddp_child, args=(2, port), nprocs=1, join=False, start_method="spawn")
-    got, cam = _ddp_body(0, 2, port)  # this process is rank 0
-    while not ctx.join():
-        pass
-    assert not dist.is_initialized()
-    assert got["num_sequences"] == 3.0 and cam["num_sequences"] == 3.0
-    for k in ("apd", "epe", "apd_dynamic", "epe_dynamic"):
-        assert got[k] == pytest.approx(ref[k], rel=1e-12)
-    assert cam["auc@5"] == 1.0 and cam["ate"] == pytest.approx(0, abs=1e-12)
+    reported = set(TRACK_KEYS) | set(CAMERA_KEYS) | set(DEPTH_KEYS) | set(DIAGNOSTIC_KEYS)
+    assert reported == set(HIGHER_IS_BETTER)
+    assert higher_is_better("synthetic/flow_tau") and not higher_is_better("kubric/ate")
+    with pytest.raises(KeyError, match="no declared direction"):
+        higher_is_better("flow_taus")

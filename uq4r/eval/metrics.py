@@ -1,11 +1,8 @@
-"""Evaluation metrics (WorldTrack points / scene flow, camera pose, video depth), functional and accumulating.
+"""Evaluation metrics (WorldTrack points / scene flow, camera pose, video depth) as functions.
 
-Every metric exists twice, sharing one private implementation (torchmetrics style):
-
-- a function that takes torch tensors or numpy arrays and returns Python floats / dicts;
-- a registered accumulating object (``METRICS``) with ``update()`` per sequence and
-  ``compute()`` at the end, correct under DDP: states are summed with ``all_reduce`` or
-  concatenated with ``all_gather`` when ``torch.distributed`` is initialized.
+Each takes torch tensors or numpy arrays and returns Python floats / dicts; evaluation
+(``uq4r.eval.scoring``) calls them per clip and ``uq4r.eval.aggregation`` takes the means.
+Whether a reported number is better high or low is declared once, in ``uq4r.eval.directions``.
 
 Units and conventions (chosen to match the published tables and reference code):
 
@@ -16,19 +13,15 @@ Units and conventions (chosen to match the published tables and reference code):
 - All arithmetic is float64.
 - Bad input raises ``ValueError`` naming the problem: mismatched lengths or shapes,
   non-finite poses or points, non-SO(3) rotations, fewer than 3 poses for an aligned
-  trajectory, empty masks. The accumulating objects skip an all-static sequence's
-  *dynamic-subset* numbers with a ``RuntimeWarning`` (reported as NaN if no sequence
-  had dynamic points) rather than failing the whole evaluation.
+  trajectory, empty masks.
 """
 from __future__ import annotations
 
-import abc
 import math
 import warnings
 from typing import Any, Sequence
 
 import torch
-import torch.distributed as dist
 from torch import Tensor
 
 from uq4r.eval.align import (
@@ -40,9 +33,7 @@ from uq4r.eval.align import (
     median,
     median_scale,
 )
-from uq4r.eval.motion import dynamic_track_mask
 from uq4r.geometry import invert_extrinsics
-from uq4r.registry import METRICS
 
 __all__ = [
     "median_scale",
@@ -60,11 +51,6 @@ __all__ = [
     "rpe",
     "camera_metrics",
     "depth_metrics",
-    "AccumulatingMetric",
-    "WorldTrackPoints",
-    "WorldTrackFlow",
-    "CameraPose",
-    "VideoDepth",
 ]
 
 APD_THRESHOLDS = (0.1, 0.3, 0.5, 1.0)
@@ -404,221 +390,3 @@ def depth_metrics(
     abs_rel = float(((p - g).abs() / g).mean())
     ratio = torch.where(p > 0, torch.maximum(p / g, g / p.clamp_min(torch.finfo(p.dtype).tiny)), torch.full_like(p, math.inf))
     return {"abs_rel": abs_rel, "delta1": float((ratio < 1.25).to(torch.float64).mean()), "scale": scale, "shift": shift}
-
-
-# ----------------------------------------------------------------------------- accumulation
-class AccumulatingMetric(abc.ABC):
-    """Base of the metric objects: declared states, ``update`` per sequence, DDP-synced ``compute``.
-
-    ``add_state(name, "sum")`` keeps a float64 vector summed across ranks (all_reduce);
-    ``add_state(name, "cat")`` keeps per-sequence / per-pair values concatenated across
-    ranks (all_gather, rank-major order). ``compute`` never mutates local state.
-    """
-
-    def __init__(self) -> None:
-        self._reductions: dict[str, str] = {}
-        self._sizes: dict[str, int] = {}
-        self._state: dict[str, Any] = {}
-
-    def add_state(self, name: str, reduction: str, size: int = 1) -> None:
-        """Declare a state; ``reduction`` is ``sum`` (vector of ``size``) or ``cat``."""
-        if reduction not in ("sum", "cat"):
-            raise ValueError(f"reduction must be 'sum' or 'cat', got {reduction!r}")
-        self._reductions[name] = reduction
-        self._sizes[name] = size
-        self._state[name] = torch.zeros(size, dtype=torch.float64) if reduction == "sum" else []
-
-    def reset(self) -> None:
-        """Clear all states."""
-        for name, red in self._reductions.items():
-            self._state[name] = torch.zeros(self._sizes[name], dtype=torch.float64) if red == "sum" else []
-
-    def _add(self, name: str, value: Any) -> None:
-        v = torch.as_tensor(value, dtype=torch.float64).detach().cpu().reshape(-1)
-        if self._reductions[name] == "sum":
-            self._state[name] = self._state[name] + v
-        else:
-            self._state[name].append(v)
-
-    def synced_states(self) -> dict[str, Tensor]:
-        """States reduced over all ranks (local ones when torch.distributed is not initialized)."""
-        local = {
-            n: (s.clone() if self._reductions[n] == "sum" else (torch.cat(s) if s else torch.zeros(0, dtype=torch.float64)))
-            for n, s in self._state.items()
-        }
-        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-            return local
-        device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
-        out = {}
-        for name, val in local.items():
-            if self._reductions[name] == "sum":
-                v = val.to(device)
-                dist.all_reduce(v, op=dist.ReduceOp.SUM)
-                out[name] = v.cpu()
-            else:
-                out[name] = _all_gather_cat(val.to(device)).cpu()
-        return out
-
-    def compute(self) -> dict[str, float]:
-        """The final metric values over every sequence seen on every rank."""
-        return self._compute(self.synced_states())
-
-    @abc.abstractmethod
-    def _compute(self, states: dict[str, Tensor]) -> dict[str, float]:
-        """Metric values from the synced states."""
-
-
-def _all_gather_cat(v: Tensor) -> Tensor:
-    """Concatenate 1-D tensors of different lengths from all ranks (padding to the longest)."""
-    world = dist.get_world_size()
-    n = torch.tensor([v.numel()], dtype=torch.long, device=v.device)
-    sizes = [torch.zeros_like(n) for _ in range(world)]
-    dist.all_gather(sizes, n)
-    longest = int(max(int(s) for s in sizes))
-    padded = torch.zeros(longest, dtype=v.dtype, device=v.device)
-    padded[: v.numel()] = v
-    parts = [torch.zeros_like(padded) for _ in range(world)]
-    dist.all_gather(parts, padded)
-    return torch.cat([p[: int(s)] for p, s in zip(parts, sizes)])
-
-
-def _mean(x: Tensor) -> float:
-    return float(x.mean()) if x.numel() else math.nan
-
-
-@METRICS.register("worldtrack_points", test_config={})
-class WorldTrackPoints(AccumulatingMetric):
-    """WorldTrack dynamic-point tracking: APD (%) and EPE (m) per sequence, mean over sequences.
-
-    ``update(pred, gt, valid=None, dynamic=None)`` with tracks ``(T, Q, 3)`` (or any
-    ``(..., 3)``). When ``dynamic`` is None and the tracks are ``(T, Q, 3)``, the dynamic
-    subset is the queries whose GT path length exceeds ``dynamic_threshold`` metres. A
-    sequence with no dynamic point is left out of the ``*_dynamic`` means with a warning.
-    """
-
-    def __init__(self, thresholds: Sequence[float] = APD_THRESHOLDS, dynamic_threshold: float = 0.01) -> None:
-        super().__init__()
-        self.thresholds = tuple(float(t) for t in thresholds)
-        self.dynamic_threshold = float(dynamic_threshold)
-        for name in ("apd", "epe", "apd_dynamic", "epe_dynamic"):
-            self.add_state(name, "cat")
-        self.add_state("skipped_dynamic", "sum")
-
-    def update(self, pred: Any, gt: Any, valid: Any | None = None, dynamic: Any | None = None) -> dict[str, float]:
-        """Add one sequence: pred/gt (T, Q, 3) or (..., 3), valid/dynamic broadcastable masks; returns its numbers."""
-        g = as_tensor64(gt, "gt")
-        if dynamic is None and g.ndim == 3:
-            v = None if valid is None else torch.broadcast_to(as_tensor64(valid, "valid") != 0, g.shape[:-1])
-            dynamic = dynamic_track_mask(g, self.dynamic_threshold, v)[None, :]
-        res = worldtrack_points(pred, g, valid, None, self.thresholds)
-        self._add("apd", res["apd"])
-        self._add("epe", res["epe"])
-        if dynamic is not None:
-            try:
-                dyn = worldtrack_points(pred, g, valid, dynamic, self.thresholds)
-            except ValueError as err:
-                if "dynamic subset is empty" not in str(err):
-                    raise
-                warnings.warn("sequence has no dynamic point: left out of the dynamic-subset means", RuntimeWarning)
-                self._add("skipped_dynamic", 1.0)
-            else:
-                res.update({k: dyn[k] for k in ("apd_dynamic", "epe_dynamic", "scale_dynamic")})
-                self._add("apd_dynamic", res["apd_dynamic"])
-                self._add("epe_dynamic", res["epe_dynamic"])
-        return res
-
-    def _compute(self, s: dict[str, Tensor]) -> dict[str, float]:
-        return {
-            "apd": _mean(s["apd"]),
-            "epe": _mean(s["epe"]),
-            "apd_dynamic": _mean(s["apd_dynamic"]),
-            "epe_dynamic": _mean(s["epe_dynamic"]),
-            "num_sequences": float(s["apd"].numel()),
-            "num_dynamic_sequences": float(s["apd_dynamic"].numel()),
-        }
-
-
-@METRICS.register("worldtrack_flow", test_config={})
-class WorldTrackFlow(AccumulatingMetric):
-    """WorldTrack scene flow: tau@threshold (%) and EPE (m) after median scale alignment of the flow, mean over sequences."""
-
-    def __init__(self, threshold: float = 0.1) -> None:
-        super().__init__()
-        self.threshold = float(threshold)
-        self.add_state("tau", "cat")
-        self.add_state("epe", "cat")
-
-    def update(self, pred_flow: Any, gt_flow: Any, valid: Any | None = None) -> dict[str, float]:
-        """Add one sequence of flows (..., 3) with an optional valid mask (...); returns its numbers."""
-        res = scene_flow_metrics(pred_flow, gt_flow, valid, self.threshold)
-        self._add("tau", res["tau"])
-        self._add("epe", res["epe"])
-        return res
-
-    def _compute(self, s: dict[str, Tensor]) -> dict[str, float]:
-        return {"tau": _mean(s["tau"]), "epe": _mean(s["epe"]), "num_sequences": float(s["tau"].numel())}
-
-
-@METRICS.register("camera_pose", test_config={})
-class CameraPose(AccumulatingMetric):
-    """Camera pose: AUC@k, ATE, RPE-trans, RPE-rot from world-to-camera extrinsics, one sequence per update.
-
-    ``auc_pooling="pairs"`` computes AUC over the pooled pairs of all sequences (VGGT pools
-    the pairs of a category); ``"sequences"`` averages per-sequence AUCs. ATE/RPE are
-    per-sequence values averaged over sequences (MonST3R/CUT3R style).
-    """
-
-    def __init__(self, thresholds: Sequence[int] = (5, 30), align: str = "sim3", delta: int = 1, auc_pooling: str = "pairs") -> None:
-        super().__init__()
-        if auc_pooling not in ("pairs", "sequences"):
-            raise ValueError(f"auc_pooling must be 'pairs' or 'sequences', got {auc_pooling!r}")
-        self.thresholds = tuple(_check_thresholds(thresholds))
-        self.align, self.delta, self.auc_pooling = align, int(delta), auc_pooling
-        self.add_state("pair_max_err", "cat")
-        for k in self.thresholds:
-            self.add_state(f"auc@{k}", "cat")
-        for name in ("ate", "rpe_trans", "rpe_rot"):
-            self.add_state(name, "cat")
-
-    def update(self, pred_w2c: Any, gt_w2c: Any) -> dict[str, float]:
-        """Add one sequence of world-to-camera extrinsics (N, 4|3, 4); returns its numbers."""
-        res = camera_metrics(pred_w2c, gt_w2c, self.thresholds, self.align, self.delta)
-        pe = camera_pair_errors(pred_w2c, gt_w2c)
-        self._add("pair_max_err", torch.maximum(pe["rot_deg"], pe["trans_deg"]))
-        for name in [f"auc@{k}" for k in self.thresholds] + ["ate", "rpe_trans", "rpe_rot"]:
-            self._add(name, res[name])
-        return res
-
-    def _compute(self, s: dict[str, Tensor]) -> dict[str, float]:
-        out: dict[str, float] = {}
-        for k in self.thresholds:
-            if self.auc_pooling == "pairs":
-                out[f"auc@{k}"] = _auc(s["pair_max_err"], k) if s["pair_max_err"].numel() else math.nan
-            else:
-                out[f"auc@{k}"] = _mean(s[f"auc@{k}"])
-        out.update(ate=_mean(s["ate"]), rpe_trans=_mean(s["rpe_trans"]), rpe_rot=_mean(s["rpe_rot"]))
-        out["num_sequences"] = float(s["ate"].numel())
-        return out
-
-
-@METRICS.register("video_depth", test_config={})
-class VideoDepth(AccumulatingMetric):
-    """Video depth: AbsRel and delta<1.25 per sequence (pooled over its frames), mean over sequences."""
-
-    def __init__(self, align: str = "median", max_depth: float | None = None) -> None:
-        super().__init__()
-        if align not in DEPTH_ALIGN:
-            raise ValueError(f"align must be one of {DEPTH_ALIGN}, got {align!r}")
-        self.align, self.max_depth = align, max_depth
-        self.add_state("abs_rel", "cat")
-        self.add_state("delta1", "cat")
-
-    def update(self, pred: Any, gt: Any, mask: Any | None = None) -> dict[str, float]:
-        """Add one sequence of depth maps (T, H, W) with an optional mask; returns its numbers."""
-        res = depth_metrics(pred, gt, mask, self.align, self.max_depth)
-        self._add("abs_rel", res["abs_rel"])
-        self._add("delta1", res["delta1"])
-        return res
-
-    def _compute(self, s: dict[str, Tensor]) -> dict[str, float]:
-        return {"abs_rel": _mean(s["abs_rel"]), "delta1": _mean(s["delta1"]), "num_sequences": float(s["abs_rel"].numel())}
