@@ -142,6 +142,18 @@ def test_metric_directions():
     assert not metric_higher_is_better("flow_epe_t1") and not metric_higher_is_better("depth_abs_rel")
     assert metric_higher_is_better("auc@30") and not metric_higher_is_better("ate")
     assert not metric_higher_is_better("score", lower_is_better=["score"])
+    # one table decides (uq4r.eval.directions), not substrings of the name: "flow_cos_t1" is up, "corr_px_median" down
+    assert metric_higher_is_better("flow_cos_t1") and not metric_higher_is_better("corr_px_median")
+    assert metric_higher_is_better("synthetic/depth_delta1")
+
+
+def test_a_metric_without_a_direction_fails_when_the_spec_loads():
+    with pytest.raises(KeyError, match="no declared direction"):
+        load_spec(_spec(metrics=["flow_tau", "my_score"]))
+    spec = load_spec(_spec(metrics=["my_score"], higher_is_better=["my_score"]))
+    assert metric_higher_is_better("my_score", spec.lower_is_better, spec.higher_is_better)
+    with pytest.raises(ValueError, match="both"):
+        load_spec(_spec(lower_is_better=["flow_tau"], higher_is_better=["flow_tau"]))
 
 
 def test_run_folder_refuses_a_changed_config(tmp_path):

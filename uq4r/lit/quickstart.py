@@ -64,9 +64,9 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
 def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: list[str] | None = None,
                    eval_clips: int = 8, progress: bool = True, config: str = "quickstart", overwrite: bool = False) -> dict:
     """Train, evaluate and draw; returns {"trained": {...}, "untrained": {...}, "zero_motion": {...}}."""
-    from uq4r.checkpoint import load_model, read_checkpoint
-    from uq4r.eval.protocols import evaluate, synthetic_eval_clips, write_report
-    from uq4r.lit.train import fit
+    from uq4r.eval.clips import synthetic_eval_clips
+    from uq4r.eval.evaluation import evaluate, write_report
+    from uq4r.lit.fit_eval import fit_and_evaluate
     from uq4r.lit.validate import check_quickstart
 
     out_dir = Path(out_dir)
@@ -102,17 +102,13 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
     results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion"),
                "constant_depth": evaluate(None, clips, predictor="constant_depth", **ev)}
 
-    t0 = time.perf_counter()
-    ckpt = fit(cfg, out_dir, budget_minutes=train_minutes, progress=progress)
-    train_min = (time.perf_counter() - t0) / 60
-    trained_steps = int(read_checkpoint(ckpt).get("global_step", -1))
-    model = load_model(ckpt).eval()
-    results["trained"] = evaluate(model, clips, **ev)
+    run = fit_and_evaluate(cfg, out_dir, clips, budget_minutes=train_minutes, progress=progress, **ev)
+    model, results["trained"] = run.model, run.metrics
     ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion", "constant_depth")}
     (out_dir / "metrics.json").write_text(json.dumps(ordered, indent=2))
     report = write_report(ordered, out_dir)
     print(report)
-    print(f"trained {trained_steps} steps in {train_min:.1f} min; run folder {out_dir}")
+    print(f"trained {run.steps} steps in {run.train_seconds / 60:.1f} min; run folder {out_dir}")
     _pictures(model, clips[0], out_dir, scene)
     return ordered
 
@@ -156,6 +152,5 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier quickstart's --out (only a folder uq4r wrote)")
     a = p.parse_args(argv)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     run_quickstart(a.out, a.budget_minutes, a.overrides, a.eval_clips, not a.no_progress, a.config, a.overwrite)
     return 0

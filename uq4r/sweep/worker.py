@@ -1,0 +1,57 @@
+"""One sweep run in its own process: fit -> reload -> evaluate, every outcome recorded in its folder."""
+from __future__ import annotations
+
+import json
+import os
+import traceback
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from uq4r.sweep.state import atomic_write, read_json, set_status
+
+__all__ = ["run_worker"]
+
+
+def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, float]:
+    """Train (resuming from ``checkpoints/last.ckpt`` if present) then evaluate one run folder -> metrics.
+
+    On failure writes ``error.txt`` (traceback) and ``status.json`` = failed, then re-raises.
+    Under DDP (several ranks) every rank trains; only rank 0 evaluates and writes.
+    """
+    run_dir = Path(run_dir)
+    job = read_json(run_dir / "run.json")
+    if job is None:
+        raise FileNotFoundError(f"{run_dir / 'run.json'} is missing or unreadable: not a sweep run folder")
+    rank = int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", "0")))
+    try:
+        import torch
+
+        from uq4r.eval.clips import synthetic_eval_clips
+        from uq4r.lit.fit_eval import fit_and_evaluate
+        from uq4r.checkpoint import read_checkpoint
+
+        torch.set_float32_matmul_precision("high")
+        cfg = OmegaConf.create(job["config_yaml"])
+        ckpt = run_dir / "checkpoints" / "last.ckpt"
+        resumed_from = int(read_checkpoint(ckpt)["global_step"]) if ckpt.is_file() else None
+        if rank == 0:
+            (run_dir / "error.txt").unlink(missing_ok=True)
+            set_status(run_dir, "running", resumed_from_step=resumed_from, pid=os.getpid())
+        clips = synthetic_eval_clips(**job.get("eval_clips", {})) if rank == 0 else None
+        # resume=True also for a run that never checkpointed: it starts fresh in its own (uq4r-written) folder
+        res = fit_and_evaluate(cfg, run_dir, clips, resume=True, budget_minutes=job.get("budget_minutes"),
+                               progress=progress, **job.get("eval_call", {}))
+        if rank != 0 or res.metrics is None:
+            return {}
+        out = {"variant": job["variant"], "seed": job["seed"], "steps": res.steps, "max_steps": int(cfg.train.max_steps),
+               "train_seconds_this_session": round(res.train_seconds, 1), "eval_seconds": round(res.eval_seconds, 1),
+               "resumed_from_step": resumed_from, "metrics": {k: float(v) for k, v in res.metrics.items()}}
+        atomic_write(run_dir / "metrics.json", json.dumps(out, indent=2))
+        set_status(run_dir, "done", steps=res.steps)
+        return out["metrics"]
+    except BaseException as err:  # KeyboardInterrupt too: the folder must say why it stopped
+        if rank == 0:
+            (run_dir / "error.txt").write_text(f"{type(err).__name__}: {err}\n\n{traceback.format_exc()}")
+            set_status(run_dir, "failed", error=f"{type(err).__name__}: {err}"[:500])
+        raise
