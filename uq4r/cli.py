@@ -139,18 +139,18 @@ def _model_overrides(overrides: list[str]) -> dict[str, object]:
 
 
 def _demo_clip(T: int, H: int, W: int, seed: int):
-    """A synthetic clip (1, T, 3, H, W): the data generator when present, else smooth noise."""
-    import torch
+    """A clip (1, T, 3, H, W) from the synthetic data generator; a UserError names what it cannot render."""
+    from uq4r.errors import UserError
+    from uq4r.registry import DATASETS
 
+    if T < 1 or H < 1 or W < 1:
+        raise UserError(f"uq4r demo needs --views >= 1 and a positive --size, got {T} views of {H} x {W}")
     try:
-        from uq4r.registry import DATASETS
-
         ds = DATASETS.build({"name": "synthetic", "num_clips": 1, "num_views": T, "height": H, "width": W, "seed": seed})
         return ds[0]["images"][None]
-    except Exception:  # the generator's kwargs are its own; fall back to smooth noise
-        g = torch.Generator().manual_seed(seed)
-        low = torch.rand(1, T, 3, H // 8, W // 8, generator=g)
-        return torch.nn.functional.interpolate(low.flatten(0, 1), size=(H, W), mode="bilinear").reshape(1, T, 3, H, W)
+    except (KeyError, TypeError, ValueError) as err:
+        # no silent stand-in: a demo on noise would look like a working model on a broken generator
+        raise UserError(f"uq4r demo: the synthetic generator cannot make a {T}-view {H} x {W} clip: {err}") from err
 
 
 def list_main(argv: list[str]) -> int:
