@@ -50,6 +50,20 @@ def test_resize_clip_keeps_normalized_geometry():
     assert (a["query_uv"][m] - b["query_uv"][m]).abs().max() < 0.08
 
 
+
+def test_resize_clip_to_an_exact_size_moves_the_principal_point_with_pixel_centres():
+    clip = synthetic_raw_clip(seed=1, num_views=2, height=40, width=60, num_tracks=8)
+    out = resize_clip(clip, size=(20, 45))  # aspect not kept: sx = 0.75, sy = 0.5
+    assert out.images.shape[-2:] == (20, 45) and out.depth_valid.shape[-2:] == (20, 45)
+    K, K2 = clip.intrinsics, out.intrinsics
+    assert torch.allclose(K2[:, 0, 0], K[:, 0, 0] * 0.75) and torch.allclose(K2[:, 1, 1], K[:, 1, 1] * 0.5)
+    assert torch.allclose(K2[:, 0, 2] + 0.5, (K[:, 0, 2] + 0.5) * 0.75)
+    assert torch.equal(out.depth_valid, out.depth_valid & (out.depth > 0))  # nearest: no depth mixed with holes
+    assert resize_clip(clip, size=(40, 60)) is clip
+    with pytest.raises(ValueError, match="size must be positive"):
+        resize_clip(clip, size=(0, 10))
+
+
 def test_read_frames_folder_and_video(tmp_path):
     imgs = torch.rand(3, 3, 30, 44)
     for i in range(3):

@@ -187,3 +187,33 @@ def test_broken_clip_is_skipped_mid_epoch(clip, tmp_path):
         s = ds[0]
     validate_sample(s)
     assert s["images"].shape[-1] == 14
+
+
+# ----------------------------------------------------------------------------- shared scan loop
+def test_scan_sequences_skips_with_a_warning_or_raises_when_strict():
+    from uq4r.data.formats import scan_sequences
+
+    def read(x):
+        if x == "bad":
+            raise ValueError("broken header")
+        return None if x == "not_a_sequence" else x.upper()
+
+    with pytest.warns(UserWarning, match="myreader: skipping bad: broken header"):
+        got = scan_sequences("myreader", ["a", "bad", "not_a_sequence", "b"], read, strict=False, empty="none")
+    assert got == ["A", "B"]  # order kept; a non-sequence is dropped silently
+    with pytest.raises(ValueError, match="broken header"):
+        scan_sequences("myreader", ["a", "bad"], read, strict=True, empty="none")
+    with pytest.warns(UserWarning), pytest.raises(ValueError, match="nothing readable"):
+        scan_sequences("myreader", ["bad"], read, strict=False, empty="nothing readable")
+    with pytest.raises(TypeError):  # only the listed error types mean "a broken sequence"
+        scan_sequences("myreader", [1], lambda x: x + "s", strict=False, empty="none")
+
+
+def test_readers_take_format_constants_from_formats_not_the_fixture_writer():
+    from uq4r.data import formats
+
+    assert ex.SINTEL_TAG == formats.SINTEL_TAG and ex.resolve_root is formats.resolve_root
+    with pytest.raises(KeyError, match="no synthetic writer for format 'nope'"):
+        formats.resolve_root("synthetic", "nope")
+    assert formats.resolve_root("/some/where", "nope").as_posix() == "/some/where"
+
