@@ -46,9 +46,9 @@ def _owner(name: str) -> str | None:
     return None
 
 
-def imports_of(module: str) -> list[tuple[str, bool]]:
-    """(imported uq4r module, is_front_door) for every import in the file, nested ones included."""
-    tree = ast.parse(MODULES[module].read_text(), filename=str(MODULES[module]))
+def imports_of(module: str, source: str | None = None) -> list[tuple[str, bool]]:
+    """(imported uq4r module, is_front_door) for every import in the file (or ``source``), nested ones included."""
+    tree = ast.parse(MODULES[module].read_text() if source is None else source, filename=str(MODULES[module]))
     out: list[tuple[str, bool]] = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -192,3 +192,18 @@ def test_relative_import_resolution(module: str, node_src: str, expect: str) -> 
     node = ast.parse(node_src).body[0]
     assert isinstance(node, ast.ImportFrom)
     assert _resolve(module, node) == expect
+
+
+def test_the_walker_flags_what_it_should():
+    """Front-door imports are told from submodule imports; a planted cycle is found."""
+    src = (
+        "def f():\n"
+        "    from uq4r import create_model\n"  # front door: create_model is no submodule
+        "    import uq4r.eval.metrics\n"
+        "    from uq4r import registry\n"  # a submodule
+    )
+    found = imports_of("uq4r.geometry", src)
+    assert ("uq4r", True) in found and ("uq4r.eval.metrics", False) in found and ("uq4r.registry", False) in found
+    assert _find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _find_cycles({"a": {"b"}, "b": set()}) == []
+
