@@ -27,9 +27,9 @@ def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, 
     try:
         import torch
 
+        from uq4r.checkpoint import read_checkpoint
         from uq4r.eval.clips import synthetic_eval_clips
         from uq4r.lit.fit_eval import fit_and_evaluate
-        from uq4r.checkpoint import read_checkpoint
 
         torch.set_float32_matmul_precision("high")
         cfg = OmegaConf.create(job["config_yaml"])
