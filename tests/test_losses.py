@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import math
+import re
 from types import SimpleNamespace
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 import uq4r
 from uq4r.geometry import (
@@ -14,7 +16,8 @@ from uq4r.geometry import (
     invert_extrinsics,
     quaternion_xyzw_to_matrix,
 )
-from uq4r.losses.base import PAPER_LOSS_OUTER, PAPER_LOSS_TERMS, LossValue, TotalLoss, confidence_weighted, discard_outliers
+from uq4r.config import load_config
+from uq4r.losses.base import LossValue, TotalLoss, confidence_weighted, discard_outliers, normalize_dataset_name
 from uq4r.losses.camera import CameraLoss, quaternion_multiply_xyzw
 from uq4r.losses.confidence_l1 import DepthLoss, PointLoss, gather_source_depth
 from uq4r.losses.correspondence import CorrespondenceLoss, robust_kernel
@@ -23,6 +26,17 @@ from uq4r.model import QueryOutput
 from uq4r.registry import FLOW_PARAMS, LOSSES
 
 B, T, Q, H, W = 2, 3, 64, 28, 28
+
+
+def paper_terms() -> tuple[dict, dict]:
+    """(terms, outer) of the paper's objective, read from base.yaml (the one place the weights live)."""
+    loss = load_config("base").loss
+    return dict(OmegaConf.to_container(loss.terms)), dict(OmegaConf.to_container(loss.outer))
+
+
+def paper_loss() -> TotalLoss:
+    """The paper's final-model objective as base.yaml configures it."""
+    return TotalLoss(*paper_terms())
 
 
 def random_rotation(n: int) -> torch.Tensor:
@@ -80,7 +94,7 @@ def fake_output(batch: dict, noise: float = 0.05, param: str = "dir_mag") -> Que
         corr_conf=torch.randn(B, Q, 4, generator=g),
         depth=depth_gt * (1 + noise * torch.randn(B, Q, generator=g)).abs(),
         depth_conf=1 + depth_logit.exp(),
-        raw={"point_conf_raw": point_logit, "depth_conf_logit": depth_logit, "flow_dir": flow["flow_dir"], "flow_mag": flow["flow_mag"]},
+        raw={"point_conf_raw": point_logit, "depth_conf_raw": depth_logit, "flow_dir": flow["flow_dir"], "flow_mag": flow["flow_mag"]},
     )
 
 
@@ -159,7 +173,7 @@ def test_depth_loss_hand_case():
     out = fake_output(batch)
     gt, _ = gather_source_depth(batch["depth"], batch["depth_valid"], batch["query_uv"], batch["query_s"])
     out.depth = gt * 1.5
-    out.raw["depth_conf_logit"] = torch.zeros(B, Q)
+    out.raw["depth_conf_raw"] = torch.zeros(B, Q)
     val = DepthLoss()(out, None, batch)
     assert val.available.all()
     assert torch.allclose(val.per_sample, torch.full((B,), 0.5 * 2 - 0.1 * math.log(2)), atol=1e-5)
@@ -180,7 +194,21 @@ def test_point_loss_hand_case_and_outlier():
     val = PointLoss()(out, None, batch)
     expected = 0.6 / 2.0 * 2 - 0.1 * math.log(2)
     assert torch.allclose(val.per_sample, torch.full((B,), expected), atol=1e-5)
-    assert PointLoss().weight == 10.0
+    assert PointLoss().weight == 1.0 and PointLoss(weight=10.0).weight == 10.0  # weights come from the config
+
+
+def test_former_raw_key_still_reads():
+    """depth_conf_logit became depth_conf_raw (raw outputs are '<key>_raw'); the old name still reads both ways."""
+    batch = fake_batch()
+    out = fake_output(batch)
+    with pytest.warns(DeprecationWarning, match="depth_conf_raw"):
+        assert torch.equal(out.raw["depth_conf_logit"], out.raw["depth_conf_raw"])
+    assert "depth_conf_logit" in out.raw and out.raw.get("depth_conf_logit") is out.raw["depth_conf_raw"]
+    with pytest.warns(DeprecationWarning):
+        old = QueryOutput(depth=out.depth, depth_conf=out.depth_conf, raw={"depth_conf_logit": torch.zeros(B, Q)})
+    assert list(old.raw) == ["depth_conf_raw"]
+    torch.testing.assert_close(DepthLoss()(old, None, batch).per_sample, DepthLoss()(
+        QueryOutput(depth=out.depth, depth_conf=out.depth_conf, raw={"depth_conf_raw": torch.zeros(B, Q)}), None, batch).per_sample)
 
 
 def test_flow_displacement_alpha_balance():
@@ -322,19 +350,47 @@ def test_camera_loss_parts_and_refinement_weights():
 
 
 # -- the weighted total ----------------------------------------------------------------------
-def test_paper_table_and_defaults():
-    assert {k: v["weight"] for k, v in PAPER_LOSS_TERMS.items()} == {
-        "depth": 1.0, "point": 10.0, "flow_displacement": 50.0, "flow_direction": 1.0, "correspondence": 5.0, "camera": 1.0,
-    }
-    assert PAPER_LOSS_OUTER == {"camera": 10.0}
-    for key, cfg in PAPER_LOSS_TERMS.items():
-        assert LOSSES.build({"name": cfg["name"]}).weight == cfg["weight"], key
+_PAPER_ROWS = {r"\mathcal L_d": "depth", r"\mathcal L_P": "point", r"\mathcal L_\Delta": "flow_displacement",
+               "Direction/static": "flow_direction", r"\mathcal L_f": "correspondence", r"\mathcal L_\pi": "camera"}
+
+
+def _paper_loss_table(text: str) -> tuple[dict, dict]:
+    """The supplementary's loss-weight table -> ({term: (default, {dataset: weight})}, {term: outer})."""
+    body = text[text.index(r"\label{sec:supp-objectives}"):]
+    body = body[body.index(r"\midrule") + len(r"\midrule"):body.index(r"\bottomrule")]
+    table, outer = {}, {}
+    for row in filter(None, (r.strip() for r in body.split("\\\\"))):
+        label, default, overrides = (c.strip() for c in row.split("&"))
+        key = next(v for k, v in _PAPER_ROWS.items() if k in label)
+        per_dataset = {}
+        for part in overrides.split(";"):
+            if "outer multiplier" in part:
+                outer[key] = float(re.search(r"\$([\d.]+)\$", part).group(1))
+            elif ":" in part:
+                names, value = part.split(":")
+                for n in names.split("/"):
+                    per_dataset[normalize_dataset_name(n)] = float(value.strip().strip("$"))
+        table[key] = (float(default.strip("$")), per_dataset)
+    return table, outer
+
+
+def test_base_yaml_loss_weights_are_the_papers(shared_dir):
+    """base.yaml is the one copy of the paper's weights: it must equal the supplementary's table."""
+    paper = next(p for p in (shared_dir / "paper").iterdir() if "supp-objectives" in p.read_text(errors="ignore"))
+    table, outer = _paper_loss_table(paper.read_text())
+    terms, cfg_outer = paper_terms()
+    assert set(table) == set(terms)
+    for key, (default, per_dataset) in table.items():
+        term = LOSSES.build(terms[key])
+        assert term.weight == default, key
+        assert term.overrides == per_dataset, key
+    assert cfg_outer == outer == {"camera": 10.0}
 
 
 def test_total_loss_overrides_by_dataset():
     batch = fake_batch(["Kubric-4D", "PointOdyssey"])
     out, enc = fake_output(batch), fake_enc(batch, noise=0.05)
-    total_loss = TotalLoss.paper()
+    total_loss = paper_loss()
     total, logs = total_loss(out, enc, batch)
     corr = total_loss.terms["correspondence"](out, enc, batch)
     depth = total_loss.terms["depth"](out, enc, batch)
@@ -357,8 +413,8 @@ def test_total_loss_overrides_by_dataset():
 def test_total_loss_drop_term_and_unavailable_is_zero():
     batch = fake_batch()
     out, enc = fake_output(batch), fake_enc(batch)
-    terms = dict(PAPER_LOSS_TERMS, camera=None)
-    total_loss = TotalLoss(terms, PAPER_LOSS_OUTER)
+    terms, outer = paper_terms()
+    total_loss = TotalLoss(dict(terms, camera=None), outer)
     assert "camera" not in total_loss.terms
     _, logs = total_loss(out, enc, batch)
     assert not any(k.startswith("loss/camera") for k in logs)
@@ -402,7 +458,7 @@ def _model_batch(model, batch):
 def test_bf16_autocast_finite_values_and_gradients():
     model = uq4r.create_model("uq4r_tiny", **{"decoder.num_blocks": 1})
     batch = fake_batch()
-    total_loss = TotalLoss.paper()
+    total_loss = paper_loss()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         enc, out = _model_batch(model, batch)
         total, logs = total_loss(out, enc, batch)
@@ -425,7 +481,7 @@ def test_zero_motion_gradients_finite(param):
     batch["dynamic"].zero_()
     enc, out = _model_batch(model, batch)
     assert out.flow.abs().max() == 0
-    total, _ = TotalLoss.paper()(out, enc, batch)
+    total, _ = paper_loss()(out, enc, batch)
     total.backward()
     assert torch.isfinite(total)
     for name, p in model.named_parameters():

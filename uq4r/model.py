@@ -22,13 +22,34 @@ from torch import Tensor, nn
 
 from uq4r import geometry
 from uq4r.backbones.base import BackboneOutput
-from uq4r.decoders.position import FourierPosition, token_centres
+from uq4r.contracts import QUERY_FIELDS, RAW_KEY_ALIASES, canonical_raw_key
+from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
-from uq4r.registry import BACKBONES, DECODERS, HEADS, _to_plain
+from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, POSITIONS, PYRAMIDS, REFINERS, _to_plain
 
-__all__ = ["EncodedClip", "QueryOutput", "UniQuery4R", "QUERY_FIELDS"]
+__all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS"]
 
-QUERY_FIELDS = ("point", "flow", "corr", "point_conf", "corr_conf", "depth", "depth_conf")
+
+class RawOutputs(dict):
+    """``QueryOutput.raw``: a dict whose former key names (contracts.RAW_KEY_ALIASES) still read, with a DeprecationWarning."""
+
+    def __init__(self, items: Mapping[str, Tensor] | None = None) -> None:
+        super().__init__()
+        for k, v in (items or {}).items():
+            self[canonical_raw_key(k)] = v  # a plugin head that still writes an old name lands under the new one
+
+    def __missing__(self, key: str) -> Tensor:
+        new = RAW_KEY_ALIASES.get(key)
+        if new is not None and dict.__contains__(self, new):
+            return dict.__getitem__(self, canonical_raw_key(key))
+        raise KeyError(key)
+
+    def __contains__(self, key: object) -> bool:
+        return dict.__contains__(self, key) or (key in RAW_KEY_ALIASES and dict.__contains__(self, RAW_KEY_ALIASES[key]))
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """dict.get that also reads former key names."""
+        return self[key] if key in self else default
 
 
 @dataclass
@@ -88,7 +109,11 @@ class QueryOutput:
     corr_conf: Tensor | None = None
     depth: Tensor | None = None
     depth_conf: Tensor | None = None
-    raw: dict[str, Tensor] = field(default_factory=dict)
+    raw: dict[str, Tensor] = field(default_factory=RawOutputs)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.raw, RawOutputs):
+            self.raw = RawOutputs(self.raw)
 
     def items(self) -> list[tuple[str, Tensor]]:
         """All non-None tensors, standard fields then raw, as (name, tensor)."""
@@ -116,6 +141,7 @@ class QueryOutput:
 
 
 def _accepts(fn: Callable, name: str) -> bool:
+    """Whether ``fn`` takes a keyword ``name`` (used to fill in derived widths, never to pick behaviour)."""
     sig = inspect.signature(fn)
     return name in sig.parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values())
 
@@ -126,6 +152,9 @@ class UniQuery4R(nn.Module):
     Every part is a registered component addressed by a config node ``{name: ..., **kwargs}``;
     the model fills in the widths that follow from its neighbours (``in_dims``, ``dim``).
     Heads read ``q_c`` unless their node says ``input: qs`` (the depth head does).
+    ``position`` is the uv embedding component (default ``{name: fourier, num_freqs:
+    position_freqs}``, the only one before it was configurable); ``position_freqs`` is kept
+    for configs and checkpoints that predate ``position``.
     """
 
     def __init__(
@@ -145,6 +174,7 @@ class UniQuery4R(nn.Module):
         target_level: int = -1,
         refiner: Mapping[str, Any] | None = None,
         dense_heads: Mapping[str, Mapping[str, Any] | None] | None = None,
+        position: Mapping[str, Any] | str | None = None,
     ) -> None:
         super().__init__()
         self.dim = dim
@@ -154,13 +184,20 @@ class UniQuery4R(nn.Module):
         self.tile_size = None if tile_size is None else int(tile_size)
         self.target_level = int(target_level)
         self.backbone = BACKBONES.build(backbone)
-        self.pyramid = DECODERS.build(_with_defaults(DECODERS, pyramid, in_dims=tuple(self.backbone.layer_dims), dim=dim))
-        self.fusion = DECODERS.build(_with_defaults(DECODERS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=dim))
+        layer_dims = tuple(self.backbone.layer_dims)
+        levels = getattr(self.backbone, "num_levels", None)  # declared by backbones that return a variable number
+        if levels is not None and int(levels) != len(layer_dims):
+            raise ValueError(f"backbone declares {levels} feature levels but {len(layer_dims)} layer widths {layer_dims}")
+        self.pyramid = PYRAMIDS.build(_with_defaults(PYRAMIDS, pyramid, in_dims=layer_dims, dim=dim))
+        self.fusion = FUSIONS.build(_with_defaults(FUSIONS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=dim))
         if not -len(self.pyramid.out_dims) <= self.target_level < len(self.pyramid.out_dims):
             raise ValueError(f"target_level {target_level} does not name one of the {len(self.pyramid.out_dims)} pyramid levels")
         self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=dim))
-        self._decoder_tiles = _accepts(self.decoder.forward, "tile_size")
-        self.position = FourierPosition(dim, position_freqs) if (query_position or target_position) else None
+        self._decoder_tiles = bool(getattr(self.decoder, "supports_tiling", False))
+        self.position = None
+        if query_position or target_position:
+            pos = position if position is not None else {"name": "fourier", "num_freqs": position_freqs}
+            self.position = POSITIONS.build(_with_defaults(POSITIONS, pos, dim=dim))
         self.query_position = query_position
         self.target_position = target_position
         self.heads = nn.ModuleDict()
@@ -184,7 +221,7 @@ class UniQuery4R(nn.Module):
                 self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=dim))
         self.refiner = None
         if refiner:
-            self.refiner = DECODERS.build(_with_defaults(DECODERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
+            self.refiner = REFINERS.build(_with_defaults(REFINERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
             if getattr(self.refiner, "corr_head", None) not in self.heads:
                 raise ValueError(f"model.refiner reads the correspondence of head '{getattr(self.refiner, 'corr_head', None)}', "
                                  f"which this model does not have (heads: {list(self.heads)})")

@@ -1,8 +1,16 @@
-"""One flat registry per extension point, plus plugin discovery.
+"""One flat registry per extension point (one per role), plus plugin discovery.
 
 A component registers by name with a decorator and is built from a config node
 ``{name: <registered name>, **kwargs}``. Typos fail early: an unknown name lists the
-registered names and the closest match, an unknown kwarg lists the accepted arguments.
+registered names and the closest match, an unknown kwarg lists the accepted arguments, and
+a name registered in another role ("'pixel_shuffle_pyramid' is a pyramid, not a fusion")
+says so. A renamed component keeps its old name as an alias (``register(..., aliases=[...])``
+or ``REG.alias(old, new)``), so configs and checkpoints that store the old name still build;
+building by an alias emits a DeprecationWarning naming the new name.
+
+The decoder side has one registry per role: ``PYRAMIDS`` (backbone tokens -> feature
+levels), ``FUSIONS`` (sampled levels -> q_s), ``DECODERS`` (q_s x M_t -> q_c), ``POSITIONS``
+(uv -> embedding) and ``REFINERS`` (q_c -> refined q_c).
 """
 from __future__ import annotations
 
@@ -10,6 +18,7 @@ import difflib
 import fnmatch
 import importlib
 import inspect
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
@@ -17,7 +26,11 @@ __all__ = [
     "Registry",
     "RegistryEntry",
     "BACKBONES",
+    "PYRAMIDS",
+    "FUSIONS",
     "DECODERS",
+    "POSITIONS",
+    "REFINERS",
     "HEADS",
     "FLOW_PARAMS",
     "LOSSES",
@@ -45,6 +58,8 @@ class Registry:
     def __init__(self, kind: str) -> None:
         self.kind = kind
         self._entries: dict[str, RegistryEntry] = {}
+        self._aliases: dict[str, str] = {}  # old name -> current name
+        _ROLES.append(self)
 
     # -- registration -------------------------------------------------------------
     def register(
@@ -53,11 +68,12 @@ class Registry:
         *,
         test_config: Mapping[str, Any] | None = None,
         override: bool = False,
+        aliases: Iterable[str] = (),
     ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
         """Decorator: register a class or factory under ``name`` (default: its __name__).
 
         ``test_config`` holds the kwargs of the smallest instance that the generic
-        conformance tests build and run.
+        conformance tests build and run; ``aliases`` are former names that keep building it.
         """
 
         def deco(obj: Callable[..., Any]) -> Callable[..., Any]:
@@ -66,13 +82,40 @@ class Registry:
                 raise KeyError(f"{self.kind} '{key}' is already registered (by {self._entries[key].obj!r})")
             doc = (inspect.getdoc(obj) or "").strip().splitlines()
             self._entries[key] = RegistryEntry(key, obj, dict(test_config or {}), doc[0] if doc else "")
+            for old in aliases:
+                self.alias(old, key)
             return obj
 
         return deco
 
+    def alias(self, old: str, new: str) -> None:
+        """Keep the former name ``old`` building the component now registered as ``new``."""
+        if old in self._entries:
+            raise KeyError(f"{self.kind} alias '{old}' would hide the registered {self.kind} '{old}'")
+        if old in self._aliases and self._aliases[old] != new:
+            raise KeyError(f"{self.kind} alias '{old}' already points to '{self._aliases[old]}'")
+        self._aliases[old] = new
+
+    def aliases(self) -> dict[str, str]:
+        """A copy of the alias table: former name -> current name."""
+        return dict(self._aliases)
+
+    def resolve(self, name: str) -> str:
+        """The current registered name for ``name`` (itself, or the target of an alias, with a DeprecationWarning)."""
+        seen = []
+        while name in self._aliases and name not in self._entries:
+            seen.append(name)
+            name = self._aliases[name]
+            if name in seen:
+                raise KeyError(f"{self.kind} alias cycle: {' -> '.join(seen + [name])}")
+        if seen:
+            warnings.warn(f"{self.kind} '{seen[0]}' was renamed to '{name}'; the old name still builds but may "
+                          f"be removed, update the config", DeprecationWarning, stacklevel=3)
+        return name
+
     # -- lookup -------------------------------------------------------------------
     def __contains__(self, name: str) -> bool:
-        return name in self._entries
+        return name in self._entries or name in self._aliases
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -85,8 +128,12 @@ class Registry:
         return sorted(n for n in self._entries if fnmatch.fnmatch(n, pattern))
 
     def entry(self, name: str) -> RegistryEntry:
-        """The entry for ``name``; unknown names raise KeyError with the closest match."""
+        """The entry for ``name`` (aliases resolved); unknown names raise KeyError naming the role or the closest match."""
+        name = self.resolve(name)
         if name not in self._entries:
+            for other in _ROLES:
+                if other is not self and name in other._entries:
+                    raise KeyError(f"'{name}' is a {other.kind}, not a {self.kind}; registered {self.kind} names: {self.list()}")
             close = difflib.get_close_matches(str(name), list(self._entries), n=1, cutoff=0.0)
             hint = f" Did you mean '{close[0]}'?" if close else ""
             raise KeyError(
@@ -95,12 +142,13 @@ class Registry:
         return self._entries[name]
 
     def get(self, name: str) -> Callable[..., Any]:
-        """The constructor registered as ``name``."""
+        """The constructor registered as ``name`` (or a former name of it)."""
         return self.entry(name).obj
 
     def test_config(self, name: str) -> dict[str, Any]:
         """A copy of the smallest test config of ``name`` (including ``name``)."""
-        return {"name": name, **self.entry(name).test_config}
+        entry = self.entry(name)
+        return {"name": entry.name, **entry.test_config}
 
     def accepted_kwargs(self, name: str) -> list[str] | None:
         """Keyword arguments the constructor accepts; None when it takes ``**kwargs``."""
@@ -139,11 +187,10 @@ class Registry:
         if not isinstance(cfg, dict) or "name" not in cfg:
             raise KeyError(f"A {self.kind} config needs a 'name' key, got {cfg!r}")
         cfg = dict(cfg)
-        name = cfg.pop("name")
+        entry = self.entry(cfg.pop("name"))
         kwargs = {**extra, **cfg}
-        self.entry(name)
-        self.check_kwargs(name, kwargs)
-        return self.get(name)(**kwargs)
+        self.check_kwargs(entry.name, kwargs)
+        return entry.obj(**kwargs)
 
     def __repr__(self) -> str:
         return f"Registry({self.kind!r}, {self.list()})"
@@ -161,8 +208,14 @@ def _to_plain(cfg: Any) -> Any:
     return cfg
 
 
+_ROLES: list[Registry] = []  # every registry, so a name used in the wrong role can say where it belongs
+
 BACKBONES = Registry("backbone")
-DECODERS = Registry("decoder")
+PYRAMIDS = Registry("pyramid")
+FUSIONS = Registry("fusion")
+DECODERS = Registry("decoder")  # the query decoder role (q_s x M_t -> q_c); the name is kept for plugins
+POSITIONS = Registry("position embedding")
+REFINERS = Registry("refiner")
 HEADS = Registry("head")
 FLOW_PARAMS = Registry("flow_param")
 LOSSES = Registry("loss")
@@ -171,7 +224,11 @@ METRICS = Registry("metric")
 
 ALL_REGISTRIES: dict[str, Registry] = {
     "backbones": BACKBONES,
+    "pyramids": PYRAMIDS,
+    "fusions": FUSIONS,
     "decoders": DECODERS,
+    "positions": POSITIONS,
+    "refiners": REFINERS,
     "heads": HEADS,
     "flow_params": FLOW_PARAMS,
     "losses": LOSSES,

@@ -72,6 +72,9 @@ class CrossAttentionDecoder(nn.Module):
     attended and the cost does not grow with the clip length.
     """
 
+    # the model passes ``tile_size`` only to decoders that declare it (results never depend on it)
+    supports_tiling = True
+
     def __init__(self, dim: int = 256, num_blocks: int = 4, num_heads: int = 8, mlp_ratio: float = 4.0) -> None:
         super().__init__()
         if num_blocks < 0:

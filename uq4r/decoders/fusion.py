@@ -5,7 +5,7 @@ import torch
 from torch import Tensor, nn
 
 from uq4r.decoders.ffn import FFN
-from uq4r.registry import DECODERS
+from uq4r.registry import FUSIONS
 
 __all__ = ["GatedFusion", "SingleScaleFusion", "ConcatMLPFusion"]
 
@@ -24,7 +24,7 @@ def _example(in_dims, batch_size: int) -> tuple[list[Tensor]]:
     return ([torch.randn(batch_size, 5, c) for c in in_dims],)
 
 
-@DECODERS.register("gated", test_config=_TEST)
+@FUSIONS.register("gated", test_config=_TEST)
 class GatedFusion(nn.Module):
     """The paper's gated fusion, finest -> deepest.
 
@@ -62,7 +62,7 @@ class GatedFusion(nn.Module):
         return self.out(h)
 
 
-@DECODERS.register("single_scale", test_config=_TEST)
+@FUSIONS.register("single_scale", test_config=_TEST)
 class SingleScaleFusion(nn.Module):
     """The "w/o multi-scale" ablation: q_s from one pyramid level (default the deepest), LN + FFN."""
 
@@ -83,7 +83,7 @@ class SingleScaleFusion(nn.Module):
         return self.ffn(self.norm(feats[self.level]))
 
 
-@DECODERS.register("concat_mlp", test_config=_TEST)
+@FUSIONS.register("concat_mlp", test_config=_TEST)
 class ConcatMLPFusion(nn.Module):
     """Alternative fusion: concatenate every level, LN, two-layer MLP to ``dim``."""
 

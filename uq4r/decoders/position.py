@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from uq4r.registry import DECODERS
+from uq4r.registry import POSITIONS
 
 __all__ = ["FourierPosition", "token_centres"]
 
@@ -25,7 +25,7 @@ def token_centres(h: int, w: int, device=None, dtype=torch.float32) -> Tensor:
     return torch.stack([gx, gy], dim=-1).reshape(-1, 2)
 
 
-@DECODERS.register("fourier_position", test_config={"dim": 16, "num_freqs": 4})
+@POSITIONS.register("fourier", test_config={"dim": 16, "num_freqs": 4}, aliases=["fourier_position"])
 class FourierPosition(nn.Module):
     """uv (..., 2) in [-1, 1] -> learned projection of sin/cos Fourier features (..., dim)."""
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from uq4r.registry import DECODERS
+from uq4r.registry import PYRAMIDS
 
 __all__ = ["PixelShufflePyramid"]
 
 
-@DECODERS.register(
+@PYRAMIDS.register(
     "pixel_shuffle_pyramid",
     test_config={"in_dims": (16, 16, 16, 16), "dim": 16, "factors": (2, 1, 1, 1)},
 )
@@ -26,7 +26,10 @@ class PixelShufflePyramid(nn.Module):
     def __init__(self, in_dims: tuple[int, ...] | list[int], dim: int = 256, factors: tuple[int, ...] | list[int] = (4, 2, 1, 1)) -> None:
         super().__init__()
         if len(in_dims) != len(factors):
-            raise ValueError(f"in_dims ({len(in_dims)}) and factors ({len(factors)}) must have one entry per stage")
+            # in_dims has one entry per feature level the backbone returns (its out_layers)
+            raise ValueError(f"pixel_shuffle_pyramid has {len(factors)} factors {tuple(factors)} but the backbone returns "
+                             f"{len(in_dims)} feature levels (widths {tuple(in_dims)}); give one factor per level "
+                             f"(model.pyramid.factors) or change the backbone's out_layers")
         self.factors = tuple(int(f) for f in factors)
         self.dim = dim
         self.out_dims = (dim,) * len(self.factors)

@@ -17,12 +17,12 @@ import torch
 from torch import Tensor, nn
 
 from uq4r.decoders.sampling import sample_views
-from uq4r.registry import DECODERS
+from uq4r.registry import REFINERS
 
 __all__ = ["LocalCorrelationRefiner"]
 
 
-@DECODERS.register("local_correlation", test_config={"dim": 16, "level_dims": (16, 16, 16, 16)})
+@REFINERS.register("local_correlation", test_config={"dim": 16, "level_dims": (16, 16, 16, 16)})
 class LocalCorrelationRefiner(nn.Module):
     """q_c (B, Q, D) + pyramid + (uv, s, t, u_t) -> refined q_c (B, Q, D)."""
 

@@ -5,6 +5,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from uq4r.contracts import ContractError, FlowParam, QueryHead, Shape
 from uq4r.heads.mlp import mlp2
 from uq4r.registry import FLOW_PARAMS, HEADS
 
@@ -12,7 +13,7 @@ __all__ = ["DirMagFlow", "CartesianFlow", "FlowHead"]
 
 
 @FLOW_PARAMS.register("dir_mag", test_config={})
-class DirMagFlow(nn.Module):
+class DirMagFlow(FlowParam):
     """Direction-magnitude flow: m = softplus(m~), v = v~ / sqrt(|v~|^2 + eps^2), dP = m v (paper eq. flow_param)."""
 
     num_channels = 4
@@ -37,7 +38,7 @@ class DirMagFlow(nn.Module):
 
 
 @FLOW_PARAMS.register("cartesian", test_config={})
-class CartesianFlow(nn.Module):
+class CartesianFlow(FlowParam):
     """Cartesian ablation: dP = raw (3 channels); direction and magnitude derived for the losses."""
 
     num_channels = 3
@@ -59,18 +60,28 @@ class CartesianFlow(nn.Module):
 
 
 @HEADS.register("flow", test_config={"dim": 16, "param": {"name": "dir_mag"}})
-class FlowHead(nn.Module):
+class FlowHead(QueryHead):
     """Scene flow from q_c through a registered parameterization -> {flow, flow_dir, flow_mag, flow_raw}."""
 
     def __init__(self, dim: int, param: dict | str = "dir_mag", hidden: int = 64) -> None:
         super().__init__()
         self.dim = dim
         self.param = FLOW_PARAMS.build(param)
+        channels = getattr(self.param, "num_channels", None)
+        if not isinstance(channels, int) or channels < 1:
+            raise ContractError(f"flow parameterization {type(self.param).__name__} must declare num_channels "
+                                f"(an int >= 1, the raw channels it reads; subclass uq4r.contracts.FlowParam), got {channels!r}")
         self.mlp = mlp2(dim, hidden, self.param.num_channels)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor]:
         """Random query features (batch_size, 5, dim)."""
         return (torch.randn(batch_size, 5, self.dim),)
+
+    def provides(self) -> dict[str, Shape]:
+        """The parameterization's keys over (B, Q) (flow, flow_dir, flow_mag, ...) and flow_raw (B, Q, C)."""
+        spec = self.param.provides() if hasattr(self.param, "provides") else {}
+        out = {k: ("B", "Q", *(s[1:] if s and s[0] == "..." else s)) for k, s in spec.items()}
+        return {**out, "flow_raw": ("B", "Q", self.param.num_channels)}
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """x (B, Q, dim) -> flow (B, Q, 3) in the view-0 frame, flow_dir, flow_mag (B, Q), flow_raw."""

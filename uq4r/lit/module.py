@@ -48,7 +48,7 @@ class UQ4RModule(pl.LightningModule):
         from uq4r.losses.base import TotalLoss
 
         loss_cfg = OmegaConf.to_container(cfg.loss, resolve=True) if "loss" in cfg else {}
-        self.loss = TotalLoss(**loss_cfg)
+        self.loss = TotalLoss(**loss_cfg).prepare(self.model)  # heads must provide what the terms read
         self.uniform_queries = int(cfg.train.get("uniform_depth_queries", 0) or 0) if "train" in cfg else 0
         if self.uniform_queries < 0:
             raise ValueError(f"train.uniform_depth_queries must be >= 0, got {self.uniform_queries}")

@@ -2,8 +2,14 @@
 
 A term is a registered ``nn.Module`` (``LOSSES``) built from ``{name, weight, overrides, ...}``.
 ``forward(out, enc, batch)`` returns a :class:`LossValue` with one loss per clip; the
-weighting (default weight, per-dataset overrides, the outer multipliers of the paper's
-table) is applied only by :class:`TotalLoss`, so every term logs its unweighted value.
+weighting (weight, per-dataset overrides, the outer multipliers of the paper's table) is
+applied only by :class:`TotalLoss`, so every term logs its unweighted value. The paper's
+weights live in ``configs/base.yaml`` only; a term built without ``weight`` weighs 1.
+
+A term declares what it reads: ``requirements()`` lists the model outputs
+(:class:`uq4r.contracts.Requirement`, each naming the head that provides it) and
+``requires_batch`` the batch keys; ``TotalLoss.prepare(model)`` checks the outputs against
+the model's heads before training.
 
 Batch reduction (a choice; the paper trains with one clip per GPU): the total of a term is
 ``sum_b w_b * L_b * available_b / B``. With per-GPU batch 1 and DDP gradient averaging this
@@ -27,14 +33,13 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
+from uq4r.contracts import Requirement, check_composition
 from uq4r.registry import LOSSES, _to_plain
 
 __all__ = [
     "LossValue",
     "LossTerm",
     "TotalLoss",
-    "PAPER_LOSS_TERMS",
-    "PAPER_LOSS_OUTER",
     "normalize_dataset_name",
     "masked_mean",
     "require",
@@ -43,31 +48,6 @@ __all__ = [
     "discard_outliers",
     "image_size",
 ]
-
-# Supplementary table "Loss weights used to train the final model" (weights and overrides).
-PAPER_LOSS_TERMS: dict[str, dict[str, Any]] = {
-    "depth": {
-        "name": "depth",
-        "weight": 1.0,
-        "overrides": {"dl3dv": 0.0, "waymo": 0.0, "vkitti2": 0.0, "stereo4d": 0.0},
-    },
-    "point": {
-        "name": "point",
-        "weight": 10.0,
-        "overrides": {"dl3dv": 0.1, "waymo": 0.0, "vkitti2": 0.0, "stereo4d": 0.1},
-    },
-    "flow_displacement": {
-        "name": "flow_displacement",
-        "weight": 50.0,
-        "overrides": {"waymo": 30.0, "vkitti2": 30.0, "stereo4d": 30.0},
-    },
-    "flow_direction": {"name": "flow_direction", "weight": 1.0, "overrides": None},
-    "correspondence": {"name": "correspondence", "weight": 5.0, "overrides": {"pointodyssey": 0.0}},
-    "camera": {"name": "camera", "weight": 1.0, "overrides": None},
-}
-# Outer multipliers of the same table (depth/motion 1, camera 10).
-PAPER_LOSS_OUTER: dict[str, float] = {"camera": 10.0}
-
 
 def normalize_dataset_name(name: str) -> str:
     """Canonical dataset key: lower case without spaces, '-' or '_'."""
@@ -183,14 +163,15 @@ class LossTerm(nn.Module, metaclass=abc.ABCMeta):
     """Base of every registered loss term: weight, per-dataset overrides, autocast-free float32 forward.
 
     Subclasses implement ``compute(out, enc, batch) -> LossValue``; ``forward`` runs it with
-    autocast disabled.
+    autocast disabled. They declare the model outputs they read (``requirements()``) and the
+    batch keys (``requires_batch``); the conformance tests hold them to both.
     """
 
-    default_weight: float = 1.0
+    requires_batch: tuple[str, ...] = ()
 
     def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None, queries: str = "sampled") -> None:
         super().__init__()
-        self.weight = float(self.default_weight if weight is None else weight)
+        self.weight = float(1.0 if weight is None else weight)
         if not isinstance(queries, str) or not queries:
             raise ValueError(f"queries must name a query set ('sampled' or e.g. 'uniform'), got {queries!r}")
         # which query set the term reads: the dataset's sampled queries, or an extra set the
@@ -205,6 +186,10 @@ class LossTerm(nn.Module, metaclass=abc.ABCMeta):
         """Per-sample weights (B,): the override of each sample's dataset, else ``weight``."""
         w = [self.overrides.get(normalize_dataset_name(d), self.weight) for d in datasets]
         return torch.tensor(w, dtype=torch.float32, device=device)
+
+    def requirements(self) -> list[Requirement]:
+        """The model outputs this term reads, each with the head that provides it (default: none)."""
+        return []
 
     @abc.abstractmethod
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
@@ -258,10 +243,14 @@ class TotalLoss(nn.Module):
             self.terms[key] = term
         self.outer = {k: float(outer.get(k, 1.0)) for k in self.terms}
 
-    @classmethod
-    def paper(cls) -> "TotalLoss":
-        """The paper's final-model objective (PAPER_LOSS_TERMS with PAPER_LOSS_OUTER)."""
-        return cls(copy.deepcopy(PAPER_LOSS_TERMS), dict(PAPER_LOSS_OUTER))
+    def prepare(self, model: nn.Module) -> "TotalLoss":
+        """Check before training that ``model``'s heads provide every output the terms read; returns self.
+
+        Raises :class:`uq4r.contracts.ContractError` naming the term, the missing key and the
+        head (with its config) that would provide it.
+        """
+        check_composition(model, self)
+        return self
 
     def query_sets(self) -> set[str]:
         """Names of the query sets the terms read besides ``sampled``."""

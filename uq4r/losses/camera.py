@@ -23,6 +23,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
+from uq4r.contracts import Requirement
 from uq4r.geometry import extrinsics_intrinsics_to_encoding, quaternion_xyzw_to_matrix
 from uq4r.losses.base import LossTerm, LossValue, image_size, masked_mean, require
 from uq4r.registry import LOSSES
@@ -91,9 +92,9 @@ def camera_step_loss(
 
 @LOSSES.register("camera", test_config={})
 class CameraLoss(LossTerm):
-    """L_pi: pi^3-style relative-pose L1 on translation / quaternion / FoV over refinement steps (weight 1, outer 10)."""
+    """L_pi: pi^3-style relative-pose L1 on translation / quaternion / FoV over refinement steps."""
 
-    default_weight = 1.0
+    requires_batch = ("extrinsics", "intrinsics")
 
     def __init__(
         self,
@@ -107,6 +108,10 @@ class CameraLoss(LossTerm):
         super().__init__(weight, overrides)
         self.part_weights = (float(translation_weight), float(rotation_weight), float(fov_weight))
         self.step_gamma = float(step_gamma)
+
+    def requirements(self) -> list[Requirement]:
+        """enc.cameras: one (B, T, 9) encoding per refinement step, from model.camera_head."""
+        return [Requirement("cameras", ("B", "T", 9), "camera_head", "{name: camera}", source="camera")]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """enc.cameras: n x (B, T, 9); batch extrinsics (B, T, 4, 4) w2c, intrinsics (B, T, 3, 3) -> LossValue."""

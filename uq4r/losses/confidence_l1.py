@@ -20,6 +20,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
+from uq4r.contracts import Requirement
 from uq4r.geometry import normalized_to_pixel
 from uq4r.losses.base import (
     LossTerm,
@@ -32,7 +33,12 @@ from uq4r.losses.base import (
 )
 from uq4r.registry import LOSSES
 
-__all__ = ["DepthLoss", "PointLoss", "gather_source_depth", "confidence_l1"]
+__all__ = ["DepthLoss", "PointLoss", "gather_source_depth", "confidence_l1", "DEPTH_HEAD", "POINT_HEADS"]
+
+# the head configs (base.yaml's) that provide what these terms read; named in composition errors
+DEPTH_HEAD = "{name: depth, input: qs}"
+POINT_HEADS = {"point": "{name: mlp, out_channels: 3, activation: inv_log}",
+               "point_conf": "{name: mlp, out_channels: 1, activation: expp1}"}
 
 
 def gather_source_depth(depth: Tensor, depth_valid: Tensor, uv: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
@@ -121,19 +127,23 @@ class _ConfidenceL1(LossTerm):
 
 @LOSSES.register("depth", test_config={})
 class DepthLoss(_ConfidenceL1):
-    """Source depth L_d: confidence-weighted relative L1 against the depth map of view s (weight 1)."""
+    """Source depth L_d: confidence-weighted relative L1 against the depth map of view s."""
 
-    default_weight = 1.0
+    requires_batch = ("query_uv", "query_s", "depth", "depth_valid")
+
+    def requirements(self) -> list[Requirement]:
+        """out.depth (B, Q) and out.depth_conf (B, Q) (its raw logit depth_conf_raw when present)."""
+        return [Requirement("depth", ("B", "Q"), "depth", DEPTH_HEAD), Requirement("depth_conf", ("B", "Q"), "depth", DEPTH_HEAD)]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
-        """out.depth (B, Q), raw depth_conf_logit (B, Q); batch depth (B, T, H, W) -> LossValue."""
+        """out.depth (B, Q), raw depth_conf_raw (B, Q); batch depth (B, T, H, W) -> LossValue."""
         uv = require(batch, "query_uv", (None, None, 2))
         B, Q = uv.shape[:2]
         s = require(batch, "query_s", (B, Q), torch.long)
         depth = require(batch, "depth", (B, None, None, None))
         depth_valid = require(batch, "depth_valid", tuple(depth.shape), torch.bool)
         pred = require_output(getattr(out, "depth", None), "depth", (B, Q))
-        logit = _logit(out, "depth_conf", "depth_conf_logit", (B, Q))
+        logit = _logit(out, "depth_conf", "depth_conf_raw", (B, Q))
         gt, valid = gather_source_depth(depth, depth_valid, uv, s)
         residual = (pred - gt).abs() / (gt.abs() + self.eps)
         return self._reduce(residual, logit, valid)
@@ -141,9 +151,14 @@ class DepthLoss(_ConfidenceL1):
 
 @LOSSES.register("point", test_config={})
 class PointLoss(_ConfidenceL1):
-    """Target-time 3D point L_P: confidence-weighted L1 relative to |P*_z| (weight 10)."""
+    """Target-time 3D point L_P: confidence-weighted L1 relative to |P*_z|."""
 
-    default_weight = 10.0
+    requires_batch = ("query_uv", "target_point", "query_valid")
+
+    def requirements(self) -> list[Requirement]:
+        """out.point (B, Q, 3) and out.point_conf (B, Q) (its raw logit point_conf_raw when present)."""
+        return [Requirement("point", ("B", "Q", 3), "point", POINT_HEADS["point"]),
+                Requirement("point_conf", ("B", "Q"), "point_conf", POINT_HEADS["point_conf"])]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.point (B, Q, 3), raw point_conf_raw (B, Q); batch target_point (B, Q, 3) -> LossValue."""

@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from uq4r.contracts import Requirement
 from uq4r.losses.base import LossTerm, LossValue, image_size, masked_mean, require, require_output
 from uq4r.registry import LOSSES
 
@@ -40,9 +41,9 @@ def robust_kernel(sq_error: Tensor, alpha: float = 0.5, scale: float = 1e-4) -> 
 
 @LOSSES.register("correspondence", test_config={})
 class CorrespondenceLoss(LossTerm):
-    """L_f: robust matching error (occluded x0.2) + 0.01 x (visibility BCE + one-pixel BCE) (weight 5)."""
+    """L_f: robust matching error (occluded x0.2) + 0.01 x (visibility BCE + one-pixel BCE)."""
 
-    default_weight = 5.0
+    requires_batch = ("target_uv", "target_visible", "query_valid")
 
     def __init__(
         self,
@@ -68,6 +69,11 @@ class CorrespondenceLoss(LossTerm):
         self.precision = precision
         self.conf_reg = float(conf_reg)
         self.pixel_threshold = float(pixel_threshold)
+
+    def requirements(self) -> list[Requirement]:
+        """out.corr (B, Q, 2) and out.corr_conf (B, Q, 4) logits."""
+        return [Requirement("corr", ("B", "Q", 2), "corr", "{name: mlp, out_channels: 2, activation: identity}"),
+                Requirement("corr_conf", ("B", "Q", 4), "corr_conf", "{name: mlp, out_channels: 4, activation: identity}")]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.corr (B, Q, 2), corr_conf (B, Q, 4) logits; batch target_uv, target_visible, query_valid -> LossValue."""

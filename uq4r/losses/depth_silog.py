@@ -14,8 +14,9 @@ from typing import Any, Mapping
 
 import torch
 
+from uq4r.contracts import Requirement
 from uq4r.losses.base import LossTerm, LossValue, masked_mean, require, require_output
-from uq4r.losses.confidence_l1 import gather_source_depth
+from uq4r.losses.confidence_l1 import DEPTH_HEAD, gather_source_depth
 from uq4r.registry import LOSSES
 
 __all__ = ["DepthSILogLoss", "DenseDepthSILogLoss", "silog"]
@@ -32,7 +33,7 @@ def silog(g: torch.Tensor, valid: torch.Tensor, lam: float) -> tuple[torch.Tenso
 class DepthSILogLoss(LossTerm):
     """Scale-invariant log loss between predicted source depth (B, Q) and the depth map of view s."""
 
-    default_weight = 1.0
+    requires_batch = ("query_uv", "query_s", "depth", "depth_valid")
 
     def __init__(
         self,
@@ -47,6 +48,10 @@ class DepthSILogLoss(LossTerm):
             raise ValueError(f"lam must lie in [0, 1], got {lam}")
         self.lam = float(lam)
         self.min_depth = float(min_depth)
+
+    def requirements(self) -> list[Requirement]:
+        """out.depth (B, Q)."""
+        return [Requirement("depth", ("B", "Q"), "depth", DEPTH_HEAD)]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.depth (B, Q); batch query_uv/query_s, depth/depth_valid (B, T, H, W) -> LossValue."""
@@ -67,7 +72,7 @@ class DepthSILogLoss(LossTerm):
 class DenseDepthSILogLoss(LossTerm):
     """Scale-invariant log loss on every valid pixel between ``enc.dense["depth"]`` (upsampled) and the depth maps."""
 
-    default_weight = 1.0
+    requires_batch = ("depth", "depth_valid")
 
     def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None, lam: float = 0.5,
                  key: str = "depth", min_depth: float = 1e-6) -> None:
@@ -75,6 +80,10 @@ class DenseDepthSILogLoss(LossTerm):
         if not 0.0 <= lam <= 1.0:
             raise ValueError(f"lam must lie in [0, 1], got {lam}")
         self.lam, self.key, self.min_depth = float(lam), str(key), float(min_depth)
+
+    def requirements(self) -> list[Requirement]:
+        """enc.dense[key] (B, T, h, w) from the dense head of that name."""
+        return [Requirement(self.key, ("B", "T", "h", "w"), self.key, "{name: dense_depth}", source="dense")]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """enc.dense[key] (B, T, h, w); batch depth/depth_valid (B, T, H, W) -> LossValue."""

@@ -25,10 +25,15 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
+from uq4r.contracts import Requirement
 from uq4r.losses.base import LossTerm, LossValue, masked_mean, require, require_output
 from uq4r.registry import LOSSES
 
-__all__ = ["radial_log", "FlowDisplacementLoss", "FlowDirectionLoss", "balance_sets"]
+__all__ = ["radial_log", "FlowDisplacementLoss", "FlowDirectionLoss", "balance_sets", "FLOW_HEAD"]
+
+# the head config that provides flow / flow_dir / flow_mag (any FlowParam does); named in composition errors
+FLOW_HEAD = "{name: flow, param: {name: dir_mag}}"
+_FLOW_BATCH = ("flow", "query_valid", "dynamic")
 
 
 def radial_log(x: Tensor, eps: float = 1e-6) -> Tensor:
@@ -68,9 +73,9 @@ def _flow_sets(batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
 
 @LOSSES.register("flow_displacement", test_config={})
 class FlowDisplacementLoss(LossTerm):
-    """L_Delta: alpha-balanced L1 between radial-log transformed predicted and true scene flow (weight 50)."""
+    """L_Delta: alpha-balanced L1 between radial-log transformed predicted and true scene flow."""
 
-    default_weight = 50.0
+    requires_batch = _FLOW_BATCH
 
     def __init__(
         self,
@@ -86,6 +91,10 @@ class FlowDisplacementLoss(LossTerm):
         self.alpha = float(alpha)
         self.eps = float(eps)
         self.max_residual = float(max_residual)
+
+    def requirements(self) -> list[Requirement]:
+        """out.flow (B, Q, 3)."""
+        return [Requirement("flow", ("B", "Q", 3), "flow", FLOW_HEAD)]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.flow (B, Q, 3); batch flow (B, Q, 3), query_valid, dynamic (B, Q) -> LossValue."""
@@ -106,9 +115,9 @@ class FlowDisplacementLoss(LossTerm):
 
 @LOSSES.register("flow_direction", test_config={})
 class FlowDirectionLoss(LossTerm):
-    """L_dir: cosine direction loss on moving points + lambda_stat x magnitude on static points (weight 1)."""
+    """L_dir: cosine direction loss on moving points + lambda_stat x magnitude on static points."""
 
-    default_weight = 1.0
+    requires_batch = _FLOW_BATCH
 
     def __init__(
         self,
@@ -118,6 +127,10 @@ class FlowDirectionLoss(LossTerm):
     ) -> None:
         super().__init__(weight, overrides)
         self.lambda_stat = float(lambda_stat)
+
+    def requirements(self) -> list[Requirement]:
+        """raw flow_dir (B, Q, 3) and flow_mag (B, Q), which every flow parameterization returns."""
+        return [Requirement("flow_dir", ("B", "Q", 3), "flow", FLOW_HEAD), Requirement("flow_mag", ("B", "Q"), "flow", FLOW_HEAD)]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """raw flow_dir (B, Q, 3), flow_mag (B, Q); batch flow, query_valid, dynamic -> LossValue."""
