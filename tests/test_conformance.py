@@ -1,22 +1,39 @@
-"""Generic conformance over every registry: build from the smallest test config and run it.
+"""Generic conformance over every registry: build from the smallest test config, run it, hold it to its declaration.
 
-Modules (backbones, decoders, heads, flow parameterizations) run forward on their own
-``example_inputs()``, must return finite tensors, and every parameter must get a
-gradient. Datasets return a sample that passes the contract checker; losses are
-checked in tests/test_losses.py on real model outputs, here they only build.
+Modules (backbones, pyramids, fusions, decoders, position embeddings, refiners, heads, flow
+parameterizations) run forward on their own ``example_inputs()``, must return finite
+tensors, and every parameter must get a gradient. Heads return exactly the keys and shapes
+their ``provides()`` declares; flow parameterizations read ``num_channels`` channels and
+return the declared keys. Loss terms read what they declare (model outputs and batch keys)
+and nothing the model may lack. Datasets return a sample that passes the contract checker.
+The out-of-package plugins in tests/plugins/ are imported first, so they are held to the
+same rules, and a model + loss composition is checked before training (``prepare``).
 """
 from __future__ import annotations
 
 import dataclasses
+import sys
+import textwrap
+from pathlib import Path
 
 import pytest
 import torch
 from torch import Tensor, nn
 
 import uq4r
-from uq4r.registry import ALL_REGISTRIES
+from uq4r.contracts import ContractError, DenseHead, FlowParam, QueryHead, Requirement, shape_matches
+from uq4r.registry import ALL_REGISTRIES, FLOW_PARAMS, HEADS, LOSSES
 
-MODULE_REGISTRIES = ("backbones", "decoders", "heads", "flow_params")
+PLUGINS = Path(__file__).resolve().parent / "plugins"
+sys.path.insert(0, str(PLUGINS))
+import uq4r_test_flow_plugin  # noqa: E402,F401  (registers test_plugin_spherical)
+import uq4r_test_plugin  # noqa: E402,F401  (registers test_plugin_motion_energy)
+
+MODULE_REGISTRIES = ("backbones", "pyramids", "fusions", "decoders", "positions", "refiners", "heads", "flow_params")
+# heads whose contract is not a provides() dict: the camera head returns one (B, T, 9) encoding per step
+UNDECLARED_HEADS = {"camera": "returns a list of per-step camera encodings, read as enc.cameras"}
+SMALL_QUICKSTART = {"dim": 16, "backbone.stem_dims": [8, 8, 16], "backbone.embed_dim": 16, "backbone.depth": 2,
+                    "backbone.num_heads": 2, "decoder.num_blocks": 1, "decoder.num_heads": 2}
 
 
 def _tensors(x) -> list[Tensor]:
@@ -56,6 +73,95 @@ def test_module_forward_backward(kind, name):
     assert not missing, f"{kind} '{name}': parameters without gradient: {missing}"
 
 
+@pytest.mark.parametrize("name", HEADS.list())
+def test_head_returns_what_it_declares(name):
+    head = HEADS.build(HEADS.test_config(name))
+    if name in UNDECLARED_HEADS:
+        assert not isinstance(head, (QueryHead, DenseHead)), f"'{name}' declares outputs now: check it here"
+        return
+    assert isinstance(head, (QueryHead, DenseHead)), f"head '{name}' must subclass contracts.QueryHead or DenseHead"
+    inputs = head.example_inputs()
+    out = head(*inputs)
+    declared = head.provides()
+    assert isinstance(out, dict) and set(out) == set(declared), f"head '{name}' returns {sorted(out)}, declares {sorted(declared)}"
+    sizes: dict[str, int] = {}
+    if isinstance(head, QueryHead):
+        sizes.update(B=inputs[0].shape[0], Q=inputs[0].shape[1])  # query features (B, Q, dim)
+    else:
+        sizes.update(B=inputs[0][0].shape[0], T=inputs[0][0].shape[2])  # pyramid levels (B, D, T, h, w)
+    for key, shape in declared.items():
+        assert shape_matches(shape, out[key].shape, sizes), f"head '{name}': '{key}' is {tuple(out[key].shape)}, declared {shape}"
+
+
+@pytest.mark.parametrize("name", FLOW_PARAMS.list())
+def test_flow_param_meets_its_declaration(name):
+    param = FLOW_PARAMS.build(FLOW_PARAMS.test_config(name))
+    assert isinstance(param, FlowParam), f"flow_param '{name}' must subclass contracts.FlowParam"
+    (raw,) = param.example_inputs()
+    assert raw.shape[-1] == param.num_channels >= 1
+    out = param(raw)
+    assert set(out) == set(param.provides()) >= {"flow", "flow_dir", "flow_mag"}
+    for key, shape in param.provides().items():
+        assert shape_matches(shape, out[key].shape), f"flow_param '{name}': '{key}' {tuple(out[key].shape)} vs {shape}"
+    assert (out["flow_mag"] >= 0).all() and (out["flow_dir"].norm(dim=-1) <= 1 + 1e-5).all()
+    # the flow head sizes its MLP from num_channels and passes every declared key through
+    head = HEADS.build({"name": "flow", "dim": 8, "param": {"name": name}})
+    got = head(torch.randn(2, 5, 8))
+    assert set(got) == set(head.provides()) and got["flow_raw"].shape == (2, 5, param.num_channels)
+
+
+@pytest.fixture(scope="module")
+def composed():
+    """A small model with every kind of head (query, dense, camera), a real batch and its outputs."""
+    from uq4r.data.collate import collate_samples
+
+    torch.manual_seed(0)
+    model = uq4r.create_model("quickstart", **SMALL_QUICKSTART)
+    ds = ALL_REGISTRIES["datasets"].build(ALL_REGISTRIES["datasets"].test_config("synthetic"))
+    batch = collate_samples([ds[0]])
+    enc = model.encode(batch["images"])
+    out = model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
+    return model, batch, enc, out
+
+
+def _without(out, keys):
+    """A copy of a QueryOutput with ``keys`` removed (standard fields set to None)."""
+    flat = {k: v for k, v in out.items() if k not in keys}
+    return type(out).from_dict(flat)
+
+
+@pytest.mark.parametrize("name", LOSSES.list())
+def test_loss_term_reads_what_it_declares(name, composed):
+    model, batch, enc, out = composed
+    term = LOSSES.build(LOSSES.test_config(name))
+    reqs = term.requirements()
+    assert all(isinstance(r, Requirement) for r in reqs) and reqs, f"loss '{name}' declares no requirements"
+    value = term(out, enc, batch)
+    assert value.per_sample.shape == (1,) and torch.isfinite(value.per_sample).all()
+    for req in reqs:  # each declared output is really read: without it the term fails naming it
+        if req.source == "camera":
+            bad_enc, bad_out = dataclasses.replace(enc, cameras=[]), out
+        elif req.source == "dense":
+            bad_enc, bad_out = dataclasses.replace(enc, dense={}), out
+        else:
+            bad_enc, bad_out = enc, _without(out, {req.key, f"{req.key}_raw"})
+        with pytest.raises(KeyError, match=req.key):
+            term(bad_out, bad_enc, batch)
+    for key in term.requires_batch:  # and so is each declared batch key
+        with pytest.raises(KeyError, match=key):
+            term(out, enc, {k: v for k, v in batch.items() if k != key})
+
+
+def test_every_shipped_loss_requirement_is_met_by_the_shipped_model(composed):
+    """quickstart's model + loss compose: prepare() passes, and every term declares at least one output."""
+    model = composed[0]
+    from uq4r.config import load_config
+    from uq4r.losses.base import TotalLoss
+
+    loss = TotalLoss(**dict(load_config("quickstart").loss))
+    assert loss.prepare(model) is loss
+
+
 @pytest.mark.parametrize("kind,name", _cases(["datasets"]))
 def test_dataset_sample_contract(kind, name):
     from uq4r.data.sample import validate_sample
@@ -84,3 +190,91 @@ def test_full_model_every_parameter_gets_gradient():
     loss.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, missing
+
+
+# -- composition checks before training ------------------------------------------------------------
+def _module(*overrides):
+    from test_lit_train import _cfg
+
+    from uq4r.lit.module import UQ4RModule
+
+    return UQ4RModule(_cfg(*overrides))
+
+
+def test_missing_head_fails_before_training_naming_the_head():
+    with pytest.raises(ContractError) as err:
+        _module("model.heads.flow=null")
+    msg = str(err.value)
+    assert "loss term 'flow_displacement' needs out.flow" in msg and "head 'flow'" in msg
+    assert "model.heads.flow={name: flow" in msg and "loss.terms.flow_displacement=null" in msg
+    with pytest.raises(ContractError, match=r"raw\['flow_dir'\].*head 'flow'"):
+        _module("model.heads.flow=null", "loss.terms.flow_displacement=null")
+    with pytest.raises(ContractError, match="enc.cameras.*camera_head"):
+        _module("model.camera_head=null")
+    _module("model.heads.flow=null", "loss.terms.flow_displacement=null", "loss.terms.flow_direction=null")  # consistent
+
+
+def test_wrong_output_shape_fails_before_training():
+    with pytest.raises(ContractError, match=r"corr_conf.*\(B, Q, 4\).*'corr_conf' provides \(B, Q, 2\)"):
+        _module("model.heads.corr_conf.out_channels=2")
+
+
+def test_uniform_term_needs_a_source_head():
+    """The uniform query set decodes only q_s heads: a depth head on q_c cannot serve it."""
+    with pytest.raises(ContractError, match="uniform query set"):
+        _module("train.uniform_depth_queries=16", "loss.terms.depth_uniform={name: depth_silog, queries: uniform}",
+                "model.heads.depth.input=qc")
+
+
+def test_undeclared_plugin_head_warns_instead_of_failing():
+    """A head without provides() (older plugins) may provide anything: a missing key only warns."""
+    from uq4r.losses.base import TotalLoss
+
+    model = uq4r.create_model("uq4r_tiny", **{"decoder.num_blocks": 1, "heads.flow": None})
+    model.heads["legacy"] = nn.Identity()
+    model.head_inputs["legacy"] = "qc"
+    with pytest.warns(UserWarning, match="legacy"):
+        TotalLoss({"flow_displacement": {}}).prepare(model)
+
+
+# -- out-of-package plugins: one file + one YAML line each ------------------------------------------
+def test_plugin_head_and_flow_param_train_and_query(tmp_path, monkeypatch):
+    from uq4r.config import load_config
+    from uq4r.lit.module import UQ4RModule
+
+    from test_lit_train import TINY
+
+    monkeypatch.syspath_prepend(str(PLUGINS))
+    cfg_path = tmp_path / "plugins.yaml"
+    cfg_path.write_text(textwrap.dedent(
+        """
+        _base_: uq4r_tiny
+        imports: [uq4r_test_plugin, uq4r_test_flow_plugin]
+        model:
+          heads:
+            energy: {name: test_plugin_motion_energy}
+            flow: {name: flow, param: {name: test_plugin_spherical}}
+        """))
+    cfg = load_config(cfg_path, TINY)
+    module = UQ4RModule(cfg)  # prepare(): the plugin flow param provides flow_dir / flow_mag for the flow losses
+    from uq4r.data.collate import collate_samples
+
+    ds = ALL_REGISTRIES["datasets"].build({"name": "synthetic", "num_clips": 1, "num_views": 2, "height": 56,
+                                           "width": 56, "num_queries": 32})
+    batch = collate_samples([ds[0]])
+    opt = torch.optim.SGD(module.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(2):  # two training steps through the plugin flow parameterization
+        opt.zero_grad()
+        total, logs = module.compute_loss(batch)
+        total.backward()
+        assert all(p.grad is not None for p in module.model.heads["flow"].parameters())
+        opt.step()
+        losses.append(total.item())
+    assert all(torch.isfinite(torch.tensor(losses))) and "loss/flow_direction" in logs
+    module.model.eval()
+    with torch.no_grad():
+        enc = module.model.encode(batch["images"])
+        out = module.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
+    assert out.raw["motion_energy"].shape == batch["query_s"].shape and (out.raw["motion_energy"] >= 0).all()
+    torch.testing.assert_close(out.raw["flow_dir"].norm(dim=-1), torch.ones_like(out.raw["flow_mag"]))

@@ -147,3 +147,21 @@ def test_refiner_in_the_model_needs_a_corr_head():
     assert out.flow.shape == (1, 4, 3)
     with pytest.raises(ValueError, match="corr"):
         uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"}, **{"heads.corr": None, "heads.corr_conf": None})
+
+
+def test_pyramid_factors_must_match_the_backbone_levels():
+    import uq4r
+
+    with pytest.raises(ValueError, match=r"3 factors \(4, 2, 1\) but the backbone returns 4 feature levels"):
+        PixelShufflePyramid((8, 8, 8, 8), dim=4, factors=(4, 2, 1))
+    with pytest.raises(ValueError, match="pyramid.factors"):
+        uq4r.create_model("uq4r_tiny", **{"pyramid.factors": [4, 2, 1, 1, 1]})
+
+
+def test_model_reads_the_backbones_declared_level_count(monkeypatch):
+    import uq4r
+    from uq4r.backbones.tiny_vit import TinyViT
+
+    monkeypatch.setattr(TinyViT, "num_levels", 3, raising=False)
+    with pytest.raises(ValueError, match="declares 3 feature levels"):
+        uq4r.create_model("uq4r_tiny")

@@ -202,3 +202,35 @@ def test_head_selection_skips_decoder_for_source_heads(model, clip, monkeypatch)
     torch.testing.assert_close(only.depth, full.depth)
     with pytest.raises(KeyError, match="this model's heads"):
         model.query(enc, uv, 1, 2, heads=["normals"])
+
+
+@torch.no_grad()
+def test_position_embedding_is_a_component_with_the_old_default(clip):
+    """model.position: null builds today's Fourier embedding from position_freqs; same state-dict keys either way."""
+    torch.manual_seed(0)
+    default = uq4r.create_model("uq4r_tiny")
+    torch.manual_seed(0)
+    explicit = uq4r.create_model("uq4r_tiny", position={"name": "fourier", "num_freqs": 8})
+    sd_a, sd_b = default.state_dict(), explicit.state_dict()
+    assert {k: v.shape for k, v in sd_a.items()} == {k: v.shape for k, v in sd_b.items()}
+    assert default.position.proj.in_features == 4 * 8
+    small = uq4r.create_model("uq4r_tiny", position={"name": "fourier", "num_freqs": 3})
+    assert small.position.proj.in_features == 4 * 3
+    with pytest.warns(DeprecationWarning, match="'fourier_position' was renamed to 'fourier'"):
+        uq4r.create_model("uq4r_tiny", position={"name": "fourier_position"})
+    assert uq4r.create_model("uq4r_tiny", query_position=False, target_position=False).position is None
+
+
+def test_tiling_is_declared_by_the_decoder_not_inspected(monkeypatch):
+    """The model passes tile_size only to a decoder class that declares supports_tiling."""
+    from uq4r.decoders.cross_attention import CrossAttentionDecoder
+
+    assert uq4r.create_model("uq4r_tiny")._decoder_tiles
+    monkeypatch.setattr(CrossAttentionDecoder, "supports_tiling", False)
+    model = uq4r.create_model("uq4r_tiny", tile_size=4).eval()
+    seen = []
+    forward = model.decoder.forward
+    monkeypatch.setattr(model.decoder, "forward", lambda *a, **k: seen.append(k) or forward(*a, **k))
+    with torch.no_grad():
+        model.query(model.encode(torch.rand(1, 2, 3, 28, 28)), torch.zeros(1, 9, 2), 0, 1)
+    assert seen == [{}]

@@ -1,5 +1,7 @@
+import dataclasses
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 import torch
@@ -55,7 +57,7 @@ def test_missing_name_and_duplicate_registration():
 
 def test_plugin_head_from_yaml_imports_alone(tmp_path, monkeypatch):
     """A head defined outside the package is found through the YAML 'imports' list only."""
-    monkeypatch.syspath_prepend(str(uq4r.config.CONFIG_DIR.parents[1] / "tests" / "plugins"))
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent / "plugins"))
     sys.modules.pop("uq4r_test_plugin", None)
     cfg = tmp_path / "plugin.yaml"
     cfg.write_text(
@@ -92,3 +94,55 @@ def test_entry_point_plugins(tmp_path, monkeypatch):
     loaded = load_entry_point_plugins()
     assert "ep" in loaded
     assert "ep_test_flow" in uq4r.FLOW_PARAMS
+
+
+def test_alias_keeps_a_renamed_name_building():
+    reg = Registry("widget")
+
+    @reg.register("cube", aliases=["box"])
+    class Cube:
+        """A cube."""
+
+        def __init__(self, size: int = 1):
+            self.size = size
+
+    with pytest.warns(DeprecationWarning, match="'box' was renamed to 'cube'"):
+        assert reg.build({"name": "box", "size": 3}).size == 3
+    assert "box" in reg and reg.list() == ["cube"] and reg.aliases() == {"box": "cube"}
+    with pytest.warns(DeprecationWarning):
+        assert reg.test_config("box") == {"name": "cube"}
+    with pytest.raises(KeyError, match="would hide"):
+        reg.alias("cube", "cube")
+    with pytest.raises(KeyError, match="already points"):
+        reg.alias("box", "sphere")
+
+
+def test_component_in_the_wrong_role_fails_at_build_naming_the_role():
+    with pytest.raises(KeyError) as err:
+        uq4r.create_model("uq4r_tiny", fusion={"name": "pixel_shuffle_pyramid"})
+    msg = str(err.value)
+    assert "'pixel_shuffle_pyramid' is a pyramid, not a fusion" in msg and "gated" in msg
+    with pytest.raises(KeyError, match="'gated' is a fusion, not a decoder"):
+        uq4r.create_model("uq4r_tiny", decoder={"name": "gated"})
+    with pytest.raises(KeyError, match="'cross_attention' is a decoder, not a position embedding"):
+        uq4r.create_model("uq4r_tiny", position={"name": "cross_attention"})
+
+
+def test_checkpoint_naming_a_renamed_component_still_loads(tmp_path, monkeypatch):
+    """Checkpoints store component names: after a rename (old name kept as an alias) they load unchanged."""
+    from uq4r.checkpoint import load_model, save_model_checkpoint
+    from uq4r.registry import FUSIONS
+
+    model = uq4r.create_model("uq4r_tiny", **{"decoder.num_blocks": 1}).eval()
+    path = save_model_checkpoint(model, tmp_path / "m.ckpt", model.config)
+    entries = dict(FUSIONS._entries)
+    entries["gated_fusion"] = dataclasses.replace(entries.pop("gated"), name="gated_fusion")
+    monkeypatch.setattr(FUSIONS, "_entries", entries)  # "gated" is renamed "gated_fusion" ...
+    monkeypatch.setattr(FUSIONS, "_aliases", {"gated": "gated_fusion"})  # ... and keeps its old name
+    with pytest.warns(DeprecationWarning, match="'gated' was renamed to 'gated_fusion'"):
+        loaded = load_model(path).eval()
+    images, uv = torch.rand(1, 2, 3, 28, 28), torch.rand(1, 5, 2) * 2 - 1
+    with torch.no_grad():
+        a = model.query(model.encode(images), uv, 0, 1)
+        b = loaded.query(loaded.encode(images), uv, 0, 1)
+    torch.testing.assert_close(a.point, b.point)

@@ -78,7 +78,7 @@ class Registry:
 
         def deco(obj: Callable[..., Any]) -> Callable[..., Any]:
             key = name or obj.__name__
-            if key in self._entries and not override and self._entries[key].obj is not obj:
+            if key in self._entries and not override and not _same_definition(self._entries[key].obj, obj):
                 raise KeyError(f"{self.kind} '{key}' is already registered (by {self._entries[key].obj!r})")
             doc = (inspect.getdoc(obj) or "").strip().splitlines()
             self._entries[key] = RegistryEntry(key, obj, dict(test_config or {}), doc[0] if doc else "")
@@ -194,6 +194,16 @@ class Registry:
 
     def __repr__(self) -> str:
         return f"Registry({self.kind!r}, {self.list()})"
+
+
+def _same_definition(a: Any, b: Any) -> bool:
+    """Same object, or the same module-level definition imported again (a plugin module reloaded from ``imports:``)."""
+    if a is b:
+        return True
+    qa, qb = getattr(a, "__qualname__", ""), getattr(b, "__qualname__", "")
+    if "<" in qa:  # lambdas and local definitions are never re-imports
+        return False
+    return (getattr(a, "__module__", None), qa) == (getattr(b, "__module__", None), qb)
 
 
 def _to_plain(cfg: Any) -> Any:

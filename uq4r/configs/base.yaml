@@ -9,6 +9,7 @@ model:
   query_position: true          # add a Fourier embedding of (u, v) to q_s (paper silent; docs/architecture.md)
   target_position: true         # add the same embedding to M_t's tokens (absolute position)
   position_freqs: 8
+  position: null                # uv embedding component (POSITIONS); null = {name: fourier, num_freqs: position_freqs}
   target_level: -1              # pyramid level that forms M_t (the paper: the deepest)
   dense_heads: {}               # per-pixel heads computed in encode, e.g. {depth: {name: dense_depth}} (not in the paper)
   refiner: null                 # e.g. {name: local_correlation}: refine q_c from local correlations (not in the paper)
