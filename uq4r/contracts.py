@@ -53,6 +53,9 @@ QUERY_FIELDS = ("point", "flow", "corr", "point_conf", "corr_conf", "depth", "de
 # only code and saved prediction dicts can still name them)
 RAW_KEY_ALIASES: dict[str, str] = {"depth_conf_logit": "depth_conf_raw"}
 
+# head inputs that need no cross-attention: the only heads an extra (uniform) query set decodes
+SOURCE_INPUTS = ("qs", "qs_dense")
+
 # what every flow parameterization returns: the flow and the direction / magnitude the losses read
 FLOW_KEYS: dict[str, Shape] = {"flow": ("...", 3), "flow_dir": ("...", 3), "flow_mag": ("...",)}
 
@@ -168,7 +171,7 @@ def _provided(model: Any, query_sets: set[str]) -> tuple[dict[str, tuple[str, Sh
     out: dict[str, tuple[str, Shape | None]] = {}
     undeclared: list[str] = []
     for name, head in model.heads.items():
-        if "uniform" in query_sets and model.head_inputs[name] == "qc":
+        if "uniform" in query_sets and model.head_inputs[name] not in SOURCE_INPUTS:
             continue  # the uniform set decodes only the heads that read q_s
         if not hasattr(head, "provides"):
             undeclared.append(name)
@@ -186,7 +189,10 @@ def _provided(model: Any, query_sets: set[str]) -> tuple[dict[str, tuple[str, Sh
 def _dense_provided(model: Any) -> dict[str, tuple[str, Shape | None]]:
     out: dict[str, tuple[str, Shape | None]] = {}
     for name, head in model.dense_heads.items():
-        spec = head.provides() if hasattr(head, "provides") else {name: None}
+        try:
+            spec = head.provides()
+        except (AttributeError, NotImplementedError):  # an undeclared dense head: assume one output under its name
+            spec = {name: None}
         for key, shape in spec.items():  # one output keeps the head's name; several get "<head>_<key>"
             out[name if len(spec) == 1 else f"{name}_{key}"] = (name, shape)
     return out
