@@ -166,13 +166,13 @@ class Requirement:
         return f"out.{self.key}" if self.key in QUERY_FIELDS else f"raw['{self.key}']"
 
 
-def _provided(model: Any, query_sets: set[str]) -> tuple[dict[str, tuple[str, Shape | None]], list[str]]:
-    """{key: (head name, shape)} of the heads a query set decodes, and the heads that declare nothing."""
+def _provided(model: Any, query_set: str) -> tuple[dict[str, tuple[str, Shape | None]], list[str]]:
+    """{key: (head name, shape)} of the heads ``query_set`` decodes, and the heads that declare nothing."""
     out: dict[str, tuple[str, Shape | None]] = {}
     undeclared: list[str] = []
     for name, head in model.heads.items():
-        if "uniform" in query_sets and model.head_inputs[name] not in SOURCE_INPUTS:
-            continue  # the uniform set decodes only the heads that read q_s
+        if query_set != "sampled" and model.head_inputs[name] not in SOURCE_INPUTS:
+            continue  # extra query sets (uniform) decode only the heads that read q_s
         if not hasattr(head, "provides"):
             undeclared.append(name)
             continue
@@ -187,6 +187,7 @@ def _provided(model: Any, query_sets: set[str]) -> tuple[dict[str, tuple[str, Sh
 
 
 def _dense_provided(model: Any) -> dict[str, tuple[str, Shape | None]]:
+    """{enc.dense key: (dense head name, shape)}, keyed as ``UniQuery4R.encode`` stores them."""
     out: dict[str, tuple[str, Shape | None]] = {}
     for name, head in model.dense_heads.items():
         try:
@@ -202,8 +203,7 @@ def check_composition(model: Any, loss: Any) -> None:
     """Raise ContractError when a loss term of ``loss`` (TotalLoss) reads an output no configured head of ``model`` gives."""
     dense = _dense_provided(model)
     for term_key, term in loss.terms.items():
-        sets = {term.queries}
-        provided, undeclared = _provided(model, sets)
+        provided, undeclared = _provided(model, term.queries)
         for req in term.requirements():
             drop = f"or drop loss.terms.{term_key}=null"
             if req.source == "camera":
@@ -220,10 +220,11 @@ def check_composition(model: Any, loss: Any) -> None:
                 have = sorted(table)
                 extra = " (the uniform query set decodes only the heads with input qs / qs_dense)" if term.queries != "sampled" else ""
                 configured = req.head in (model.dense_heads if req.source == "dense" else model.heads)
-                state = (f"which is configured but does not provide it{extra}" if configured else "which is not configured")
+                state, fix = ((f"which is configured but does not provide it{extra}", "set") if configured
+                              else ("which is not configured", "add"))
                 raise ContractError(
                     f"loss term '{term_key}' needs {req.where()} {format_shape(req.shape)}, provided by head '{req.head}' "
-                    f"({req.config}), {state}: add {prefix}.{req.head}={req.config} {drop} "
+                    f"({req.config}), {state}: {fix} {prefix}.{req.head}={req.config} {drop} "
                     f"(outputs provided: {have})"
                 )
             head, shape = table[req.key]
