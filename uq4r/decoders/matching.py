@@ -20,12 +20,12 @@ from torch import Tensor, nn
 
 from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
-from uq4r.registry import DECODERS
+from uq4r.registry import MATCHERS
 
 __all__ = ["GlobalMatch"]
 
 
-@DECODERS.register("global_match", test_config={"dim": 16, "level_dims": (16, 16, 16, 16), "match_dim": 8})
+@MATCHERS.register("global_match", test_config={"dim": 16, "level_dims": (16, 16, 16, 16), "match_dim": 8})
 class GlobalMatch(nn.Module):
     """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), soft-argmax match u_m (B, Q, 2) in [-1, 1])."""
 

@@ -12,12 +12,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from uq4r.contracts import QueryHead, Shape
 from uq4r.registry import HEADS
 
 __all__ = ["CorrFromPosition"]
 
 
-class CorrFromPosition(nn.Module):
+class CorrFromPosition(QueryHead):
     """(q_c (B, Q, D), base uv (B, Q, 2)) -> {key: base + MLP(q_c) (B, Q, 2)} in normalized coordinates."""
 
     def __init__(self, dim: int, key: str = "corr", hidden: int = 64) -> None:
@@ -31,6 +32,10 @@ class CorrFromPosition(nn.Module):
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, Tensor]:
         """(q_c (batch_size, 5, dim), base uv (batch_size, 5, 2))."""
         return torch.randn(batch_size, 5, self.dim), torch.rand(batch_size, 5, 2) * 2 - 1
+
+    def provides(self) -> dict[str, Shape]:
+        """{key: (B, Q, 2)} normalized target coordinates."""
+        return {self.key: ("B", "Q", 2)}
 
     def forward(self, x: Tensor, base: Tensor) -> dict[str, Tensor]:
         """x (B, Q, D), base (B, Q, 2) -> {key: (B, Q, 2)}."""
