@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from test_lit_train import TINY, _cfg
 
 from uq4r import safety
@@ -404,7 +403,7 @@ def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeyp
 
 
 def test_encode_input_rules():
-    from uq4r.config import create_model
+    from uq4r.factory import create_model
 
     model = create_model("uq4r_tiny", dim=32, **{"backbone.embed_dim": 32, "backbone.depth": 4,
                                                   "backbone.out_layers": [0, 1, 2, 3]}).eval()
@@ -442,8 +441,8 @@ def test_predict_max_side_below_one_patch_is_refused(frames, tmp_path, capsys, s
 
 def test_eval_override_on_a_checkpoint_applies_or_fails_clearly(tmp_path, capsys):
     from uq4r.checkpoint import save_model_checkpoint
-    from uq4r.config import create_model
     from uq4r.eval.protocols import _build_model
+    from uq4r.factory import create_model
 
     ckpt = save_model_checkpoint(create_model("uq4r_tiny"), tmp_path / "tiny.pt")
     err = _cli_fail(["eval", "--checkpoint", str(ckpt), "--override", "model.dim=128", "--out", str(tmp_path / "e")], capsys)

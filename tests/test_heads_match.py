@@ -4,7 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from uq4r.config import create_model, load_config
+from uq4r.config import load_config
+from uq4r.factory import create_model
 from uq4r.heads.match import CorrFromPosition
 
 SMALL = ["model.dim=16", "model.backbone.stem_dims=[8,8,16]", "model.backbone.embed_dim=16", "model.backbone.depth=2",

@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from uq4r.config import create_model
+from uq4r.factory import create_model
 from uq4r.state_dict import CheckpointError
 from uq4r.weights import (
     LAYOUTS,

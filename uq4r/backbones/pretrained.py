@@ -72,7 +72,7 @@ def read_state_dict(path: str | os.PathLike, shapes_only: bool = False) -> State
         if suffix == ".safetensors":
             sd = _read_safetensors(path, shapes_only)
         elif suffix in (".pt", ".pth", ".bin", ".ckpt"):
-            from uq4r.checkpoint import load_torch_file
+            from uq4r.torch_io import load_torch_file
 
             sd = load_torch_file(path, "checkpoint file", mmap=shapes_only)
         else:

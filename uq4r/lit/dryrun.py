@@ -70,7 +70,7 @@ def dry_run(cfg: DictConfig) -> str:
     from uq4r.data.sample import validate_sample
     from uq4r.lit.datamodule import StepMixture
     from uq4r.lit.module import UQ4RModule
-    from uq4r.lit.train import apply_freezing
+    from uq4r.lit.freezing import apply_freezing
     from uq4r.lit.validate import validate_train_config
 
     validate_train_config(cfg)

@@ -15,7 +15,7 @@ import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from uq4r.config import create_model
+from uq4r.factory import create_model
 from uq4r.lit.diagnostics import FlowCollapseMonitor, flow_stats, term_grad_norms
 
 __all__ = ["UQ4RModule", "warmup_cosine"]

@@ -42,6 +42,8 @@ from uq4r import safety
 from uq4r.checkpoint import atomic_torch_save, load_torch_file
 from uq4r.config import load_config
 from uq4r.errors import NonFiniteLossError, RunStopped, UserError, run_cli
+from uq4r.lit.freezing import FrozenBackboneEval, apply_freezing
+from uq4r.lit.freezing import is_primary_process as _is_primary_process
 from uq4r.lit.validate import check_budget_minutes, validate_train_config
 
 __all__ = [
@@ -265,28 +267,6 @@ class PlainProgress(Callback):
         print(f"uq4r train: step {step}{text} ({per:.2f} s/step)", file=sys.stderr, flush=True)
 
 
-class FrozenBackboneEval(Callback):
-    """Keep a wholly frozen backbone in eval mode (Lightning switches the module to train mode each epoch)."""
-
-    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
-        pl_module.model.backbone.eval()
-
-
-def apply_freezing(cfg: DictConfig, module: pl.LightningModule) -> None:
-    """``train.freeze_backbone`` / ``train.unfreeze_last_blocks``: frozen parameters leave the optimizer (requires_grad off)."""
-    t = cfg.train
-    if not t.get("freeze_backbone", False):
-        return
-    from uq4r.weights import freeze_backbone
-
-    frozen, trainable = freeze_backbone(module.model.backbone, int(t.get("unfreeze_last_blocks", 0) or 0))
-    if trainable == 0:
-        module.model.backbone.eval()
-    if _is_primary_process():
-        print(f"uq4r train: backbone frozen ({frozen:,} parameters; {trainable:,} trainable in its last "
-              f"{int(t.get('unfreeze_last_blocks', 0) or 0)} blocks)", file=sys.stderr)
-
-
 def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: float | None = None, progress: bool = True,
                   resume_command: str | None = None) -> pl.Trainer:
     """A Trainer configured from ``cfg.train`` (precision, devices, strategy, clipping, logging, safe stops)."""
@@ -346,15 +326,6 @@ def prepare(cfg: DictConfig):
     dm = UQ4RDataModule(cfg, seed=int(cfg.seed))
     dm.setup("fit")  # builds every dataset: typos in names or kwargs fail here
     return module, dm
-
-
-def _is_primary_process() -> bool:
-    """False in DDP / SLURM ranks other than 0: only rank 0 checks, locks and writes the run folder."""
-    for var in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"):
-        v = os.environ.get(var, "")
-        if v.isdigit() and int(v) > 0:
-            return False
-    return True
 
 
 def _holds_run(out: Path) -> bool:
