@@ -1,4 +1,5 @@
 """Shared test fixtures: the ``../shared`` folder (override with UQ4R_SHARED)."""
+
 from __future__ import annotations
 
 import os

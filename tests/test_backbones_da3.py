@@ -1,4 +1,5 @@
 """DA3-style multi-view ViT: parity with the reference, published layout, contract, options."""
+
 from __future__ import annotations
 
 import json
@@ -65,7 +66,9 @@ def test_embedding_matches_reference_debug_tokens(fixture):
     with torch.no_grad():
         tok = m.patch_embed(x.flatten(0, 1))
         tok = torch.cat((m.cls_token.expand(B * T, -1, -1), tok), 1) + m.interpolate_pos_embed(H // 14, W // 14)
-    torch.testing.assert_close(tok.view(B, T, -1, m.embed_dim), fixture["debug"]["tokens_after_embed"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        tok.view(B, T, -1, m.embed_dim), fixture["debug"]["tokens_after_embed"], atol=1e-5, rtol=1e-5
+    )
 
 
 def test_run_fixture_rejects_unknown_variant_and_incomplete_fixture(fixture):
@@ -77,8 +80,21 @@ def test_run_fixture_rejects_unknown_variant_and_incomplete_fixture(fixture):
 
 def test_run_fixture_other_size_batch_and_shape_built_from_our_module():
     torch.manual_seed(1)
-    cfg = dict(img_size=56, patch_size=14, embed_dim=32, depth=6, num_heads=2, mlp_ratio=4, ffn_layer="mlp",
-               alt_start=2, qknorm_start=2, rope_start=2, rope_freq=100, init_values=1.0, cat_token=True)
+    cfg = dict(
+        img_size=56,
+        patch_size=14,
+        embed_dim=32,
+        depth=6,
+        num_heads=2,
+        mlp_ratio=4,
+        ffn_layer="mlp",
+        alt_start=2,
+        qknorm_start=2,
+        rope_start=2,
+        rope_freq=100,
+        init_values=1.0,
+        cat_token=True,
+    )
     out_layers = [2, 3, 4, 5]
     m = da3.DA3ViT(**da3.config_from_reference(cfg, out_layers))
     with torch.no_grad():
@@ -104,23 +120,38 @@ _REF_CASES = {
     # odd alt_start, qk-norm starting later than alternation, MLP FFN, concatenated tokens
     "mlp_cat": (dict(ffn_layer="mlp", alt_start=3, qknorm_start=4, rope_start=3, cat_token=True), [3, 4, 5, 6]),
     # even alt_start, an output before alternation (camera token = cls), SwiGLU, no concat
-    "swiglu_nocat": (dict(ffn_layer="swiglufused", alt_start=2, qknorm_start=2, rope_start=3, cat_token=False),
-                     [1, 2, 4, 6]),
+    "swiglu_nocat": (
+        dict(ffn_layer="swiglufused", alt_start=2, qknorm_start=2, rope_start=3, cat_token=False),
+        [1, 2, 4, 6],
+    ),
 }
 
 
 @pytest.mark.parametrize("case", sorted(_REF_CASES))
 def test_parity_against_reference_package_batch2_nonsquare(case):
     """Our module vs the installed DA3 encoder on configs/shapes the shipped fixture does not cover."""
-    vt = pytest.importorskip("depth_anything_3.model.dinov2.vision_transformer",
-                             reason="depth-anything-3 (benchmark-only extra) not installed")
+    vt = pytest.importorskip(
+        "depth_anything_3.model.dinov2.vision_transformer",
+        reason="depth-anything-3 (benchmark-only extra) not installed",
+    )
     from depth_anything_3.utils.logger import logger as da3_logger
 
     da3_logger.level = 1
     torch.manual_seed(2)
     extra, out_layers = _REF_CASES[case]
-    cfg = dict(img_size=70, patch_size=14, embed_dim=32, depth=7, num_heads=2, mlp_ratio=4, rope_freq=100,
-               init_values=1.0, interpolate_offset=0.1, interpolate_antialias=False, **extra)
+    cfg = dict(
+        img_size=70,
+        patch_size=14,
+        embed_dim=32,
+        depth=7,
+        num_heads=2,
+        mlp_ratio=4,
+        rope_freq=100,
+        init_values=1.0,
+        interpolate_offset=0.1,
+        interpolate_antialias=False,
+        **extra,
+    )
     ref = vt.DinoVisionTransformer(**cfg).eval()
     with torch.no_grad():
         for p in ref.parameters():
@@ -161,8 +192,11 @@ def test_parameter_counts_every_listed_size(manifests):
         assert sum(p.numel() for p in m.parameters()) == entry["per_top_level_params"]["backbone"], size
         for key, n in entry["backbone_breakdown"].items():
             sub = getattr(m, key.split(".")[-1], None)
-            got = 0 if sub is None else (sub.numel() if isinstance(sub, torch.nn.Parameter)
-                                         else sum(p.numel() for p in sub.parameters()))
+            got = (
+                0
+                if sub is None
+                else (sub.numel() if isinstance(sub, torch.nn.Parameter) else sum(p.numel() for p in sub.parameters()))
+            )
             assert got == n, (size, key)
 
 
@@ -287,8 +321,14 @@ def test_out_layers_of_any_length(n):
 
 @pytest.mark.parametrize(
     "bad,msg",
-    [((), "at least one"), ((2, 2, 3), "repeats"), ((3, 2), "increasing"), ((1, 6), r"outside \[0, 6\)"),
-     ("5", "list of block indices"), ((1.5,), "integer")],
+    [
+        ((), "at least one"),
+        ((2, 2, 3), "repeats"),
+        ((3, 2), "increasing"),
+        ((1, 6), r"outside \[0, 6\)"),
+        ("5", "list of block indices"),
+        ((1.5,), "integer"),
+    ],
 )
 def test_bad_out_layers_name_the_problem(bad, msg):
     with pytest.raises(ValueError, match=msg):

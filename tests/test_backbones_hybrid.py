@@ -1,4 +1,5 @@
 """hybrid_vit: multi-resolution levels, sizes that round up, and a full model built on it."""
+
 from __future__ import annotations
 
 import pytest
@@ -11,7 +12,12 @@ from uq4r.backbones.hybrid import HybridViT
 def test_levels_are_strides_2_4_8_8_finest_first():
     b = HybridViT(stem_dims=(8, 8, 16), embed_dim=16, depth=2, num_heads=2, out_dim=12)
     out = b(torch.rand(2, 3, 3, 56, 84))
-    assert [tuple(x.shape) for x in out.layers] == [(2, 3, 28, 42, 12), (2, 3, 14, 21, 12), (2, 3, 7, 11, 12), (2, 3, 7, 11, 12)]
+    assert [tuple(x.shape) for x in out.layers] == [
+        (2, 3, 28, 42, 12),
+        (2, 3, 14, 21, 12),
+        (2, 3, 7, 11, 12),
+        (2, 3, 7, 11, 12),
+    ]
     assert out.camera.shape == (2, 3, 16)
 
 
@@ -41,7 +47,9 @@ def test_quickstart_model_uses_it_and_decodes_any_level():
         enc = model.encode(torch.rand(1, 2, 3, 28, 28))
         n = 7 * 7 if level == 1 else 4 * 4  # stride 4 / stride 8 tokens of a 28 px view
         assert enc.targets.shape[:3] == (1, 2, n)
-        out = model.query(enc, torch.rand(1, 5, 2) * 2 - 1, torch.zeros(1, 5, dtype=torch.long), torch.ones(1, 5, dtype=torch.long))
+        out = model.query(
+            enc, torch.rand(1, 5, 2) * 2 - 1, torch.zeros(1, 5, dtype=torch.long), torch.ones(1, 5, dtype=torch.long)
+        )
         assert out.flow.shape == (1, 5, 3) and torch.isfinite(out.depth).all()
     with pytest.raises(ValueError, match="target_level"):
         uq4r.create_model("quickstart", **cfg, target_level=4)

@@ -1,4 +1,5 @@
 """tiny_vit: any number of output blocks, in block order, each block's output independent of the list."""
+
 from __future__ import annotations
 
 import pytest

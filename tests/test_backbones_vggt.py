@@ -1,4 +1,5 @@
 """VGGT-style aggregator: backbone contract, VGGT semantics, VGGT-1B layout on the meta device."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """checkpoint.load_model: the one model loader (own config, another config, overrides the weights allow)."""
+
 from __future__ import annotations
 
 import pytest
@@ -45,7 +46,6 @@ def test_load_model_into_another_config_names_the_mismatch(saved):
 def test_create_model_stays_at_its_old_addresses():
     import uq4r
     import uq4r.config
-
     from uq4r.factory import create_model as new
 
     assert uq4r.create_model is new and uq4r.config.create_model is new

@@ -1,4 +1,5 @@
 """A checkpoint written by uq4r 0.1.0 (tests/data/make_compat_checkpoint.py) still loads and predicts the same."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """The ``uq4r`` dispatcher and its small sub-commands (demo, list, config)."""
+
 from __future__ import annotations
 
 import pytest
@@ -27,6 +28,22 @@ def test_demo_clip_comes_from_the_generator_or_fails_naming_the_problem():
 
 
 def test_demo_applies_a_typed_override(capsys):
-    assert main(["demo", "--views", "2", "--size", "28", "28", "--queries", "8", "dim=32", "backbone.embed_dim=32",
-                 "decoder.num_blocks=1"]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "--views",
+                "2",
+                "--size",
+                "28",
+                "28",
+                "--queries",
+                "8",
+                "dim=32",
+                "backbone.embed_dim=32",
+                "decoder.num_blocks=1",
+            ]
+        )
+        == 0
+    )
     assert "params=" in capsys.readouterr().out

@@ -2,7 +2,7 @@ import pytest
 from omegaconf import OmegaConf
 
 import uq4r
-from uq4r.config import apply_overrides, list_configs, load_config
+from uq4r.config import list_configs, load_config
 
 
 def test_create_model_by_name_and_overrides():

@@ -9,6 +9,7 @@ and nothing the model may lack. Datasets return a sample that passes the contrac
 The out-of-package plugins in tests/plugins/ are imported first, so they are held to the
 same rules, and a model + loss composition is checked before training (``prepare``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,8 +33,15 @@ import uq4r_test_plugin  # noqa: E402,F401  (registers test_plugin_motion_energy
 MODULE_REGISTRIES = ("backbones", "pyramids", "fusions", "decoders", "positions", "refiners", "heads", "flow_params")
 # heads whose contract is not a provides() dict: the camera head returns one (B, T, 9) encoding per step
 UNDECLARED_HEADS = {"camera": "returns a list of per-step camera encodings, read as enc.cameras"}
-SMALL_QUICKSTART = {"dim": 16, "backbone.stem_dims": [8, 8, 16], "backbone.embed_dim": 16, "backbone.depth": 2,
-                    "backbone.num_heads": 2, "decoder.num_blocks": 1, "decoder.num_heads": 2}
+SMALL_QUICKSTART = {
+    "dim": 16,
+    "backbone.stem_dims": [8, 8, 16],
+    "backbone.embed_dim": 16,
+    "backbone.depth": 2,
+    "backbone.num_heads": 2,
+    "decoder.num_blocks": 1,
+    "decoder.num_heads": 2,
+}
 
 
 def _tensors(x) -> list[Tensor]:
@@ -83,14 +91,18 @@ def test_head_returns_what_it_declares(name):
     inputs = head.example_inputs()
     out = head(*inputs)
     declared = head.provides()
-    assert isinstance(out, dict) and set(out) == set(declared), f"head '{name}' returns {sorted(out)}, declares {sorted(declared)}"
+    assert isinstance(out, dict) and set(out) == set(declared), (
+        f"head '{name}' returns {sorted(out)}, declares {sorted(declared)}"
+    )
     sizes: dict[str, int] = {}
     if isinstance(head, QueryHead):
         sizes.update(B=inputs[0].shape[0], Q=inputs[0].shape[1])  # query features (B, Q, dim)
     else:
         sizes.update(B=inputs[0][0].shape[0], T=inputs[0][0].shape[2])  # pyramid levels (B, D, T, h, w)
     for key, shape in declared.items():
-        assert shape_matches(shape, out[key].shape, sizes), f"head '{name}': '{key}' is {tuple(out[key].shape)}, declared {shape}"
+        assert shape_matches(shape, out[key].shape, sizes), (
+            f"head '{name}': '{key}' is {tuple(out[key].shape)}, declared {shape}"
+        )
 
 
 @pytest.mark.parametrize("name", FLOW_PARAMS.list())
@@ -211,7 +223,9 @@ def test_missing_head_fails_before_training_naming_the_head():
         _module("model.heads.flow=null", "loss.terms.flow_displacement=null")
     with pytest.raises(ContractError, match="enc.cameras.*camera_head"):
         _module("model.camera_head=null")
-    _module("model.heads.flow=null", "loss.terms.flow_displacement=null", "loss.terms.flow_direction=null")  # consistent
+    _module(
+        "model.heads.flow=null", "loss.terms.flow_displacement=null", "loss.terms.flow_direction=null"
+    )  # consistent
 
 
 def test_wrong_output_shape_fails_before_training():
@@ -222,8 +236,11 @@ def test_wrong_output_shape_fails_before_training():
 def test_uniform_term_needs_a_source_head():
     """The uniform query set decodes only q_s heads: a depth head on q_c cannot serve it."""
     with pytest.raises(ContractError, match="uniform query set"):
-        _module("train.uniform_depth_queries=16", "loss.terms.depth_uniform={name: depth_silog, queries: uniform}",
-                "model.heads.depth.input=qc")
+        _module(
+            "train.uniform_depth_queries=16",
+            "loss.terms.depth_uniform={name: depth_silog, queries: uniform}",
+            "model.heads.depth.input=qc",
+        )
 
 
 def test_undeclared_plugin_head_warns_instead_of_failing():
@@ -239,28 +256,32 @@ def test_undeclared_plugin_head_warns_instead_of_failing():
 
 # -- out-of-package plugins: one file + one YAML line each ------------------------------------------
 def test_plugin_head_and_flow_param_train_and_query(tmp_path, monkeypatch):
+    from test_lit_train import TINY
+
     from uq4r.config import load_config
     from uq4r.lit.module import UQ4RModule
 
-    from test_lit_train import TINY
-
     monkeypatch.syspath_prepend(str(PLUGINS))
     cfg_path = tmp_path / "plugins.yaml"
-    cfg_path.write_text(textwrap.dedent(
-        """
+    cfg_path.write_text(
+        textwrap.dedent(
+            """
         _base_: uq4r_tiny
         imports: [uq4r_test_plugin, uq4r_test_flow_plugin]
         model:
           heads:
             energy: {name: test_plugin_motion_energy}
             flow: {name: flow, param: {name: test_plugin_spherical}}
-        """))
+        """
+        )
+    )
     cfg = load_config(cfg_path, TINY)
     module = UQ4RModule(cfg)  # prepare(): the plugin flow param provides flow_dir / flow_mag for the flow losses
     from uq4r.data.collate import collate_samples
 
-    ds = ALL_REGISTRIES["datasets"].build({"name": "synthetic", "num_clips": 1, "num_views": 2, "height": 56,
-                                           "width": 56, "num_queries": 32})
+    ds = ALL_REGISTRIES["datasets"].build(
+        {"name": "synthetic", "num_clips": 1, "num_views": 2, "height": 56, "width": 56, "num_queries": 32}
+    )
     batch = collate_samples([ds[0]])
     opt = torch.optim.SGD(module.parameters(), lr=1e-3)
     losses = []

@@ -5,6 +5,7 @@ and our unprojection / projection, must make the images agree far better than wi
 convention (inverted pose, OpenGL axes, transposed rotation). The renders have view-dependent
 shading, so agreement is measured by normalized cross-correlation (gain/offset invariant).
 """
+
 from __future__ import annotations
 
 import pytest

@@ -1,4 +1,5 @@
 """Training pipeline pieces: frame sampling, resizing, video reading, augmentation, collate, mixture."""
+
 from __future__ import annotations
 
 import cv2
@@ -48,7 +49,6 @@ def test_resize_clip_keeps_normalized_geometry():
     m = a["query_valid"] & b["query_valid"]
     assert torch.allclose(a["target_point"][m], b["target_point"][m])
     assert (a["query_uv"][m] - b["query_uv"][m]).abs().max() < 0.08
-
 
 
 def test_resize_clip_to_an_exact_size_moves_the_principal_point_with_pixel_centres():
@@ -111,9 +111,14 @@ def test_collate_pads_views_and_queries():
 def test_mixture_follows_weights_and_is_deterministic():
     mix = DATASETS.build(DATASETS.test_config("mixture"))
     validate_sample(mix[0])
-    m = MixtureDataset([SyntheticDataset(num_clips=3, num_views=1, height=14, width=14, num_queries=2),
-                        SyntheticDataset(num_clips=3, num_views=1, height=14, width=14, num_queries=2)],
-                       weights=[3.0, 1.0], num_samples=2000)
+    m = MixtureDataset(
+        [
+            SyntheticDataset(num_clips=3, num_views=1, height=14, width=14, num_queries=2),
+            SyntheticDataset(num_clips=3, num_views=1, height=14, width=14, num_queries=2),
+        ],
+        weights=[3.0, 1.0],
+        num_samples=2000,
+    )
     picks = torch.tensor([m.locate(i)[0] for i in range(2000)])
     assert abs(float((picks == 0).float().mean()) - 0.75) < 0.04
     assert m.locate(5) == m.locate(5)

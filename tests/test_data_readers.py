@@ -1,4 +1,5 @@
 """Readers: files written from the generator read back equal; malformed files fail clearly or are skipped."""
+
 from __future__ import annotations
 
 import gzip
@@ -87,8 +88,17 @@ def test_dynamic_replica_round_trip(clip, tmp_path):
 
 def test_pytorch3d_camera_conversion_known_values():
     # identity PyTorch3D camera = OpenCV camera rotated 180 deg about z; pp 0 = image centre
-    E, K = pytorch3d_to_opencv({"R": np.eye(3).tolist(), "T": [1.0, 2.0, 3.0], "focal_length": [2.0, 2.0],
-                                "principal_point": [0.0, 0.0], "intrinsics_format": "ndc_isotropic"}, 100, 200)
+    E, K = pytorch3d_to_opencv(
+        {
+            "R": np.eye(3).tolist(),
+            "T": [1.0, 2.0, 3.0],
+            "focal_length": [2.0, 2.0],
+            "principal_point": [0.0, 0.0],
+            "intrinsics_format": "ndc_isotropic",
+        },
+        100,
+        200,
+    )
     assert torch.allclose(E[:3, :3], torch.diag(torch.tensor([-1.0, -1.0, 1.0])))
     assert torch.allclose(E[:3, 3], torch.tensor([-1.0, -2.0, 3.0]))
     assert torch.allclose(K, torch.tensor([[100.0, 0, 99.5], [0, 100.0, 49.5], [0, 0, 1]]))
@@ -116,8 +126,9 @@ def test_folder_round_trip(clip, tmp_path):
 
 def test_track_samples_match_generator_ground_truth(clip, tmp_path):
     ex.export_pointodyssey(clip, tmp_path)
-    ds = PointOdysseyDataset(str(tmp_path), num_views=3, num_queries=200, max_side=None, multiple=1,
-                             normalize=False, max_stride=1)
+    ds = PointOdysseyDataset(
+        str(tmp_path), num_views=3, num_queries=200, max_side=None, multiple=1, normalize=False, max_stride=1
+    )
     s = ds[0]
     validate_sample(s)
     m = s["query_valid"]
@@ -216,4 +227,3 @@ def test_readers_take_format_constants_from_formats_not_the_fixture_writer():
     with pytest.raises(KeyError, match="no synthetic writer for format 'nope'"):
         formats.resolve_root("synthetic", "nope")
     assert formats.resolve_root("/some/where", "nope").as_posix() == "/some/where"
-

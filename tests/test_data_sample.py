@@ -1,4 +1,5 @@
 """The sample contract checker and the shared normalization."""
+
 from __future__ import annotations
 
 import pytest
@@ -49,7 +50,9 @@ def test_clip_scale_is_mean_distance_of_valid_points():
     E = torch.eye(4).repeat(2, 1, 1)
     E[1, 2, 3] = -2.0  # view 1 is 2 m further forward: its point is (0, 0, 4) in view 0
     assert torch.isclose(clip_scale(depth, valid, K, E), torch.tensor(3.0))
-    assert torch.isclose(clip_scale(depth, valid & False, K, E, fallback=torch.tensor([[0.0, 3, 4]])), torch.tensor(5.0))
+    assert torch.isclose(
+        clip_scale(depth, valid & False, K, E, fallback=torch.tensor([[0.0, 3, 4]])), torch.tensor(5.0)
+    )
 
 
 def test_normalize_is_idempotent(sample):

@@ -1,4 +1,5 @@
 """The procedural generator: determinism, contract, and exact self-consistent ground truth."""
+
 from __future__ import annotations
 
 import pytest
@@ -98,11 +99,13 @@ def test_static_points_have_zero_flow_and_moving_ones_move(metric_samples):
 
 
 def test_visible_static_points_keep_their_colour(metric_samples):
-    for scene, s in metric_samples:
+    for _scene, s in metric_samples:
         img = s["images"]
-        m = (s["query_valid"] & s["target_visible"] & ~s["dynamic"] & (s["query_s"] != s["query_t"]))
-        def sample(views, uv):
+        m = s["query_valid"] & s["target_visible"] & ~s["dynamic"] & (s["query_s"] != s["query_t"])
+
+        def sample(views, uv, img=img):
             return F.grid_sample(img[views], uv[:, None, None], align_corners=False)[:, :, 0, 0]
+
         c_src = sample(s["query_s"][m], s["query_uv"][m])
         c_tgt = sample(s["query_t"][m], s["target_uv"][m])
         err = (c_src - c_tgt).abs().mean()
@@ -129,15 +132,16 @@ def test_occluded_targets_are_hidden_behind_something_nearer(metric_samples):
 
 
 def test_dynamic_query_fraction_and_self_pairs():
-    kw = dict(num_clips=1, num_views=6, height=48, width=48, num_queries=1200, normalize=False, seed=11,
-              num_objects=2)
+    kw = dict(num_clips=1, num_views=6, height=48, width=48, num_queries=1200, normalize=False, seed=11, num_objects=2)
     ds_hi = SyntheticDataset(dynamic_query_fraction=0.8, self_pair_fraction=0.5, **kw)
     ds_lo = SyntheticDataset(dynamic_query_fraction=0.0, **kw)
     scene = ds_hi.scene(0)
     obj = scene.render().object_id
+
     def on_objects(s):
         px = normalized_to_pixel(s["query_uv"], 48, 48).round().long()
         return (obj[s["query_s"], px[:, 1], px[:, 0]] > 0).float().mean()
+
     hi, lo = ds_hi[0], ds_lo[0]
     assert on_objects(hi) > 0.6 and on_objects(lo) == 0
     pairs = torch.stack([hi["query_s"], hi["query_t"]], -1).unique(dim=0)
@@ -179,8 +183,17 @@ def test_object_speed_scales_the_motion():
     from uq4r.data.synthetic import SyntheticDataset
 
     def max_flow(speed):
-        ds = SyntheticDataset(num_clips=1, num_views=3, height=28, width=28, num_queries=256,
-                              num_objects=2, object_speed=speed, normalize=False, seed=5)
+        ds = SyntheticDataset(
+            num_clips=1,
+            num_views=3,
+            height=28,
+            width=28,
+            num_queries=256,
+            num_objects=2,
+            object_speed=speed,
+            normalize=False,
+            seed=5,
+        )
         s = ds[0]
         moving = s["flow"].norm(dim=-1)[s["query_valid"]]
         return moving.max().item()

@@ -1,4 +1,5 @@
 """Decoder parts: gather sampler == grid_sample, pyramid == pixel_shuffle, tiling invariance, FFN."""
+
 from __future__ import annotations
 
 import pytest
@@ -143,10 +144,17 @@ def test_refiner_in_the_model_needs_a_corr_head():
     small = {"backbone.stem_dims": [8, 8, 16], "backbone.embed_dim": 16, "backbone.depth": 2, "backbone.num_heads": 2}
     model = uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"})
     enc = model.encode(torch.rand(1, 2, 3, 28, 28))
-    out = model.query(enc, torch.rand(1, 4, 2) * 2 - 1, torch.zeros(1, 4, dtype=torch.long), torch.ones(1, 4, dtype=torch.long))
+    out = model.query(
+        enc, torch.rand(1, 4, 2) * 2 - 1, torch.zeros(1, 4, dtype=torch.long), torch.ones(1, 4, dtype=torch.long)
+    )
     assert out.flow.shape == (1, 4, 3)
     with pytest.raises(ValueError, match="corr"):
-        uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"}, **{"heads.corr": None, "heads.corr_conf": None})
+        uq4r.create_model(
+            "quickstart",
+            **small,
+            refiner={"name": "local_correlation"},
+            **{"heads.corr": None, "heads.corr_conf": None},
+        )
 
 
 def test_pyramid_factors_must_match_the_backbone_levels():

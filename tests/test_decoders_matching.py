@@ -1,4 +1,5 @@
 """GlobalMatch: the soft-argmax finds a planted match, gathers the query's own view, and starts as identity on q_c."""
+
 from __future__ import annotations
 
 import pytest
@@ -8,7 +9,9 @@ from uq4r.decoders.matching import GlobalMatch
 from uq4r.decoders.position import token_centres
 
 
-def _planted(H: int = 8, W: int = 8, C: int = 16, T: int = 3) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _planted(
+    H: int = 8, W: int = 8, C: int = 16, T: int = 3
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """A level whose view t holds, at pixel (2, 5), the feature of view 0 at pixel (6, 1); other pixels noise."""
     g = torch.Generator().manual_seed(0)
     vol = torch.randn(1, C, T, H, W, generator=g)

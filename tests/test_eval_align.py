@@ -1,4 +1,5 @@
 """Umeyama / median-scale alignment: exact recovery, evo parity, degenerate input."""
+
 from __future__ import annotations
 
 import math
@@ -71,7 +72,9 @@ def test_degenerate_and_bad_poses_raise():
     with pytest.raises(ValueError, match="at least 3"):
         align_trajectory(gt[:2], gt[:2], "sim3")
     line = gt.clone()
-    line[:, :3, 3] = torch.linspace(0, 1, 5, dtype=torch.float64)[:, None] * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    line[:, :3, 3] = torch.linspace(0, 1, 5, dtype=torch.float64)[:, None] * torch.tensor(
+        [1.0, 2.0, 3.0], dtype=torch.float64
+    )
     with pytest.raises(ValueError, match="degenerate"):
         align_trajectory(line, line, "sim3")
     with pytest.raises(ValueError, match="same number"):

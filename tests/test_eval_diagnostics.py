@@ -1,4 +1,5 @@
 """Learning diagnostics: hand cases for each number and the baseline rows that use them."""
+
 from __future__ import annotations
 
 import math

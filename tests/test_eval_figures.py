@@ -1,4 +1,5 @@
 """The prediction-vs-truth figure of a held-out clip is drawn and readable."""
+
 from __future__ import annotations
 
 import numpy as np

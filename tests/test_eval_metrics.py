@@ -1,4 +1,5 @@
 """Metrics proven against the references: evo (ATE/RPE), VGGT's AUC fixture, hand-computed WorldTrack cases."""
+
 from __future__ import annotations
 
 import copy
@@ -244,7 +245,11 @@ def test_depth_metrics_alignments():
     r = M.depth_metrics(2 * gt, gt, align="median")
     assert r["abs_rel"] == pytest.approx(0, abs=1e-12) and r["delta1"] == 1.0 and r["scale"] == pytest.approx(0.5)
     r = M.depth_metrics(0.5 * gt + 3, gt, align="scale_shift")
-    assert r["abs_rel"] == pytest.approx(0, abs=1e-9) and r["scale"] == pytest.approx(2) and r["shift"] == pytest.approx(-6)
+    assert (
+        r["abs_rel"] == pytest.approx(0, abs=1e-9)
+        and r["scale"] == pytest.approx(2)
+        and r["shift"] == pytest.approx(-6)
+    )
     pred = np.array([[1.0, 3.0], [4.0, 7.0]])  # rel errors 0, 0.5, 0 -> abs_rel 1/6, delta1 2/3
     r = M.depth_metrics(pred, gt, align="none")
     assert r["abs_rel"] == pytest.approx(1 / 6) and r["delta1"] == pytest.approx(2 / 3)

@@ -1,4 +1,5 @@
 """Derived products: motion-mask pair schedule and thresholding, frame-0 track queries, dynamic subset."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -54,7 +55,14 @@ def test_frame0_track_queries_round_trip():
     assert torch.all(s == 0) and t[0].tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
     assert torch.equal(q_uv[0, 3:6], uv[0])
     # a fake model answer that encodes (target frame, query) must fold back to (T, Q)
-    answer = torch.stack([t.double(), torch.arange(12).remainder(3)[None].double().expand(1, 12), torch.zeros(1, 12, dtype=torch.float64)], -1)
+    answer = torch.stack(
+        [
+            t.double(),
+            torch.arange(12).remainder(3)[None].double().expand(1, 12),
+            torch.zeros(1, 12, dtype=torch.float64),
+        ],
+        -1,
+    )
     tracks = tracks_from_queries(answer, 4)
     assert tracks.shape == (1, 4, 3, 3)
     assert torch.equal(tracks[0, :, :, 0], torch.arange(4.0, dtype=torch.float64)[:, None].expand(4, 3))

@@ -1,4 +1,5 @@
 """Evaluation protocols and ``uq4r eval``: hand-computed WorldTrack cases, an oracle model, end-to-end runs, bad input."""
+
 from __future__ import annotations
 
 import json
@@ -50,7 +51,9 @@ def test_synthetic_eval_clips_contract_and_held_out_seeds():
         assert c["track_valid"].all() and c["track_visible"][0].all()  # frame-0 queries
         assert c["dataset"] == "synthetic"
         assert torch.allclose(c["extrinsics"][0], torch.eye(4), atol=1e-5)
-        assert float(c["scale"]) == pytest.approx(float(clip_scale(c["depth"], c["depth_valid"], c["intrinsics"], c["extrinsics"])))
+        assert float(c["scale"]) == pytest.approx(
+            float(clip_scale(c["depth"], c["depth_valid"], c["intrinsics"], c["extrinsics"]))
+        )
         # metric units: the frame-0 point lies on the GT depth ray of its (sub-pixel) query
         xy = normalized_to_pixel(c["query_uv"], 28, 28)
         X0 = c["trajectories"][0]
@@ -85,7 +88,9 @@ def test_zero_motion_flow_epe_is_mean_gt_flow_magnitude():
     mags = [(c["trajectories"] - c["trajectories"][:1]).norm(dim=-1).double() for c in clips]
     assert res["flow_epe"] == pytest.approx(float(np.mean([float(m.mean()) for m in mags])), rel=1e-6)
     assert res["flow_epe_t1"] == pytest.approx(float(np.mean([float(m[1:].mean()) for m in mags])), rel=1e-6)
-    assert res["flow_tau"] == pytest.approx(float(np.mean([100 * float((m < 0.1).double().mean()) for m in mags])), rel=1e-6)
+    assert res["flow_tau"] == pytest.approx(
+        float(np.mean([100 * float((m < 0.1).double().mean()) for m in mags])), rel=1e-6
+    )
     for row, m in zip(seq, mags):
         assert row["point_epe"] == pytest.approx(float(m.mean()), rel=1e-6)
     assert res["flow_epe_unaligned"] == pytest.approx(res["flow_epe"])
@@ -93,9 +98,12 @@ def test_zero_motion_flow_epe_is_mean_gt_flow_magnitude():
 
 def test_max_targets_keeps_first_frames():
     clip = hand_clip(T=5)
-    short = {k: (v[:2] if isinstance(v, torch.Tensor) and v.ndim >= 2 and k != "query_uv" else v) for k, v in clip.items()}
+    short = {
+        k: (v[:2] if isinstance(v, torch.Tensor) and v.ndim >= 2 and k != "query_uv" else v) for k, v in clip.items()
+    }
     assert P.evaluate(None, [clip], "zero_motion", max_targets=2)["flow_epe"] == pytest.approx(
-        P.evaluate(None, [short], "zero_motion")["flow_epe"])
+        P.evaluate(None, [short], "zero_motion")["flow_epe"]
+    )
 
 
 # ----------------------------------------------------------------------------- oracle model
@@ -114,8 +122,13 @@ class OracleModel(nn.Module):
         E = self.clip["extrinsics"][:T].clone()
         E[:, :3, 3] *= self.s
         cam = extrinsics_intrinsics_to_encoding(E, self.clip["intrinsics"][:T], H, W)[None]
-        return EncodedClip(pyramid=[], targets=torch.zeros(1, T, 1, 1), cameras=[cam], camera_tokens=torch.zeros(1, T, 1),
-                           image_size=(H, W))
+        return EncodedClip(
+            pyramid=[],
+            targets=torch.zeros(1, T, 1, 1),
+            cameras=[cam],
+            camera_tokens=torch.zeros(1, T, 1),
+            image_size=(H, W),
+        )
 
     def query(self, enc, uv, s, t, chunk_size=None, heads=None):
         H, W = enc.image_size
@@ -129,7 +142,9 @@ class OracleModel(nn.Module):
 
 
 def test_oracle_model_scores_perfectly_after_alignment():
-    clip = P.synthetic_eval_clips(num_clips=1, num_views=4, height=28, width=28, num_tracks=48, camera_motion="orbit")[0]
+    clip = P.synthetic_eval_clips(num_clips=1, num_views=4, height=28, width=28, num_tracks=48, camera_motion="orbit")[
+        0
+    ]
     model = OracleModel(clip)
     res = P.evaluate(model, [clip])
     assert res["point_epe"] == pytest.approx(0.0, abs=1e-5) and res["point_apd"] == pytest.approx(100.0)
@@ -146,7 +161,9 @@ def test_oracle_model_scores_perfectly_after_alignment():
 
 
 def test_static_and_two_view_cameras_are_nan_with_warning():
-    clip = P.synthetic_eval_clips(num_clips=1, num_views=3, height=28, width=28, num_tracks=16, camera_motion="static")[0]
+    clip = P.synthetic_eval_clips(num_clips=1, num_views=3, height=28, width=28, num_tracks=16, camera_motion="static")[
+        0
+    ]
     with pytest.warns(RuntimeWarning, match="does not move"):
         res = P.evaluate(OracleModel(clip), [clip])
     assert all(math.isnan(res[k]) for k in CAMERA_KEYS)
@@ -191,7 +208,11 @@ def test_zero_median_flows_are_reported():
         (lambda c: c.update(trajectories=c["trajectories"][:2]), ValueError, "trajectories must be"),
         (lambda c: c.update(query_uv=torch.zeros(3, 2)), ValueError, "trajectories must be"),
         (lambda c: c.update(track_valid=c["track_valid"][:, :1]), ValueError, "track_valid must be"),
-        (lambda c: c["extrinsics"].__setitem__((1, 0, 3), float("nan")), ValueError, r"non-finite values in view\(s\) \[1\]"),
+        (
+            lambda c: c["extrinsics"].__setitem__((1, 0, 3), float("nan")),
+            ValueError,
+            r"non-finite values in view\(s\) \[1\]",
+        ),
         (lambda c: c.update(extrinsics=c["extrinsics"][:2]), ValueError, "extrinsics must be"),
         (lambda c: c["track_valid"].__setitem__((0, 1), False), ValueError, "not valid at frame 0"),
         (lambda c: c["trajectories"].__setitem__((2, 1, 0), float("inf")), ValueError, "non-finite values at valid"),
@@ -228,9 +249,19 @@ def test_macro_average_is_unweighted_over_datasets_and_skips_nan():
 
 
 def test_report_layout_and_files(tmp_path):
-    r = {"trained": {"a/flow_tau": 50.0, "a/flow_epe": 0.1, "b/flow_tau": 70.0, "b/flow_epe": math.nan,
-                     "flow_tau": 60.0, "flow_epe": 0.1, "a/num_sequences": 2.0, "b/num_sequences": 1.0},
-         "zero_motion": {"a/flow_tau": 10.0, "flow_tau": 10.0}}
+    r = {
+        "trained": {
+            "a/flow_tau": 50.0,
+            "a/flow_epe": 0.1,
+            "b/flow_tau": 70.0,
+            "b/flow_epe": math.nan,
+            "flow_tau": 60.0,
+            "flow_epe": 0.1,
+            "a/num_sequences": 2.0,
+            "b/num_sequences": 1.0,
+        },
+        "zero_motion": {"a/flow_tau": 10.0, "flow_tau": 10.0},
+    }
     md = write_report(r, tmp_path)
     lines = md.splitlines()
     head = next(line for line in lines if line.startswith("| Method"))
@@ -257,8 +288,26 @@ def test_uq4r_eval_cli_synthetic_with_checkpoint(tmp_path):
     out = tmp_path / "run"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # degenerate synthetic camera paths are reported as NaN
-        rc = cli(["eval", "--checkpoint", str(ckpt), "--data", "synthetic", "--num-clips", "2", "--views", "3",
-                  "--size", "28", "28", "--num-tracks", "32", "--out", str(out)])
+        rc = cli(
+            [
+                "eval",
+                "--checkpoint",
+                str(ckpt),
+                "--data",
+                "synthetic",
+                "--num-clips",
+                "2",
+                "--views",
+                "3",
+                "--size",
+                "28",
+                "28",
+                "--num-tracks",
+                "32",
+                "--out",
+                str(out),
+            ]
+        )
     assert rc == 0
     data = json.loads((out / "eval.json").read_text())
     assert set(data) == {"trained", "zero_motion"}
@@ -274,8 +323,22 @@ def test_uq4r_eval_cli_synthetic_with_checkpoint(tmp_path):
 def test_uq4r_eval_cli_room_folder_camera_and_depth_only(tmp_path, shared_dir, capsys):
     room = shared_dir / "data" / "room"
     out = tmp_path / "room"
-    rc = P.main(["uq4r_tiny", "--data", str(room), "--views", "4", "--size", "56", "70", "--depth-stride", "2",
-                 "--out", str(out)])
+    rc = P.main(
+        [
+            "uq4r_tiny",
+            "--data",
+            str(room),
+            "--views",
+            "4",
+            "--size",
+            "56",
+            "70",
+            "--depth-stride",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     data = json.loads((out / "eval.json").read_text())
     assert set(data) == {"untrained"}  # no tracks: no zero-motion row

@@ -1,4 +1,5 @@
 """PLY writer/reader round trips, prediction-dict checks and depth -> world points."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 import torch
 
 from uq4r import geometry
-from uq4r.export import NPZ_KEYS, check_predictions, read_ply, write_ply, world_points
+from uq4r.export import NPZ_KEYS, check_predictions, read_ply, world_points, write_ply
 
 
 def test_ply_round_trip_binary(tmp_path):
@@ -57,15 +58,27 @@ def test_ply_reads_ascii_and_rejects_bad_files(tmp_path):
 def _fake(T=2, H=14, W=28, Q=5, hf=7, wf=14) -> dict:
     z = np.zeros
     return {
-        "images": z((T, H, W, 3), np.uint8), "frame_indices": np.arange(T), "image_size": np.array([H, W]),
-        "original_size": np.array([H, W]), "extrinsics_w2c": np.tile(np.eye(4, dtype=np.float32), (T, 1, 1)),
-        "intrinsics": np.tile(np.eye(3, dtype=np.float32), (T, 1, 1)), "depth": z((T, H, W), np.float32),
-        "depth_conf": z((T, H, W), np.float32), "tracks_3d": z((T, Q, 3), np.float32),
-        "tracks_2d": z((T, Q, 2), np.float32), "track_visibility": z((T, Q), bool),
-        "track_vis_prob": z((T, Q), np.float32), "track_conf": z((T, Q), np.float32),
-        "track_queries": z((Q, 2), np.float32), "track_source": np.array(0), "flow": z((T, hf, wf, 3), np.float32),
-        "flow_pairs": z((T, 2), np.int64), "flow_stride": np.array(2), "motion_mask": z((T, hf, wf), bool),
-        "metres_per_unit": np.array(1.0), "motion_threshold_m": np.array(0.02),
+        "images": z((T, H, W, 3), np.uint8),
+        "frame_indices": np.arange(T),
+        "image_size": np.array([H, W]),
+        "original_size": np.array([H, W]),
+        "extrinsics_w2c": np.tile(np.eye(4, dtype=np.float32), (T, 1, 1)),
+        "intrinsics": np.tile(np.eye(3, dtype=np.float32), (T, 1, 1)),
+        "depth": z((T, H, W), np.float32),
+        "depth_conf": z((T, H, W), np.float32),
+        "tracks_3d": z((T, Q, 3), np.float32),
+        "tracks_2d": z((T, Q, 2), np.float32),
+        "track_visibility": z((T, Q), bool),
+        "track_vis_prob": z((T, Q), np.float32),
+        "track_conf": z((T, Q), np.float32),
+        "track_queries": z((Q, 2), np.float32),
+        "track_source": np.array(0),
+        "flow": z((T, hf, wf, 3), np.float32),
+        "flow_pairs": z((T, 2), np.int64),
+        "flow_stride": np.array(2),
+        "motion_mask": z((T, hf, wf), bool),
+        "metres_per_unit": np.array(1.0),
+        "motion_threshold_m": np.array(0.02),
     }
 
 

@@ -5,6 +5,7 @@ for each component must appear in the experiment config the page trains; the ``b
 runs (``uq4r`` as ``python -m uq4r.cli``, in a subprocess so the page's registrations stay
 out of this session) and the untagged ``python`` block runs as a script afterwards.
 """
+
 from __future__ import annotations
 
 import os

@@ -4,6 +4,7 @@ Each test is one row of docs/reliability.md. Signals, ``--debug`` and ``uq4r --h
 ``uq4r`` process; exit codes of other cases go through ``uq4r.cli.main`` in this process (the
 same code path, without paying an interpreter start per case).
 """
+
 from __future__ import annotations
 
 import os
@@ -26,8 +27,19 @@ from uq4r.checkpoint import read_checkpoint
 from uq4r.cli import main as cli
 from uq4r.errors import UserError
 
-PREDICT = ["--config", "uq4r_tiny", "--max-side", "28", "--frames", "0:2", "--track-grid", "2", "--flow-stride", "2",
-           "--no-progress"]
+PREDICT = [
+    "--config",
+    "uq4r_tiny",
+    "--max-side",
+    "28",
+    "--frames",
+    "0:2",
+    "--track-grid",
+    "2",
+    "--flow-stride",
+    "2",
+    "--no-progress",
+]
 # a run that never ends by itself: only a signal stops it
 ENDLESS = [*TINY, "train.max_steps=100000", "train.checkpoint_every=0", "train.warmup_steps=1"]
 
@@ -139,8 +151,13 @@ def test_the_final_swap_never_replaces_what_appeared_or_changed_meanwhile(tmp_pa
 
 def test_sigterm_of_predict_leaves_no_temp_folder(frames, tmp_path):
     out = tmp_path / "pred"
-    proc = subprocess.Popen([*_uq4r_exe(), "predict", str(frames), "--out", str(out), *PREDICT],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    proc = subprocess.Popen(
+        [*_uq4r_exe(), "predict", str(frames), "--out", str(out), *PREDICT],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
     partial = tmp_path / f".pred.partial-{proc.pid}"
     deadline = time.time() + 120
     while not partial.exists() and proc.poll() is None and time.time() < deadline:
@@ -183,7 +200,9 @@ def test_train_refuses_an_existing_run_without_resume_or_overwrite(tmp_path, cap
     assert "holds an earlier run" in err and "--resume" in err and "--overwrite" in err
     assert ckpt.read_bytes() == before
     # --overwrite starts the run again; --resume continues it
-    assert cli(["train", "uq4r_tiny", *TINY, "train.max_steps=2", "--out", str(run), "--overwrite", "--no-progress"]) == 0
+    assert (
+        cli(["train", "uq4r_tiny", *TINY, "train.max_steps=2", "--out", str(run), "--overwrite", "--no-progress"]) == 0
+    )
     assert read_checkpoint(ckpt)["global_step"] == 2
     assert cli(["train", "uq4r_tiny", *TINY, "train.max_steps=3", "--out", str(run), "--resume", "--no-progress"]) == 0
     assert read_checkpoint(ckpt)["global_step"] == 3
@@ -234,14 +253,19 @@ def _wait_for_step(proc: subprocess.Popen, step: int, lines: list[str]) -> None:
         lines.append(line)
         if line.startswith("uq4r train: step ") and int(line.split()[3]) >= step:
             return
-    raise AssertionError("training never reached step %d:\n%s" % (step, "".join(lines[-30:])))
+    raise AssertionError(f"training never reached step {step}:\n" + "".join(lines[-30:]))
 
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_saves_the_current_step_and_resume_continues_there(tmp_path, sig, code):
     run = tmp_path / "run"
-    proc = subprocess.Popen([*_uq4r_exe(), "train", "uq4r_tiny", *ENDLESS, "--out", str(run)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    proc = subprocess.Popen(
+        [*_uq4r_exe(), "train", "uq4r_tiny", *ENDLESS, "--out", str(run)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
     lines: list[str] = []
     _wait_for_step(proc, 3, lines)
     proc.send_signal(sig)
@@ -268,14 +292,27 @@ def test_slurm_requeue_signal_uses_lightnings_auto_requeue(tmp_path):
     bin_dir.mkdir()
     calls = tmp_path / "scontrol.log"
     fake = bin_dir / "scontrol"
-    fake.write_text(f"#!/bin/sh\necho \"$@\" >> {calls}\n")
+    fake.write_text(f'#!/bin/sh\necho "$@" >> {calls}\n')
     fake.chmod(0o755)
-    slurm = {"SLURM_JOB_ID": "4242", "SLURM_JOB_NAME": "uq4r-train", "SLURM_NTASKS": "1", "SLURM_PROCID": "0",
-             "SLURM_LOCALID": "0", "SLURM_NODEID": "0", "SLURM_NNODES": "1", "SLURM_NODELIST": "localhost",
-             "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    slurm = {
+        "SLURM_JOB_ID": "4242",
+        "SLURM_JOB_NAME": "uq4r-train",
+        "SLURM_NTASKS": "1",
+        "SLURM_PROCID": "0",
+        "SLURM_LOCALID": "0",
+        "SLURM_NODEID": "0",
+        "SLURM_NNODES": "1",
+        "SLURM_NODELIST": "localhost",
+        "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
+    }
     run = tmp_path / "run"
-    proc = subprocess.Popen([*_uq4r_exe(), "train", "uq4r_tiny", *ENDLESS, "--out", str(run)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(**slurm))
+    proc = subprocess.Popen(
+        [*_uq4r_exe(), "train", "uq4r_tiny", *ENDLESS, "--out", str(run)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(**slurm),
+    )
     lines: list[str] = []
     _wait_for_step(proc, 2, lines)
     # SLURM's warning before preemption (--signal=USR1@90); several, at random points of a step: run
@@ -293,8 +330,11 @@ def test_slurm_requeue_signal_uses_lightnings_auto_requeue(tmp_path):
     assert (run / "hpc_ckpt_1.ckpt").is_file() and proc.returncode == 143, err[-3000:]
     step = read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"]
     # the requeued job reruns the same command (no --resume) and continues from the newest checkpoint
-    again = _run(["train", "uq4r_tiny", *ENDLESS, f"train.max_steps={step + 1}", "--out", str(run)],
-                 **slurm, SLURM_RESTART_COUNT="1")
+    again = _run(
+        ["train", "uq4r_tiny", *ENDLESS, f"train.max_steps={step + 1}", "--out", str(run)],
+        **slurm,
+        SLURM_RESTART_COUNT="1",
+    )
     assert again.returncode == 0, again.stderr[-3000:]
     assert f"training from step {step} " in again.stderr
     assert read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"] == step + 1
@@ -313,7 +353,9 @@ def test_a_checkpoint_that_runs_code_is_refused_and_runs_nothing(tmp_path, frame
     marker = tmp_path / "PWNED"
     evil = tmp_path / "evil.ckpt"
     torch.save({"state_dict": {}, "config_yaml": "model: {}\n", "payload": _Evil(marker)}, evil)
-    err = _cli_fail(["predict", str(frames), "--checkpoint", str(evil), "--out", str(tmp_path / "p"), "--no-progress"], capsys)
+    err = _cli_fail(
+        ["predict", str(frames), "--checkpoint", str(evil), "--out", str(tmp_path / "p"), "--no-progress"], capsys
+    )
     assert "refusing to load checkpoint" in err and "posix.system" in err
     err = _cli_fail(["eval", "--checkpoint", str(evil), "--num-clips", "1", "--out", str(tmp_path / "e")], capsys)
     assert "refusing to load checkpoint" in err
@@ -337,14 +379,17 @@ def test_a_real_training_checkpoint_loads_weights_only(tmp_path):
 
 
 # ----------------------------------------------------------------------------- silent wrong results
-@pytest.mark.parametrize("override,match", [
-    ("train.lr=-0.01", "train.lr must be a number > 0, got -0.01"),
-    ("train.lr=abc", "train.lr must be a number > 0, got 'abc'"),
-    ("train.max_steps=0", "train.max_steps must be an integer >= 1, got 0"),
-    ("train.grad_clip=-1", "train.grad_clip must be a number >= 0 or null"),
-    ("train.checkpoint_every=-5", "train.checkpoint_every must be an integer >= 0"),
-    ("train.warmup_steps=1.5", "train.warmup_steps must be an integer >= 0"),
-])
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("train.lr=-0.01", "train.lr must be a number > 0, got -0.01"),
+        ("train.lr=abc", "train.lr must be a number > 0, got 'abc'"),
+        ("train.max_steps=0", "train.max_steps must be an integer >= 1, got 0"),
+        ("train.grad_clip=-1", "train.grad_clip must be a number >= 0 or null"),
+        ("train.checkpoint_every=-5", "train.checkpoint_every must be an integer >= 0"),
+        ("train.warmup_steps=1.5", "train.warmup_steps must be an integer >= 0"),
+    ],
+)
 def test_bad_config_values_fail_before_anything_runs(tmp_path, capsys, override, match):
     out = tmp_path / "run"
     assert match in _cli_fail(["train", "uq4r_tiny", *TINY, override, "--out", str(out)], capsys)
@@ -356,7 +401,9 @@ def test_bad_budgets_fail_before_anything_runs(tmp_path, capsys):
         out = tmp_path / cmd[0]
         err = _cli_fail([*cmd, "--budget-minutes", "-1", "--out", str(out)], capsys)
         assert "--budget-minutes must be a number of minutes > 0, got -1" in err and not out.exists()
-    err = _cli_fail(["quickstart", "--config", "uq4r_tiny", *TINY, "train.lr=abc", "--out", str(tmp_path / "q")], capsys)
+    err = _cli_fail(
+        ["quickstart", "--config", "uq4r_tiny", *TINY, "train.lr=abc", "--out", str(tmp_path / "q")], capsys
+    )
     assert "train.lr" in err  # before quickstart's untrained evaluation
 
 
@@ -377,7 +424,9 @@ def test_a_non_finite_loss_stops_at_once_and_keeps_the_last_finite_checkpoint(tm
 
     monkeypatch.setattr(UQ4RModule, "compute_loss", poisoned)
     run = tmp_path / "run"
-    err = _cli_fail(["train", "uq4r_tiny", *TINY, "train.max_steps=50", "--out", str(run), "--no-progress"], capsys, code=1)
+    err = _cli_fail(
+        ["train", "uq4r_tiny", *TINY, "train.max_steps=50", "--out", str(run), "--no-progress"], capsys, code=1
+    )
     assert "the loss is nan at step 4" in err and "=nan" in err and "last finite checkpoint is kept" in err
     state = read_checkpoint(run / "checkpoints" / "last.ckpt")
     assert state["global_step"] == 2  # checkpoint_every=2: the save at step 2, nothing after the NaN
@@ -397,7 +446,9 @@ def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeyp
 
     monkeypatch.setattr(train.PeriodicCheckpoint, "on_train_batch_end", poison_then_save)
     run = tmp_path / "run"
-    err = _cli_fail(["train", "uq4r_tiny", *TINY, "train.max_steps=6", "--out", str(run), "--no-progress"], capsys, code=1)
+    err = _cli_fail(
+        ["train", "uq4r_tiny", *TINY, "train.max_steps=6", "--out", str(run), "--no-progress"], capsys, code=1
+    )
     assert "is NaN or inf after step 4" in err and "last finite checkpoint is kept" in err
     assert read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"] == 2
 
@@ -405,8 +456,9 @@ def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeyp
 def test_encode_input_rules():
     from uq4r.factory import create_model
 
-    model = create_model("uq4r_tiny", dim=32, **{"backbone.embed_dim": 32, "backbone.depth": 4,
-                                                  "backbone.out_layers": [0, 1, 2, 3]}).eval()
+    model = create_model(
+        "uq4r_tiny", dim=32, **{"backbone.embed_dim": 32, "backbone.depth": 4, "backbone.out_layers": [0, 1, 2, 3]}
+    ).eval()
     u8 = torch.randint(0, 256, (1, 2, 3, 28, 28), dtype=torch.uint8)
     with torch.no_grad():
         ref = model.encode(u8.float() / 255).targets
@@ -435,7 +487,9 @@ def test_uv_outside_the_image_samples_the_border():
 
 @pytest.mark.parametrize("side", ["0", "13", "-5"])
 def test_predict_max_side_below_one_patch_is_refused(frames, tmp_path, capsys, side):
-    err = _cli_fail(["predict", str(frames), "--out", str(tmp_path / "p"), "--config", "uq4r_tiny", "--max-side", side], capsys)
+    err = _cli_fail(
+        ["predict", str(frames), "--out", str(tmp_path / "p"), "--config", "uq4r_tiny", "--max-side", side], capsys
+    )
     assert f"--max-side must be >= 14 (one 14-pixel patch), got {side}" in err
 
 
@@ -445,7 +499,9 @@ def test_eval_override_on_a_checkpoint_applies_or_fails_clearly(tmp_path, capsys
     from uq4r.factory import create_model
 
     ckpt = save_model_checkpoint(create_model("uq4r_tiny"), tmp_path / "tiny.pt")
-    err = _cli_fail(["eval", "--checkpoint", str(ckpt), "--override", "model.dim=128", "--out", str(tmp_path / "e")], capsys)
+    err = _cli_fail(
+        ["eval", "--checkpoint", str(ckpt), "--override", "model.dim=128", "--out", str(tmp_path / "e")], capsys
+    )
     assert "--override model.dim=128 does not fit the weights of checkpoint" in err
     model, _ = _build_model(None, str(ckpt), ["model.chunk_size=123"], "cpu")
     assert model.chunk_size == 123  # an override the weights allow applies
@@ -495,7 +551,10 @@ def test_demo_overrides_are_yaml_values(capsys):
     from uq4r.cli import _model_overrides
 
     assert _model_overrides(["dim=32", "model.decoder.num_blocks=1", "backbone.out_layers=[0,1,1,1]"]) == {
-        "dim": 32, "decoder.num_blocks": 1, "backbone.out_layers": [0, 1, 1, 1]}
+        "dim": 32,
+        "decoder.num_blocks": 1,
+        "backbone.out_layers": [0, 1, 1, 1],
+    }
     assert cli(["demo", "--views", "2", "--size", "28", "28", "--queries", "8", "dim=32", "backbone.embed_dim=32"]) == 0
     assert "params=" in capsys.readouterr().out
 
@@ -517,7 +576,9 @@ def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkey
     monkeypatch.setattr(qs, "calibrate_steps", lambda cfg, budget, share=0.85: (10, 3.69))
     monkeypatch.setattr(train, "fit", fake_fit)
     with pytest.raises(Captured):
-        qs.run_quickstart(tmp_path / "q", budget_minutes=2.0, overrides=TINY, eval_clips=1, progress=False, config="uq4r_tiny")
+        qs.run_quickstart(
+            tmp_path / "q", budget_minutes=2.0, overrides=TINY, eval_clips=1, progress=False, config="uq4r_tiny"
+        )
     assert seen["max_steps"] >= 10**6  # no step cap from the probe: the wall clock ends training
     assert seen["budget"] == pytest.approx(0.85 * 2.0)
 
@@ -532,7 +593,9 @@ def test_user_errors_are_one_line_exit_2_and_debug_shows_the_traceback(frames, t
 
 
 def test_help_is_fast_and_imports_no_torch():
-    probe = "import sys; sys.argv = ['uq4r', '--help']; from uq4r.cli import main; main(); print('torch' in sys.modules)"
+    probe = (
+        "import sys; sys.argv = ['uq4r', '--help']; from uq4r.cli import main; main(); print('torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, env=_env())
     assert out.stdout.strip().splitlines()[-1] == "False"
     best = min(_timed(["--help"]) for _ in range(3))

@@ -1,4 +1,5 @@
 """CameraHead: shapes, activations, refinement semantics, VGGT key layout, registry build."""
+
 from __future__ import annotations
 
 import pytest
@@ -79,9 +80,18 @@ def test_shape_errors():
 def test_vggt_key_layout_and_filter():
     head = small_head()
     keys = set(head.state_dict())
-    for k in ("empty_pose_tokens", "token_norm.weight", "trunk_norm.bias", "embed_pose.weight",
-              "poseLN_modulation.1.weight", "pose_branch.fc1.weight", "pose_branch.fc2.bias",
-              "trunk.0.attn.qkv.weight", "trunk.0.ls1.gamma", "trunk.0.mlp.fc2.weight"):
+    for k in (
+        "empty_pose_tokens",
+        "token_norm.weight",
+        "trunk_norm.bias",
+        "embed_pose.weight",
+        "poseLN_modulation.1.weight",
+        "pose_branch.fc1.weight",
+        "pose_branch.fc2.bias",
+        "trunk.0.attn.qkv.weight",
+        "trunk.0.ls1.gamma",
+        "trunk.0.mlp.fc2.weight",
+    ):
         assert k in keys
     assert head.pose_branch.fc1.out_features == 16
     sd = {f"camera_head.{k}": v for k, v in head.state_dict().items()}

@@ -1,4 +1,5 @@
 """Dense heads: per-pixel depth from a pyramid level in encode, and the dense scale-invariant loss."""
+
 from __future__ import annotations
 
 import math
@@ -23,7 +24,9 @@ def test_dense_depth_head_shapes():
 def test_model_fills_enc_dense_only_when_configured():
     plain = uq4r.create_model("uq4r_tiny", **{"backbone.depth": 4, "backbone.out_layers": [0, 1, 2, 3]})
     assert plain.encode(torch.rand(1, 2, 3, 28, 28)).dense == {}
-    off = uq4r.create_model("quickstart", **SMALL, **{"dense_heads.depth": None, "heads.depth": {"name": "depth", "input": "qs"}})
+    off = uq4r.create_model(
+        "quickstart", **SMALL, **{"dense_heads.depth": None, "heads.depth": {"name": "depth", "input": "qs"}}
+    )
     assert off.encode(torch.rand(1, 2, 3, 28, 28)).dense == {}  # a dense head switched off by an override
     model = uq4r.create_model("quickstart", **SMALL)
     enc = model.encode(torch.rand(1, 2, 3, 28, 28))

@@ -1,4 +1,5 @@
 """corr_offset / corr_from_match: start at their base position; the model wires their inputs or says what is missing."""
+
 from __future__ import annotations
 
 import pytest
@@ -8,8 +9,15 @@ from uq4r.config import load_config
 from uq4r.factory import create_model
 from uq4r.heads.match import CorrFromPosition
 
-SMALL = ["model.dim=16", "model.backbone.stem_dims=[8,8,16]", "model.backbone.embed_dim=16", "model.backbone.depth=2",
-         "model.backbone.num_heads=2", "model.backbone.out_dim=16", "model.decoder.num_blocks=1"]
+SMALL = [
+    "model.dim=16",
+    "model.backbone.stem_dims=[8,8,16]",
+    "model.backbone.embed_dim=16",
+    "model.backbone.depth=2",
+    "model.backbone.num_heads=2",
+    "model.backbone.out_dim=16",
+    "model.decoder.num_blocks=1",
+]
 
 
 def test_head_starts_at_its_base_and_checks_shapes() -> None:
@@ -20,9 +28,16 @@ def test_head_starts_at_its_base_and_checks_shapes() -> None:
         head(x, base[:, :3])
 
 
-@pytest.mark.parametrize("extra", [["model.heads.corr={name: corr_offset, input: qc_uv}"],
-                                   ["model.matcher={name: global_match, level: 1, match_dim: 8}",
-                                    "model.heads.corr={name: corr_from_match, input: qc_match}"]])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["model.heads.corr={name: corr_offset, input: qc_uv}"],
+        [
+            "model.matcher={name: global_match, level: 1, match_dim: 8}",
+            "model.heads.corr={name: corr_from_match, input: qc_match}",
+        ],
+    ],
+)
 def test_model_feeds_the_position_to_the_head(extra: list[str]) -> None:
     torch.manual_seed(0)
     model = create_model(load_config("quickstart", SMALL + extra).model).eval()

@@ -1,4 +1,5 @@
 """Import hygiene of the package, read with ``ast``: no cycles, no arrow from a lower module upwards."""
+
 from __future__ import annotations
 
 import ast
@@ -156,11 +157,7 @@ def test_no_import_cycles() -> None:
     """
     graph = import_graph()
     for mod, targets in graph.items():
-        graph[mod] = {
-            t
-            for t in targets
-            if not (_is_package_init(t) and mod.startswith(t + ".")) and t != "uq4r"
-        }
+        graph[mod] = {t for t in targets if not (_is_package_init(t) and mod.startswith(t + ".")) and t != "uq4r"}
     cycles = _find_cycles(graph)
     assert not cycles, "import cycles between uq4r modules: " + "; ".join(" <-> ".join(c) for c in cycles)
 
@@ -206,4 +203,3 @@ def test_the_walker_flags_what_it_should():
     assert ("uq4r", True) in found and ("uq4r.eval.metrics", False) in found and ("uq4r.registry", False) in found
     assert _find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _find_cycles({"a": {"b"}, "b": set()}) == []
-

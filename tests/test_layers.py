@@ -1,4 +1,5 @@
 """uq4r.layers: RoPE, attention, FFNs, the block and the activation table; the state-dict keys they keep."""
+
 from __future__ import annotations
 
 import ast
@@ -99,7 +100,9 @@ def test_attention_module_rope_and_qk_norm_change_the_output():
     tables = rope_2d_tables(grid_positions(2, 2, 2), 8)
     assert plain(x).shape == (2, 6, 16)
     assert not torch.allclose(plain(x), plain(x, tables))
-    assert set(plain.state_dict()) == {f"{m}.{p}" for m in ("qkv", "q_norm", "k_norm", "proj") for p in ("weight", "bias")}
+    assert set(plain.state_dict()) == {
+        f"{m}.{p}" for m in ("qkv", "q_norm", "k_norm", "proj") for p in ("weight", "bias")
+    }
     with pytest.raises(ValueError, match="not divisible by num_heads"):
         Attention(10, 3)
 

@@ -1,4 +1,5 @@
 """Two-process DDP on CPU (gloo) through Lightning: both ranks must end with identical weights."""
+
 import subprocess
 import sys
 import textwrap

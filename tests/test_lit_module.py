@@ -2,9 +2,9 @@ import math
 
 import pytest
 import torch
+from test_lit_train import _cfg
 
 from uq4r.lit.module import UQ4RModule, warmup_cosine
-from test_lit_train import _cfg
 
 
 def test_warmup_then_cosine_to_min():
@@ -27,15 +27,21 @@ def test_optimizer_groups_follow_the_paper():
     module = UQ4RModule(_cfg("train.backbone_lr_mult=0.1", "train.lr=1e-4", "train.max_steps=10"))
     opt = module.configure_optimizers()["optimizer"]
     groups = {g["name"]: g for g in opt.param_groups}
-    assert groups["backbone"]["initial_lr"] == pytest.approx(1e-5) and groups["new"]["initial_lr"] == pytest.approx(1e-4)
-    assert opt.defaults["eps"] == 1e-10 and opt.defaults["weight_decay"] == 1e-3 and opt.defaults["betas"] == (0.9, 0.999)
+    assert groups["backbone"]["initial_lr"] == pytest.approx(1e-5) and groups["new"]["initial_lr"] == pytest.approx(
+        1e-4
+    )
+    assert (
+        opt.defaults["eps"] == 1e-10 and opt.defaults["weight_decay"] == 1e-3 and opt.defaults["betas"] == (0.9, 0.999)
+    )
     n_backbone = sum(p.numel() for p in groups["backbone"]["params"])
     assert n_backbone == sum(p.numel() for p in module.model.backbone.parameters())
     assert n_backbone + sum(p.numel() for p in groups["new"]["params"]) == sum(p.numel() for p in module.parameters())
 
 
 def test_uniform_depth_queries_cover_every_view_and_repeat_per_step():
-    module = UQ4RModule(_cfg("train.uniform_depth_queries=256", "loss.terms.depth_uniform={name: depth_silog, queries: uniform}"))
+    module = UQ4RModule(
+        _cfg("train.uniform_depth_queries=256", "loss.terms.depth_uniform={name: depth_silog, queries: uniform}")
+    )
     batch = {"images": torch.rand(1, 3, 3, 56, 56)}
     uv, s = module.uniform_query_set(batch)
     assert uv.shape == (1, 256, 2) and s.shape == (1, 256)

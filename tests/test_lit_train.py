@@ -84,7 +84,9 @@ def test_frozen_backbone_leaves_the_optimizer_and_stays_in_eval_mode(tmp_path):
     FrozenBackboneEval().on_train_batch_start(None, module, None, 0)
     assert not module.model.backbone.training and module.model.decoder.training
     before = {k: v.clone() for k, v in module.model.backbone.state_dict().items()}
-    ckpt = fit(_cfg("train.freeze_backbone=true", "train.max_steps=2", "train.grad_norm_every=1"), tmp_path, progress=False)
+    ckpt = fit(
+        _cfg("train.freeze_backbone=true", "train.max_steps=2", "train.grad_norm_every=1"), tmp_path, progress=False
+    )
     after = load_model(ckpt).backbone.state_dict()
     for k, v in after.items():
         assert torch.equal(v, before[k]), k  # same seed, same init: a frozen backbone is untouched by training
@@ -94,7 +96,9 @@ def test_unfreeze_last_blocks_trains_only_those(tmp_path):
     module, _ = prepare(_cfg("train.freeze_backbone=true", "train.unfreeze_last_blocks=1"))
     groups = {g["name"]: g for g in module.configure_optimizers()["optimizer"].param_groups}
     last = {id(p) for p in module.model.backbone.blocks[-1].parameters()}
-    assert {id(p) for p in groups["backbone"]["params"]} == last | {id(p) for p in module.model.backbone.norm.parameters()}
+    assert {id(p) for p in groups["backbone"]["params"]} == last | {
+        id(p) for p in module.model.backbone.norm.parameters()
+    }
     assert module.model.backbone.training  # partly trainable: dropout / drop-path behave as in training
     with pytest.raises(ValueError, match="needs train.freeze_backbone: true"):
         prepare(_cfg("train.unfreeze_last_blocks=1"))

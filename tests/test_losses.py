@@ -1,4 +1,5 @@
 """Loss terms: hand-computed formulas, dataset overrides, the weighted total, bf16 and zero motion."""
+
 from __future__ import annotations
 
 import math
@@ -10,13 +11,13 @@ import torch
 from omegaconf import OmegaConf
 
 import uq4r
+from uq4r.config import load_config
 from uq4r.geometry import (
     encoding_to_extrinsics_intrinsics,
     extrinsics_intrinsics_to_encoding,
     invert_extrinsics,
     quaternion_xyzw_to_matrix,
 )
-from uq4r.config import load_config
 from uq4r.losses.base import LossValue, TotalLoss, confidence_weighted, discard_outliers, normalize_dataset_name
 from uq4r.losses.camera import CameraLoss, quaternion_multiply_xyzw
 from uq4r.losses.confidence_l1 import DepthLoss, PointLoss, gather_source_depth
@@ -94,7 +95,12 @@ def fake_output(batch: dict, noise: float = 0.05, param: str = "dir_mag") -> Que
         corr_conf=torch.randn(B, Q, 4, generator=g),
         depth=depth_gt * (1 + noise * torch.randn(B, Q, generator=g)).abs(),
         depth_conf=1 + depth_logit.exp(),
-        raw={"point_conf_raw": point_logit, "depth_conf_raw": depth_logit, "flow_dir": flow["flow_dir"], "flow_mag": flow["flow_mag"]},
+        raw={
+            "point_conf_raw": point_logit,
+            "depth_conf_raw": depth_logit,
+            "flow_dir": flow["flow_dir"],
+            "flow_mag": flow["flow_mag"],
+        },
     )
 
 
@@ -207,8 +213,14 @@ def test_former_raw_key_still_reads():
     with pytest.warns(DeprecationWarning):
         old = QueryOutput(depth=out.depth, depth_conf=out.depth_conf, raw={"depth_conf_logit": torch.zeros(B, Q)})
     assert list(old.raw) == ["depth_conf_raw"]
-    torch.testing.assert_close(DepthLoss()(old, None, batch).per_sample, DepthLoss()(
-        QueryOutput(depth=out.depth, depth_conf=out.depth_conf, raw={"depth_conf_raw": torch.zeros(B, Q)}), None, batch).per_sample)
+    torch.testing.assert_close(
+        DepthLoss()(old, None, batch).per_sample,
+        DepthLoss()(
+            QueryOutput(depth=out.depth, depth_conf=out.depth_conf, raw={"depth_conf_raw": torch.zeros(B, Q)}),
+            None,
+            batch,
+        ).per_sample,
+    )
 
 
 def test_flow_displacement_alpha_balance():
@@ -232,7 +244,9 @@ def test_flow_displacement_alpha_balance():
     batch["flow"][0] = 0.0
     pred[0] = torch.tensor([0.01, 0.0, 0.0])
     val = term(out, None, batch)
-    assert val.per_sample[0].item() == pytest.approx(radial_log(torch.tensor([0.01, 0.0, 0.0])).abs().sum().item(), rel=1e-5)
+    assert val.per_sample[0].item() == pytest.approx(
+        radial_log(torch.tensor([0.01, 0.0, 0.0])).abs().sum().item(), rel=1e-5
+    )
     # nothing valid: unavailable
     batch["query_valid"][1] = False
     val = term(out, None, batch)
@@ -258,7 +272,10 @@ def test_flow_direction_formula(param):
     gt_dir = batch["flow"] / batch["flow"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     direction, mag = out.raw["flow_dir"], out.raw["flow_mag"]
     expected = torch.stack(
-        [(1 - (direction[b][dyn[b]] * gt_dir[b][dyn[b]]).sum(-1)).mean() + 2.0 * mag[b][~dyn[b]].mean() for b in range(B)]
+        [
+            (1 - (direction[b][dyn[b]] * gt_dir[b][dyn[b]]).sum(-1)).mean() + 2.0 * mag[b][~dyn[b]].mean()
+            for b in range(B)
+        ]
     )
     val = FlowDirectionLoss(lambda_stat=2.0)(out, None, batch)
     assert torch.allclose(val.per_sample, expected, atol=1e-6)
@@ -350,14 +367,20 @@ def test_camera_loss_parts_and_refinement_weights():
 
 
 # -- the weighted total ----------------------------------------------------------------------
-_PAPER_ROWS = {r"\mathcal L_d": "depth", r"\mathcal L_P": "point", r"\mathcal L_\Delta": "flow_displacement",
-               "Direction/static": "flow_direction", r"\mathcal L_f": "correspondence", r"\mathcal L_\pi": "camera"}
+_PAPER_ROWS = {
+    r"\mathcal L_d": "depth",
+    r"\mathcal L_P": "point",
+    r"\mathcal L_\Delta": "flow_displacement",
+    "Direction/static": "flow_direction",
+    r"\mathcal L_f": "correspondence",
+    r"\mathcal L_\pi": "camera",
+}
 
 
 def _paper_loss_table(text: str) -> tuple[dict, dict]:
     """The supplementary's loss-weight table -> ({term: (default, {dataset: weight})}, {term: outer})."""
-    body = text[text.index(r"\label{sec:supp-objectives}"):]
-    body = body[body.index(r"\midrule") + len(r"\midrule"):body.index(r"\bottomrule")]
+    body = text[text.index(r"\label{sec:supp-objectives}") :]
+    body = body[body.index(r"\midrule") + len(r"\midrule") : body.index(r"\bottomrule")]
     table, outer = {}, {}
     for row in filter(None, (r.strip() for r in body.split("\\\\"))):
         label, default, overrides = (c.strip() for c in row.split("&"))
@@ -502,7 +525,9 @@ def test_depth_silog_hand_case():
     out.depth = gt * 2.0  # a pure scale error: g = log 2 everywhere
     g = math.log(2.0)
     assert torch.allclose(DepthSILogLoss(lam=1.0)(out, None, batch).per_sample, torch.zeros(B), atol=1e-6)
-    assert torch.allclose(DepthSILogLoss(lam=0.5)(out, None, batch).per_sample, torch.full((B,), 0.5 * g * g), atol=1e-5)
+    assert torch.allclose(
+        DepthSILogLoss(lam=0.5)(out, None, batch).per_sample, torch.full((B,), 0.5 * g * g), atol=1e-5
+    )
     assert torch.allclose(DepthSILogLoss(lam=0.0)(out, None, batch).per_sample, torch.full((B,), g * g), atol=1e-5)
     with pytest.raises(ValueError, match="lam"):
         DepthSILogLoss(lam=2.0)

@@ -1,4 +1,5 @@
 """uq4r.malloc: glibc thresholds are applied once, or the function says it did nothing."""
+
 from __future__ import annotations
 
 import subprocess
@@ -6,14 +7,18 @@ import sys
 
 import pytest
 
-CODE = "import uq4r.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b == m.tuned_settings(), a)"
+CODE = (
+    "import uq4r.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b == m.tuned_settings(), a)"
+)
 
 
 def _run(env_extra: dict[str, str]) -> str:
     import os
 
     env = {**os.environ, **env_extra}
-    return subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, env=env, check=True).stdout.strip()
+    return subprocess.run(
+        [sys.executable, "-c", CODE], capture_output=True, text=True, env=env, check=True
+    ).stdout.strip()
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt is Linux-only")

@@ -24,8 +24,15 @@ def test_output_shapes_and_finiteness(model, clip):
     Q = 37
     uv = torch.rand(2, Q, 2) * 2 - 1
     out = model.query(enc, uv, torch.randint(0, 3, (2, Q)), torch.randint(0, 3, (2, Q)))
-    shapes = {"point": (2, Q, 3), "flow": (2, Q, 3), "corr": (2, Q, 2), "point_conf": (2, Q),
-              "corr_conf": (2, Q, 4), "depth": (2, Q), "depth_conf": (2, Q)}
+    shapes = {
+        "point": (2, Q, 3),
+        "flow": (2, Q, 3),
+        "corr": (2, Q, 2),
+        "point_conf": (2, Q),
+        "corr_conf": (2, Q, 4),
+        "depth": (2, Q),
+        "depth_conf": (2, Q),
+    }
     for k, shp in shapes.items():
         v = getattr(out, k)
         assert tuple(v.shape) == shp, k
@@ -139,7 +146,7 @@ def test_subpixel_queries_vary_continuously(model, clip):
 
 def test_align_corners_false_convention():
     """Pixel centre x maps to (x + 0.5) / W * 2 - 1 and samples exactly that pixel's value."""
-    B, D, T, H, W = 1, 2, 3, 4, 6
+    B, T, H, W = 1, 3, 4, 6
     xs = torch.arange(W, dtype=torch.float32).view(1, 1, 1, 1, W).expand(B, 1, T, H, W)
     ys = torch.arange(H, dtype=torch.float32).view(1, 1, 1, H, 1).expand(B, 1, T, H, W)
     vol = torch.cat([xs, ys], dim=1) + 100 * torch.arange(T).view(1, 1, T, 1, 1)
@@ -180,7 +187,9 @@ def test_bad_inputs_raise_clear_errors(model, clip):
 @torch.no_grad()
 def test_empty_query_set_returns_empty_outputs(model, clip):
     enc = model.encode(clip)
-    out = model.query(enc, torch.zeros(2, 0, 2), torch.zeros(2, 0, dtype=torch.long), torch.zeros(2, 0, dtype=torch.long))
+    out = model.query(
+        enc, torch.zeros(2, 0, 2), torch.zeros(2, 0, dtype=torch.long), torch.zeros(2, 0, dtype=torch.long)
+    )
     assert out.point.shape == (2, 0, 3) and out.depth.shape == (2, 0) and out.corr_conf.shape == (2, 0, 4)
 
 

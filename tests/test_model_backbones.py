@@ -1,4 +1,5 @@
 """Every backbone family runs inside a full UniQuery4R model (tiny sizes) through encode/query."""
+
 import pytest
 import torch
 

@@ -5,6 +5,7 @@ checkpoints are written in DA3's (``model.backbone.pretrained.*``) and VGGT's
 (``aggregator.*`` / ``camera_head.*``) published key layouts. Everything goes through the
 ``uq4r`` command line, as on the cluster (docs/paper_recipe.md has the full-size commands).
 """
+
 from __future__ import annotations
 
 import re
@@ -42,11 +43,22 @@ train:
 """
 VGGT_BACKBONE = "model.backbone={name: vggt_tiny, img_size: 28, depth: 2, out_layers: [0, 0, 1, 1]}"
 # paper_mixture's members, then the other shipped readers as extra members
-MEMBERS = {"pointodyssey": "pointodyssey", "cotracker3_kubric": "kubric", "dynamic_replica": "dynamic_replica",
-           "tapvid3d": "tapvid3d", "sintel": "sintel", "folder": "folder"}
-EXPORT = {"pointodyssey": exporters.export_pointodyssey, "kubric": exporters.export_kubric,
-          "dynamic_replica": exporters.export_dynamic_replica, "tapvid3d": exporters.export_tapvid3d,
-          "sintel": exporters.export_sintel, "folder": exporters.export_folder}
+MEMBERS = {
+    "pointodyssey": "pointodyssey",
+    "cotracker3_kubric": "kubric",
+    "dynamic_replica": "dynamic_replica",
+    "tapvid3d": "tapvid3d",
+    "sintel": "sintel",
+    "folder": "folder",
+}
+EXPORT = {
+    "pointodyssey": exporters.export_pointodyssey,
+    "kubric": exporters.export_kubric,
+    "dynamic_replica": exporters.export_dynamic_replica,
+    "tapvid3d": exporters.export_tapvid3d,
+    "sintel": exporters.export_sintel,
+    "folder": exporters.export_folder,
+}
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +67,9 @@ def toy(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("recipe")
     args = []
     for i, (key, fmt) in enumerate(MEMBERS.items()):
-        EXPORT[fmt](exporters.synthetic_raw_clip(seed=10 + i, num_views=4, height=28, width=28, num_tracks=48), root / fmt)
+        EXPORT[fmt](
+            exporters.synthetic_raw_clip(seed=10 + i, num_views=4, height=28, width=28, num_tracks=48), root / fmt
+        )
         node = f"data.train.datasets.{key}"
         if key in ("tapvid3d", "sintel", "folder"):  # not in paper_mixture: added as members
             args.append(f"{node}={{name: {fmt}, root: {root / fmt}}}")
@@ -73,8 +87,13 @@ def toy(tmp_path_factory) -> dict:
     vggt.update({f"camera_head.{k}": v - 0.25 for k, v in vm.camera_head.state_dict().items()})
     vggt["track_head.fnet.conv.weight"] = torch.zeros(2, 2)
     torch.save(vggt, root / "vggt_tiny.pt")
-    return {"root": root, "config": str(cfg_path), "args": args, "da3": root / "da3_tiny.safetensors",
-            "vggt": root / "vggt_tiny.pt"}
+    return {
+        "root": root,
+        "config": str(cfg_path),
+        "args": args,
+        "da3": root / "da3_tiny.safetensors",
+        "vggt": root / "vggt_tiny.pt",
+    }
 
 
 def test_dry_run_builds_every_member_and_checks_weights(toy, capsys):
@@ -100,7 +119,15 @@ def test_dry_run_names_a_reader_typo_and_a_wrong_weights_file(toy, capsys):
 
 def test_one_step_from_da3_weights_resume_and_eval_tables(toy, capsys):
     run = toy["root"] / "run_da3"
-    base = ["train", toy["config"], *toy["args"], f"model.backbone.weights={toy['da3']}", "--out", str(run), "--no-progress"]
+    base = [
+        "train",
+        toy["config"],
+        *toy["args"],
+        f"model.backbone.weights={toy['da3']}",
+        "--out",
+        str(run),
+        "--no-progress",
+    ]
     assert uq4r(base) == 0
     assert "(da3 layout): " in capsys.readouterr().err
     ckpt = read_checkpoint(run / "checkpoints" / "last.ckpt")
@@ -113,8 +140,26 @@ def test_one_step_from_da3_weights_resume_and_eval_tables(toy, capsys):
     assert uq4r([*base, "train.max_steps=2", "--resume"]) == 0
     assert read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"] == 2
     capsys.readouterr()
-    rc = uq4r(["eval", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--num-clips", "1", "--views", "3",
-               "--size", "28", "28", "--num-tracks", "16", "--max-targets", "4", "--out", str(toy["root"] / "eval")])
+    rc = uq4r(
+        [
+            "eval",
+            "--checkpoint",
+            str(run / "checkpoints" / "last.ckpt"),
+            "--num-clips",
+            "1",
+            "--views",
+            "3",
+            "--size",
+            "28",
+            "28",
+            "--num-tracks",
+            "16",
+            "--max-targets",
+            "4",
+            "--out",
+            str(toy["root"] / "eval"),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert "WorldTrack scene flow" in out and "WorldTrack dynamic-point tracking" in out and "| trained |" in out
@@ -122,8 +167,20 @@ def test_one_step_from_da3_weights_resume_and_eval_tables(toy, capsys):
 
 def test_one_step_from_vggt_weights_with_a_frozen_backbone(toy, capsys):
     run = toy["root"] / "run_vggt"
-    rc = uq4r(["train", toy["config"], *toy["args"], VGGT_BACKBONE, f"model.backbone.weights={toy['vggt']}",
-               f"model.camera_head.weights={toy['vggt']}", "train.freeze_backbone=true", "--out", str(run), "--no-progress"])
+    rc = uq4r(
+        [
+            "train",
+            toy["config"],
+            *toy["args"],
+            VGGT_BACKBONE,
+            f"model.backbone.weights={toy['vggt']}",
+            f"model.camera_head.weights={toy['vggt']}",
+            "train.freeze_backbone=true",
+            "--out",
+            str(run),
+            "--no-progress",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     assert "model.camera_head.weights: vggt_tiny.pt (vggt layout)" in err and "backbone frozen" in err
@@ -131,7 +188,7 @@ def test_one_step_from_vggt_weights_with_a_frozen_backbone(toy, capsys):
     published = torch.load(toy["vggt"], weights_only=True)
     for k, v in sd.items():
         if k.startswith("backbone."):  # frozen: exactly the file's values after a step
-            assert torch.equal(v, published[f"aggregator.{k[len('backbone.'):]}"]), k
+            assert torch.equal(v, published[f"aggregator.{k[len('backbone.') :]}"]), k
     moved = [k for k, v in sd.items() if k.startswith("camera_head.") and not torch.equal(v, published[k])]
     assert moved, "the camera head should train"
 

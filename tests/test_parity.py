@@ -1,11 +1,13 @@
 """check-parity: shipped reference fixtures, other sizes / batches / shapes, failure reporting."""
+
 from __future__ import annotations
 
 import pytest
 import torch
 
 from uq4r import parity
-from uq4r.parity import make_vggt_fixture as make_fixture, run_vggt_fixture as run_fixture
+from uq4r.parity import make_vggt_fixture as make_fixture
+from uq4r.parity import run_vggt_fixture as run_fixture
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +18,8 @@ def vggt_fixture(shared_dir):
 def test_shipped_vggt_fixture_matches_reference(vggt_fixture):
     diffs = parity.check_parity(vggt_fixture)
     assert set(diffs) == (
-        {f"aggregated_tokens.{i}" for i in range(4)} | {f"pose_enc_list.{i}" for i in range(4)}
+        {f"aggregated_tokens.{i}" for i in range(4)}
+        | {f"pose_enc_list.{i}" for i in range(4)}
         | {"patch_start_idx", "extrinsic_last"}
     )
     assert max(diffs.values()) <= 1e-4, diffs
@@ -54,11 +57,30 @@ def test_batch_of_two_reproduces_reference_for_each_clip(vggt_fixture):
 
 def _other_config():
     return {
-        "aggregator": dict(img_size=28, patch_size=14, embed_dim=48, depth=2, num_heads=3, num_register_tokens=2,
-                           patch_embed="conv", aa_order=["global", "frame"], aa_block_size=2, qk_norm=True,
-                           rope_freq=100, init_values=0.05),
-        "camera_head": dict(dim_in=96, trunk_depth=2, num_heads=3, mlp_ratio=2, init_values=0.01,
-                            trans_act="linear", quat_act="linear", fl_act="relu"),
+        "aggregator": dict(
+            img_size=28,
+            patch_size=14,
+            embed_dim=48,
+            depth=2,
+            num_heads=3,
+            num_register_tokens=2,
+            patch_embed="conv",
+            aa_order=["global", "frame"],
+            aa_block_size=2,
+            qk_norm=True,
+            rope_freq=100,
+            init_values=0.05,
+        ),
+        "camera_head": dict(
+            dim_in=96,
+            trunk_depth=2,
+            num_heads=3,
+            mlp_ratio=2,
+            init_values=0.01,
+            trans_act="linear",
+            quat_act="linear",
+            fl_act="relu",
+        ),
         "camera_head_num_iterations": 3,
     }
 

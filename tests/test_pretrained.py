@@ -1,4 +1,5 @@
 """Strict checkpoint loading of VGGT-layout checkpoints: round trip and all-or-nothing failures."""
+
 from __future__ import annotations
 
 import pytest
@@ -49,9 +50,18 @@ def test_round_trip_aggregator_and_head(tmp_path, suffix):
 @pytest.mark.parametrize(
     "corrupt, expected",
     [
-        (lambda sd: sd.pop("aggregator.frame_blocks.1.attn.q_norm.weight"), r"missing keys.*frame_blocks\.1\.attn\.q_norm\.weight"),
-        (lambda sd: sd.__setitem__("aggregator.frame_blocks.0.attn.rope_cache", torch.zeros(2)), r"unexpected keys.*frame_blocks\.0\.attn\.rope_cache"),
-        (lambda sd: sd.__setitem__("aggregator.register_token", torch.zeros(1, 2, 3, 32)), r"wrong shapes.*register_token.*\(1, 2, 3, 32\)"),
+        (
+            lambda sd: sd.pop("aggregator.frame_blocks.1.attn.q_norm.weight"),
+            r"missing keys.*frame_blocks\.1\.attn\.q_norm\.weight",
+        ),
+        (
+            lambda sd: sd.__setitem__("aggregator.frame_blocks.0.attn.rope_cache", torch.zeros(2)),
+            r"unexpected keys.*frame_blocks\.0\.attn\.rope_cache",
+        ),
+        (
+            lambda sd: sd.__setitem__("aggregator.register_token", torch.zeros(1, 2, 3, 32)),
+            r"wrong shapes.*register_token.*\(1, 2, 3, 32\)",
+        ),
     ],
     ids=["missing", "extra", "wrong_shape"],
 )

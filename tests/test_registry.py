@@ -81,9 +81,7 @@ def test_plugin_head_from_yaml_imports_alone(tmp_path, monkeypatch):
 def test_entry_point_plugins(tmp_path, monkeypatch):
     """Modules advertised in the 'uq4r.plugins' entry-point group are imported."""
     (tmp_path / "ep_plugin_mod.py").write_text(
-        "from uq4r.registry import FLOW_PARAMS\n"
-        "@FLOW_PARAMS.register('ep_test_flow')\n"
-        "def make():\n    return None\n"
+        "from uq4r.registry import FLOW_PARAMS\n@FLOW_PARAMS.register('ep_test_flow')\ndef make():\n    return None\n"
     )
     dist = tmp_path / "ep_plugin-0.1.dist-info"
     dist.mkdir()

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 from omegaconf import OmegaConf
+from test_lit_train import TINY as _TRAIN_TINY
 
 from uq4r.checkpoint import read_checkpoint
 from uq4r.lit.train import fit
@@ -19,8 +20,6 @@ from uq4r.sweep import (
     validate,
     write_results,
 )
-
-from test_lit_train import TINY as _TRAIN_TINY
 
 TINY = _TRAIN_TINY + ["train.max_steps=4"]
 
@@ -206,9 +205,13 @@ def test_sweep_end_to_end_resumes_an_interrupted_run_and_isolates_a_failure(tmp_
 
 def test_slurm_executor_through_submitit_local(tmp_path):
     pytest.importorskip("submitit")
-    spec_path = _write_spec(tmp_path, axes={"flow": {"dir_mag": []}}, slurm={"nodes": 1, "gpus_per_node": 0, "timeout_min": 10})
+    spec_path = _write_spec(
+        tmp_path, axes={"flow": {"dir_mag": []}}, slurm={"nodes": 1, "gpus_per_node": 0, "timeout_min": 10}
+    )
     out = tmp_path / "out"
-    code = main([str(spec_path), "--out", str(out), "--executor", "slurm", "--submitit-cluster", "local", "train.max_steps=2"])
+    code = main(
+        [str(spec_path), "--out", str(out), "--executor", "slurm", "--submitit-cluster", "local", "train.max_steps=2"]
+    )
     assert code == 0
     m = json.loads((out / "runs" / "dir_mag" / "seed_0" / "metrics.json").read_text())
     assert m["steps"] == 2 and math.isfinite(m["metrics"]["flow_epe"])
@@ -241,8 +244,11 @@ def test_a_sweep_killed_mid_training_restarts_from_the_checkpoint(tmp_path):
     spec_path = _write_spec(tmp_path, axes={"flow": {"dir_mag": []}}, overrides=TINY + ["train.max_steps=24"])
     out = tmp_path / "out"
     ckpt = out / "runs" / "dir_mag" / "seed_0" / "checkpoints" / "last.ckpt"
-    driver = subprocess.Popen([sys.executable, "-m", "uq4r.sweep", str(spec_path), "--out", str(out)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "uq4r.sweep", str(spec_path), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.time() + 240
         while not ckpt.is_file() and time.time() < deadline and driver.poll() is None:

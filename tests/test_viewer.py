@@ -1,4 +1,5 @@
 """`uq4r view`: headless viser server starts, the scene is populated from a predict folder, it stops."""
+
 from __future__ import annotations
 
 import socket
@@ -30,7 +31,9 @@ def _make_folder(tmp_path: Path) -> Path:
     out = tmp_path / "pred"
     (out / "points").mkdir(parents=True)
     save_predictions(out / "predictions.npz", pred)
-    write_ply(out / "points" / "static_fused.ply", g.normal(size=(100, 3)), g.integers(0, 255, (100, 3), dtype=np.uint8))
+    write_ply(
+        out / "points" / "static_fused.ply", g.normal(size=(100, 3)), g.integers(0, 255, (100, 3), dtype=np.uint8)
+    )
     for t in range(3):
         write_ply(out / "points" / f"dynamic_{t:04d}.ply", g.normal(size=(10, 3)), np.zeros((10, 3), np.uint8))
     return out

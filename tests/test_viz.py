@@ -1,11 +1,20 @@
 """Pictures: depth colour maps, track drawings, mask overlays, trajectory plot, montage and MP4."""
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
 
-from uq4r.viz import colorize_depth, draw_tracks, overlay_mask, overview, plot_trajectory_topdown, track_colors, write_video
+from uq4r.viz import (
+    colorize_depth,
+    draw_tracks,
+    overlay_mask,
+    overview,
+    plot_trajectory_topdown,
+    track_colors,
+    write_video,
+)
 
 
 def test_colorize_depth_near_is_warm_and_invalid_black():

@@ -1,4 +1,5 @@
 """Published weights from config keys: layout detection, strict loading, meta-device checks, freezing."""
+
 from __future__ import annotations
 
 import json
@@ -18,14 +19,27 @@ from uq4r.weights import (
     published_weights_skipped,
 )
 
-DA3 = {"model.backbone": {"name": "da3_tiny", "embed_dim": 24, "depth": 4, "num_heads": 2, "out_layers": [0, 1, 2, 3],
-                          "alt_start": 2}, "model.dim": 32, "model.decoder.num_blocks": 1}
-VGGT = {"model.backbone": {"name": "vggt_tiny", "img_size": 28, "depth": 2, "out_layers": [0, 0, 1, 1]},
-        "model.dim": 32, "model.decoder.num_blocks": 1}
+DA3 = {
+    "model.backbone": {
+        "name": "da3_tiny",
+        "embed_dim": 24,
+        "depth": 4,
+        "num_heads": 2,
+        "out_layers": [0, 1, 2, 3],
+        "alt_start": 2,
+    },
+    "model.dim": 32,
+    "model.decoder.num_blocks": 1,
+}
+VGGT = {
+    "model.backbone": {"name": "vggt_tiny", "img_size": 28, "depth": 2, "out_layers": [0, 0, 1, 1]},
+    "model.dim": 32,
+    "model.decoder.num_blocks": 1,
+}
 
 
 def _model(spec: dict, **weights: str):
-    cfg = {k[len("model."):]: v for k, v in spec.items()}
+    cfg = {k[len("model.") :]: v for k, v in spec.items()}
     cfg["backbone"] = dict(cfg["backbone"], **({"weights": weights["backbone"]} if "backbone" in weights else {}))
     if "camera_head" in weights:
         cfg["camera_head"] = {"name": "camera", "trunk_depth": 1, "num_heads": 2, "weights": weights["camera_head"]}
@@ -145,7 +159,9 @@ def test_skipped_context_builds_without_reading(tmp_path):
         _model(DA3, backbone=str(tmp_path / "absent.safetensors"))
 
 
-@pytest.mark.parametrize("spec, lists", [(DA3, ["blocks"]), (VGGT, ["frame_blocks", "global_blocks"])], ids=["da3", "vggt"])
+@pytest.mark.parametrize(
+    "spec, lists", [(DA3, ["blocks"]), (VGGT, ["frame_blocks", "global_blocks"])], ids=["da3", "vggt"]
+)
 def test_freeze_backbone_keeps_last_blocks_trainable(spec, lists):
     bb = _model(spec).backbone
     frozen, trainable = freeze_backbone(bb, 1)
@@ -169,10 +185,14 @@ def test_load_part_weights_on_a_module(tmp_path):
     assert all(float(v.abs().sum()) == 0 for v in head.state_dict().values())
 
 
-@pytest.mark.parametrize("config, manifest, parts", [
-    ("uq4r_paper", "da3/da3_giant_state_dict_manifest.json", ["backbone"]),
-    ("uq4r_vggt_1b", "vggt/vggt_1b_state_dict_manifest.json", ["backbone", "camera_head"]),
-], ids=["da3_giant", "vggt_1b"])
+@pytest.mark.parametrize(
+    "config, manifest, parts",
+    [
+        ("uq4r_paper", "da3/da3_giant_state_dict_manifest.json", ["backbone"]),
+        ("uq4r_vggt_1b", "vggt/vggt_1b_state_dict_manifest.json", ["backbone", "camera_head"]),
+    ],
+    ids=["da3_giant", "vggt_1b"],
+)
 def test_published_full_size_layouts_fit_the_shipped_configs(shared_dir, config, manifest, parts):
     """The released files' {key: shape} manifests select onto our full-size modules (meta device, no data)."""
     from uq4r.state_dict import check_state_dict

@@ -1,13 +1,14 @@
 """Windowed prediction: window layout, Sim(3) bookkeeping, exact chaining with an oracle, tiny-model agreement."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
+from uq4r.export import world_points
 from uq4r.predict import PredictOptions, Predictor
 from uq4r.windows import fit_overlap_sim3, predict_windows, sim3_matrix, transform_prediction, window_ranges
-from uq4r.export import world_points
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -21,7 +22,7 @@ def test_window_ranges_cover_with_overlap(n, window, overlap):
     r = window_ranges(n, window, overlap)
     assert r[0][0] == 0 and r[-1][1] == n
     assert all(b - a == min(window, n) for a, b in r)
-    for (a0, b0), (a1, b1) in zip(r, r[1:]):
+    for (a0, b0), (a1, _b1) in zip(r, r[1:]):
         assert a0 < a1 and b0 - a1 >= overlap  # consecutive windows share at least `overlap` frames
 
 
@@ -77,8 +78,14 @@ class OracleWindows:
         E[:, :3, :3] = self.E[gid, :3, :3] @ Ra.T
         E[:, :3, 3] = s * (self.E[gid, :3, 3] - np.einsum("nij,j->ni", E[:, :3, :3], ta))
         E[:, 3, 3] = 1
-        X_g = np.stack([canon[None, :, 0] * 0.05 + 0.01 * gid[:, None], canon[None, :, 1] * 0.05 + 0 * gid[:, None],
-                        np.full((n, len(p)), 2.0) + 0.1 * gid[:, None]], axis=-1)
+        X_g = np.stack(
+            [
+                canon[None, :, 0] * 0.05 + 0.01 * gid[:, None],
+                canon[None, :, 1] * 0.05 + 0 * gid[:, None],
+                np.full((n, len(p)), 2.0) + 0.1 * gid[:, None],
+            ],
+            axis=-1,
+        )
         pairs_t = np.where(np.arange(n) < n - 1, gid + 1, gid[-1] - 1)
         F_g = np.where((pairs_t > gid)[:, None], self.v[gid], -self.v[np.minimum(pairs_t, self.T - 1)])
         flow = np.broadcast_to((s * F_g @ Ra.T)[:, None, None, :], (n, self.H, self.W, 3))

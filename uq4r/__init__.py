@@ -8,6 +8,7 @@ config and prediction entry points (``create_model``, ``UniQuery4R``, ``Predicto
 first use. The ``uq4r`` console script skips the registration until a sub-command runs, so
 ``uq4r --help`` answers without importing torch.
 """
+
 from __future__ import annotations
 
 import importlib as _importlib
@@ -15,6 +16,7 @@ import sys as _sys
 from pathlib import Path as _Path
 from typing import Any as _Any
 
+from uq4r._version import __version__  # noqa: F401
 from uq4r.registry import (  # noqa: F401  (stdlib only: cheap)
     ALL_REGISTRIES,
     BACKBONES,
@@ -25,8 +27,6 @@ from uq4r.registry import (  # noqa: F401  (stdlib only: cheap)
     LOSSES,
     METRICS,
 )
-
-from uq4r._version import __version__  # noqa: F401
 
 __all__ = [
     "create_model",

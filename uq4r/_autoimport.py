@@ -1,4 +1,5 @@
 """Import every module of a subpackage so that its registry decorators run."""
+
 from __future__ import annotations
 
 import importlib

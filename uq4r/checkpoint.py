@@ -9,11 +9,13 @@ Every checkpoint is read with ``torch.load(weights_only=True)``: tensors and pla
 only, plus the short allow-list ``SAFE_GLOBALS`` of harmless types Lightning may store. A file
 whose pickle names anything else (``os.system`` ...) is refused before any of it runs.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -21,10 +23,21 @@ from omegaconf import DictConfig, OmegaConf
 from uq4r.errors import UserError
 from uq4r.torch_io import SAFE_GLOBALS, atomic_torch_save, load_torch_file
 
-__all__ = ["SAFE_GLOBALS", "load_torch_file", "atomic_torch_save", "save_model_checkpoint", "read_checkpoint",
-           "model_state_dict", "load_model", "checkpoint_config"]
+__all__ = [
+    "SAFE_GLOBALS",
+    "load_torch_file",
+    "atomic_torch_save",
+    "save_model_checkpoint",
+    "read_checkpoint",
+    "model_state_dict",
+    "load_model",
+    "checkpoint_config",
+]
 
-def save_model_checkpoint(model: torch.nn.Module, path: str | os.PathLike, config: DictConfig | Mapping | None = None) -> Path:
+
+def save_model_checkpoint(
+    model: torch.nn.Module, path: str | os.PathLike, config: DictConfig | Mapping | None = None
+) -> Path:
     """Write an inference checkpoint {state_dict, config_yaml, uq4r_version} atomically."""
     from uq4r._version import __version__
 
@@ -39,7 +52,9 @@ def read_checkpoint(path: str | os.PathLike, mmap: bool = False) -> dict[str, An
     """Load a checkpoint file (CPU, weights only) -> dict; clear errors for a missing, corrupt, unsafe or foreign file."""
     ckpt = load_torch_file(path, "checkpoint", mmap=mmap)
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise KeyError(f"checkpoint {path} has no 'state_dict' key (keys: {list(ckpt)[:10] if isinstance(ckpt, dict) else type(ckpt).__name__})")
+        raise KeyError(
+            f"checkpoint {path} has no 'state_dict' key (keys: {list(ckpt)[:10] if isinstance(ckpt, dict) else type(ckpt).__name__})"
+        )
     if "config_yaml" not in ckpt:
         raise KeyError(f"checkpoint {path} has no 'config_yaml' key: it was not written by uq4r")
     return ckpt
@@ -54,7 +69,7 @@ def model_state_dict(ckpt: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     """Model weights from a checkpoint, with Lightning's ``model.`` prefix removed."""
     sd = ckpt["state_dict"]
     if any(k.startswith("model.") for k in sd):
-        return {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
+        return {k[len("model.") :]: v for k, v in sd.items() if k.startswith("model.")}
     return dict(sd)
 
 
@@ -84,10 +99,14 @@ def load_model(
     sd = model_state_dict(ckpt)
     if overrides:
         own = model.state_dict()
-        bad = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [k for k in sd if k not in own]
+        bad = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [
+            k for k in sd if k not in own
+        ]
         if bad:
-            raise UserError(f"--override {' '.join(overrides)} does not fit the weights of checkpoint {path} "
-                            f"({len(bad)} tensors differ, e.g. {bad[0]}); drop it or evaluate a matching checkpoint")
+            raise UserError(
+                f"--override {' '.join(overrides)} does not fit the weights of checkpoint {path} "
+                f"({len(bad)} tensors differ, e.g. {bad[0]}); drop it or evaluate a matching checkpoint"
+            )
     src = f"checkpoint {path}" + (f" (loaded into config {config!r})" if config is not None else "")
     check_state_dict(model, sd, src)
     model.load_state_dict(sd, strict=True)

@@ -2,12 +2,13 @@
 
 Sub-commands import their implementation lazily so ``uq4r --help`` stays fast.
 """
+
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 __all__ = ["main", "SUBCOMMANDS"]
 
@@ -133,7 +134,7 @@ def _model_overrides(overrides: list[str]) -> dict[str, object]:
         if not sep or not key.strip():
             raise UserError(f"override '{o}' is not of the form key=value")
         key = key.strip()
-        key = key[len("model."):] if key.startswith("model.") else key
+        key = key[len("model.") :] if key.startswith("model.") else key
         out[key] = OmegaConf.from_dotlist([f"_={value}"]).get("_")  # "32" -> 32, "[1,2]" -> [1, 2], as `uq4r train`
     return out
 
@@ -146,7 +147,9 @@ def _demo_clip(T: int, H: int, W: int, seed: int):
     if T < 1 or H < 1 or W < 1:
         raise UserError(f"uq4r demo needs --views >= 1 and a positive --size, got {T} views of {H} x {W}")
     try:
-        ds = DATASETS.build({"name": "synthetic", "num_clips": 1, "num_views": T, "height": H, "width": W, "seed": seed})
+        ds = DATASETS.build(
+            {"name": "synthetic", "num_clips": 1, "num_views": T, "height": H, "width": W, "seed": seed}
+        )
         return ds[0]["images"][None]
     except (KeyError, TypeError, ValueError) as err:
         # no silent stand-in: a demo on noise would look like a working model on a broken generator

@@ -8,11 +8,13 @@ validates them when the component is built -- anywhere else an unknown key is an
 lists the valid keys. A first segment that is not a top-level section but a key of ``model``
 is routed there, so ``decoder.num_blocks=1`` works too.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -52,7 +54,9 @@ def resolve_config_path(name_or_path: str | os.PathLike, relative_to: Path | Non
 
     close = difflib.get_close_matches(stem, list_configs(), n=1)
     hint = f" Did you mean '{close[0]}'?" if close else ""
-    raise FileNotFoundError(f"config '{name_or_path}' is neither a file nor a shipped config.{hint} Shipped: {list_configs()}")
+    raise FileNotFoundError(
+        f"config '{name_or_path}' is neither a file nor a shipped config.{hint} Shipped: {list_configs()}"
+    )
 
 
 def _load_file(path: Path, _seen: tuple[Path, ...] = ()) -> DictConfig:
@@ -182,7 +186,11 @@ def load_config(
     """Load a shipped name, a YAML path or a mapping; compose ``_base_``; apply overrides; import plugins."""
     load_entry_point_plugins()
     if isinstance(name_or_path_or_cfg, (DictConfig, Mapping)):
-        cfg = OmegaConf.create(OmegaConf.to_container(name_or_path_or_cfg) if isinstance(name_or_path_or_cfg, DictConfig) else dict(name_or_path_or_cfg))
+        cfg = OmegaConf.create(
+            OmegaConf.to_container(name_or_path_or_cfg)
+            if isinstance(name_or_path_or_cfg, DictConfig)
+            else dict(name_or_path_or_cfg)
+        )
         if "_base_" in cfg:
             bases = cfg.pop("_base_")
             bases = [bases] if isinstance(bases, str) else list(bases)

@@ -20,11 +20,13 @@ names to it, so code that still reads ``depth_conf_logit`` keeps working.
 requirements must be provided by a configured head, else a :class:`ContractError` names the
 head (and its config) that would provide the missing key.
 """
+
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar
 
 from torch import nn
 
@@ -70,7 +72,9 @@ def canonical_raw_key(key: str, warn: bool = True) -> str:
     if new is None:
         return key
     if warn:
-        warnings.warn(f"output key '{key}' is now '{new}' (raw outputs are named '<key>_raw')", DeprecationWarning, stacklevel=3)
+        warnings.warn(
+            f"output key '{key}' is now '{new}' (raw outputs are named '<key>_raw')", DeprecationWarning, stacklevel=3
+        )
     return new
 
 
@@ -88,7 +92,7 @@ def shape_matches(shape: Shape, actual: Sequence[int], sizes: dict[str, int] | N
         tail = shape[1:]
         if len(actual) < len(tail):
             return False
-        actual = actual[len(actual) - len(tail):]
+        actual = actual[len(actual) - len(tail) :]
         shape = tail
     if len(shape) != len(actual):
         return False
@@ -208,20 +212,33 @@ def check_composition(model: Any, loss: Any) -> None:
             drop = f"or drop loss.terms.{term_key}=null"
             if req.source == "camera":
                 if getattr(model, "camera_head", None) is None:
-                    raise ContractError(f"loss term '{term_key}' needs enc.cameras, provided by the camera head "
-                                        f"({req.config}), which is not configured: add model.camera_head={req.config} {drop}")
+                    raise ContractError(
+                        f"loss term '{term_key}' needs enc.cameras, provided by the camera head "
+                        f"({req.config}), which is not configured: add model.camera_head={req.config} {drop}"
+                    )
                 continue
             table, prefix = (dense, "model.dense_heads") if req.source == "dense" else (provided, "model.heads")
             if req.key not in table:
                 if req.source == "query" and undeclared:
-                    warnings.warn(f"loss term '{term_key}' needs {req.where()}, which no declared head provides; "
-                                  f"head(s) {undeclared} declare no outputs (give them provides())", UserWarning, stacklevel=2)
+                    warnings.warn(
+                        f"loss term '{term_key}' needs {req.where()}, which no declared head provides; "
+                        f"head(s) {undeclared} declare no outputs (give them provides())",
+                        UserWarning,
+                        stacklevel=2,
+                    )
                     continue
                 have = sorted(table)
-                extra = " (the uniform query set decodes only the heads with input qs / qs_dense)" if term.queries != "sampled" else ""
+                extra = (
+                    " (the uniform query set decodes only the heads with input qs / qs_dense)"
+                    if term.queries != "sampled"
+                    else ""
+                )
                 configured = req.head in (model.dense_heads if req.source == "dense" else model.heads)
-                state, fix = ((f"which is configured but does not provide it{extra}", "set") if configured
-                              else ("which is not configured", "add"))
+                state, fix = (
+                    (f"which is configured but does not provide it{extra}", "set")
+                    if configured
+                    else ("which is not configured", "add")
+                )
                 raise ContractError(
                     f"loss term '{term_key}' needs {req.where()} {format_shape(req.shape)}, provided by head '{req.head}' "
                     f"({req.config}), {state}: {fix} {prefix}.{req.head}={req.config} {drop} "
@@ -229,5 +246,7 @@ def check_composition(model: Any, loss: Any) -> None:
                 )
             head, shape = table[req.key]
             if not _same_declared(shape, req.shape):
-                raise ContractError(f"loss term '{term_key}' needs {req.where()} {format_shape(req.shape)}, but head "
-                                    f"'{head}' provides {format_shape(shape)}: configure it as {req.config} {drop}")
+                raise ContractError(
+                    f"loss term '{term_key}' needs {req.where()} {format_shape(req.shape)}, but head "
+                    f"'{head}' provides {format_shape(shape)}: configure it as {req.config} {drop}"
+                )

@@ -6,11 +6,12 @@ A *user error* (bad option, bad file, clashing paths, bad config value) prints o
 (:class:`RunStopped`, :class:`NonFiniteLossError`) also prints one line, with its own code.
 This module imports nothing heavy: ``uq4r --help`` loads it.
 """
+
 from __future__ import annotations
 
 import os
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 __all__ = ["UserError", "RunStopped", "NonFiniteLossError", "USER_ERRORS", "debug_enabled", "error_line", "run_cli"]
 
@@ -36,8 +37,15 @@ class NonFiniteLossError(RuntimeError):
 # Built-in types the project raises for bad input (config typos raise KeyError / TypeError
 # from the registry; missing files FileNotFoundError); an unexpected RuntimeError stays a traceback.
 USER_ERRORS: tuple[type[BaseException], ...] = (
-    UserError, ValueError, KeyError, TypeError, FileNotFoundError, FileExistsError, NotADirectoryError,
-    IsADirectoryError, PermissionError,
+    UserError,
+    ValueError,
+    KeyError,
+    TypeError,
+    FileNotFoundError,
+    FileExistsError,
+    NotADirectoryError,
+    IsADirectoryError,
+    PermissionError,
 )
 
 

@@ -5,11 +5,13 @@ vertex properties (what MeshLab, CloudCompare, Open3D and trimesh read); an opti
 ``float confidence`` property rides along. ``read_ply`` reads back exactly what
 ``write_ply`` writes (and ASCII/binary PLYs with the same vertex layout) with numpy only.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -103,9 +105,22 @@ def write_ply(
 
 
 _PLY_DTYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -193,11 +208,15 @@ def check_predictions(pred: Mapping[str, Any]) -> None:
                     raise ValueError(f"predictions['{key}'] must have shape {spec}, got {a.shape}")
             elif dims.setdefault(d, n) != n:
                 raise ValueError(f"predictions['{key}'] has {d}={n} but an earlier key has {d}={dims[d]}")
-        ok = {"f": a.dtype.kind == "f", "i": a.dtype.kind in "iu", "u": a.dtype == np.uint8, "b": a.dtype == np.bool_}[kind]
+        ok = {"f": a.dtype.kind == "f", "i": a.dtype.kind in "iu", "u": a.dtype == np.uint8, "b": a.dtype == np.bool_}[
+            kind
+        ]
         if not ok:
             raise ValueError(f"predictions['{key}'] has dtype {a.dtype}, expected kind '{kind}'")
     if tuple(int(x) for x in np.asarray(pred["image_size"])) != (dims["H"], dims["W"]):
-        raise ValueError(f"image_size {np.asarray(pred['image_size']).tolist()} does not match the maps' (H, W) = {(dims['H'], dims['W'])}")
+        raise ValueError(
+            f"image_size {np.asarray(pred['image_size']).tolist()} does not match the maps' (H, W) = {(dims['H'], dims['W'])}"
+        )
 
 
 def save_predictions(path: str | os.PathLike, pred: Mapping[str, Any]) -> Path:

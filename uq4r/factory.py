@@ -2,10 +2,12 @@
 
 Its own module so that ``uq4r.config``, which every layer builds on, does not import the model.
 """
+
 from __future__ import annotations
 
 import os
-from typing import TYPE_CHECKING, Any, Mapping
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -19,7 +21,7 @@ __all__ = ["create_model"]
 
 def create_model(
     name_or_path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig = "uq4r_tiny", **overrides: Any
-) -> "UniQuery4R":
+) -> UniQuery4R:
     """timm-style entry point: build UniQuery4R from a shipped name, YAML path or config.
 
     ``overrides`` address the ``model`` section: ``create_model("uq4r_tiny", dim=32)`` or

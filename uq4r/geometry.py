@@ -7,6 +7,7 @@ y down, z forward); intrinsics are OpenCV 3x3 with the centre of pixel (row i, c
 ``[tx, ty, tz, qx, qy, qz, qw, fov_v, fov_h]`` (quaternion scalar last, FoV vertical
 then horizontal, principal point at the image centre ``((W-1)/2, (H-1)/2)``).
 """
+
 from __future__ import annotations
 
 import torch

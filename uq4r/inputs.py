@@ -15,6 +15,7 @@ border pixel (``grid_sample`` with ``padding_mode="border"``, see
 ``uq4r.decoders.sampling.bilinear_taps``) while the uv position embedding sees the raw value,
 so answers far outside the image are extrapolations. NaN / inf uv are errors (``_check_query``).
 """
+
 from __future__ import annotations
 
 import torch

@@ -8,6 +8,7 @@ and trim thresholds keeps freed memory in the heap for reuse, as jemalloc/tcmall
 The settings are process-wide, so only entry points call this (benchmarks, ``uq4r predict``
 on CPU), never library code on import; ``UQ4R_MALLOC=default`` switches it off.
 """
+
 from __future__ import annotations
 
 import ctypes

@@ -10,12 +10,14 @@ Data flow (shapes for B clips of T views, H x W pixels, Q queries, decoder width
         q_s (+ uv embedding) cross-attends to the flattened deepest map of view t --> q_c
         heads: point / flow / corr / confidences from q_c, depth from q_s
 """
+
 from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -45,7 +47,9 @@ class RawOutputs(dict):
         raise KeyError(key)
 
     def __contains__(self, key: object) -> bool:
-        return dict.__contains__(self, key) or (key in RAW_KEY_ALIASES and dict.__contains__(self, RAW_KEY_ALIASES[key]))
+        return dict.__contains__(self, key) or (
+            key in RAW_KEY_ALIASES and dict.__contains__(self, RAW_KEY_ALIASES[key])
+        )
 
     def get(self, key: str, default: Any = None) -> Any:
         """dict.get that also reads former key names."""
@@ -120,19 +124,19 @@ class QueryOutput:
         out = [(f, getattr(self, f)) for f in QUERY_FIELDS if getattr(self, f) is not None]
         return out + list(self.raw.items())
 
-    def map(self, fn: Callable[[Tensor], Tensor]) -> "QueryOutput":
+    def map(self, fn: Callable[[Tensor], Tensor]) -> QueryOutput:
         """Apply ``fn`` to every tensor."""
         kw = {f: (fn(getattr(self, f)) if getattr(self, f) is not None else None) for f in QUERY_FIELDS}
         return QueryOutput(**kw, raw={k: fn(v) for k, v in self.raw.items()})
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Tensor]) -> "QueryOutput":
+    def from_dict(cls, d: Mapping[str, Tensor]) -> QueryOutput:
         """Split a flat dict of head outputs into the standard fields and ``raw``."""
         std = {k: v for k, v in d.items() if k in QUERY_FIELDS}
         return cls(**std, raw={k: v for k, v in d.items() if k not in QUERY_FIELDS})
 
     @classmethod
-    def cat(cls, outs: list["QueryOutput"], dim: int = 1) -> "QueryOutput":
+    def cat(cls, outs: list[QueryOutput], dim: int = 1) -> QueryOutput:
         """Concatenate chunks along the query axis."""
         if len(outs) == 1:
             return outs[0]
@@ -196,11 +200,15 @@ class UniQuery4R(nn.Module):
         layer_dims = tuple(self.backbone.layer_dims)
         levels = getattr(self.backbone, "num_levels", None)  # declared by backbones that return a variable number
         if levels is not None and int(levels) != len(layer_dims):
-            raise ValueError(f"backbone declares {levels} feature levels but {len(layer_dims)} layer widths {layer_dims}")
+            raise ValueError(
+                f"backbone declares {levels} feature levels but {len(layer_dims)} layer widths {layer_dims}"
+            )
         self.pyramid = PYRAMIDS.build(_with_defaults(PYRAMIDS, pyramid, in_dims=layer_dims, dim=dim))
         self.fusion = FUSIONS.build(_with_defaults(FUSIONS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=dim))
         if not -len(self.pyramid.out_dims) <= self.target_level < len(self.pyramid.out_dims):
-            raise ValueError(f"target_level {target_level} does not name one of the {len(self.pyramid.out_dims)} pyramid levels")
+            raise ValueError(
+                f"target_level {target_level} does not name one of the {len(self.pyramid.out_dims)} pyramid levels"
+            )
         self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=dim))
         self._decoder_tiles = bool(getattr(self.decoder, "supports_tiling", False))
         self.position = None
@@ -230,20 +238,30 @@ class UniQuery4R(nn.Module):
                 self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=dim))
         self.refiner = None
         if refiner:
-            self.refiner = REFINERS.build(_with_defaults(REFINERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
+            self.refiner = REFINERS.build(
+                _with_defaults(REFINERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims))
+            )
             if getattr(self.refiner, "corr_head", None) not in self.heads:
-                raise ValueError(f"model.refiner reads the correspondence of head '{getattr(self.refiner, 'corr_head', None)}', "
-                                 f"which this model does not have (heads: {list(self.heads)})")
+                raise ValueError(
+                    f"model.refiner reads the correspondence of head '{getattr(self.refiner, 'corr_head', None)}', "
+                    f"which this model does not have (heads: {list(self.heads)})"
+                )
             if self.head_inputs[self.refiner.corr_head] != "qc":
-                raise ValueError(f"model.refiner reads head '{self.refiner.corr_head}' from q_c alone, but its input is "
-                                 f"'{self.head_inputs[self.refiner.corr_head]}'")
+                raise ValueError(
+                    f"model.refiner reads head '{self.refiner.corr_head}' from q_c alone, but its input is "
+                    f"'{self.head_inputs[self.refiner.corr_head]}'"
+                )
         self.matcher = None
         if matcher:
-            self.matcher = MATCHERS.build(_with_defaults(MATCHERS, matcher, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
+            self.matcher = MATCHERS.build(
+                _with_defaults(MATCHERS, matcher, dim=dim, level_dims=tuple(self.pyramid.out_dims))
+            )
         wants_match = [h for h, src in self.head_inputs.items() if src == "qc_match"]
         if wants_match and self.matcher is None:
-            raise ValueError(f"head(s) {wants_match} read 'qc_match' but the model has no matcher: set model.matcher "
-                             f"(e.g. {{name: global_match}}) or give the head another input")
+            raise ValueError(
+                f"head(s) {wants_match} read 'qc_match' but the model has no matcher: set model.matcher "
+                f"(e.g. {{name: global_match}}) or give the head another input"
+            )
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
         )
@@ -300,14 +318,19 @@ class UniQuery4R(nn.Module):
         Q = uv.shape[1]
         if Q == 0:
             # run one dummy query so every head reports its keys, then keep none
-            out = self._query_chunk(enc, uv.new_zeros(uv.shape[0], 1, 2), s.new_zeros(s.shape[0], 1), t.new_zeros(t.shape[0], 1), heads)
+            out = self._query_chunk(
+                enc, uv.new_zeros(uv.shape[0], 1, 2), s.new_zeros(s.shape[0], 1), t.new_zeros(t.shape[0], 1), heads
+            )
             return out.map(lambda x: x[:, :0])
         chunk = int(chunk_size or self.chunk_size)
         if chunk < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk}")
         # peak = the earlier chunks' outputs + one chunk's working set (or the outputs twice
         # while concatenating); measured lower than writing into full-size buffers up front
-        outs = [self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk], heads) for i in range(0, Q, chunk)]
+        outs = [
+            self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk], heads)
+            for i in range(0, Q, chunk)
+        ]
         return QueryOutput.cat(outs)
 
     def query_dense(
@@ -385,8 +408,9 @@ class UniQuery4R(nn.Module):
             q_s = q_s + self.position(uv.to(q_s.dtype))
         return q_s
 
-    def _run_heads(self, q_s: Tensor, q_c: Tensor | None, heads: list[str], enc: EncodedClip, uv: Tensor, s: Tensor,
-                   t: Tensor) -> QueryOutput:
+    def _run_heads(
+        self, q_s: Tensor, q_c: Tensor | None, heads: list[str], enc: EncodedClip, uv: Tensor, s: Tensor, t: Tensor
+    ) -> QueryOutput:
         results: dict[str, Tensor] = {}
         match = None
         if q_c is not None and self.matcher is not None:
@@ -425,9 +449,13 @@ class UniQuery4R(nn.Module):
             return idx.long().expand(B, Q).to(device)
         if idx.ndim == 1 and idx.shape[0] == B:
             return idx.long()[:, None].expand(B, Q).to(device)
-        raise ValueError(f"{name} for dense queries must be an int, a scalar or (B,)={B} tensor, got shape {tuple(idx.shape)}")
+        raise ValueError(
+            f"{name} for dense queries must be an int, a scalar or (B,)={B} tensor, got shape {tuple(idx.shape)}"
+        )
 
-    def _check_query(self, enc: EncodedClip, uv: Tensor, s: Tensor | int, t: Tensor | int) -> tuple[Tensor, Tensor, Tensor]:
+    def _check_query(
+        self, enc: EncodedClip, uv: Tensor, s: Tensor | int, t: Tensor | int
+    ) -> tuple[Tensor, Tensor, Tensor]:
         B, T = enc.batch_size, enc.num_views
         if not isinstance(uv, Tensor) or uv.ndim != 3 or uv.shape[0] != B or uv.shape[2] != 2:
             shape = tuple(uv.shape) if isinstance(uv, Tensor) else type(uv).__name__
@@ -447,13 +475,15 @@ class UniQuery4R(nn.Module):
             if idx.is_floating_point() or idx.dtype == torch.bool:
                 raise ValueError(f"{name} must hold integer view indices, got dtype {idx.dtype}")
             if Q and (int(idx.min()) < 0 or int(idx.max()) >= T):
-                raise ValueError(f"{name} must lie in [0, {T}) for a clip of {T} views, got range [{int(idx.min())}, {int(idx.max())}]")
+                raise ValueError(
+                    f"{name} must lie in [0, {T}) for a clip of {T} views, got range [{int(idx.min())}, {int(idx.max())}]"
+                )
             out.append(idx.long().to(uv.device))
         return uv, out[0], out[1]
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
-    def from_config(cls, cfg: Mapping[str, Any]) -> "UniQuery4R":
+    def from_config(cls, cfg: Mapping[str, Any]) -> UniQuery4R:
         """Build from the ``model`` node of a config (plain dict or OmegaConf)."""
         cfg = dict(_to_plain(cfg))
         accepted = set(inspect.signature(cls.__init__).parameters) - {"self"}

@@ -13,19 +13,30 @@ A stored output that we do not produce, or produce with another shape, counts as
 infinite difference (so it fails), never as silently skipped; so does a VGGT reference output
 (``VGGT_OUTPUT_KEYS``) missing from the fixture.
 """
+
 from __future__ import annotations
 
 import argparse
 import math
 import os
 import sys
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
 
-__all__ = ["load_fixture", "detect_format", "flatten_outputs", "compare_outputs", "check_parity", "main",
-           "build_vggt_pair", "run_vggt_fixture", "make_vggt_fixture"]
+__all__ = [
+    "load_fixture",
+    "detect_format",
+    "flatten_outputs",
+    "compare_outputs",
+    "check_parity",
+    "main",
+    "build_vggt_pair",
+    "run_vggt_fixture",
+    "make_vggt_fixture",
+]
 
 VGGT_OUTPUT_KEYS = ("aggregated_tokens", "patch_start_idx", "pose_enc_list", "extrinsic_last")
 
@@ -161,7 +172,6 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ok else 1
 
 
-
 # ----------------------------------------------------------------------------- VGGT fixtures
 def build_vggt_pair(config: Mapping[str, Any]) -> tuple[Any, Any, int]:
     """Reference fixture ``config`` -> (aggregator, camera head, num_iterations), freshly initialised."""
@@ -190,8 +200,8 @@ def run_vggt_fixture(fixture: Mapping[str, Any]) -> dict[str, Tensor]:
     Returns flattened outputs: ``aggregated_tokens.<i>`` (B, S, P, 2C), ``patch_start_idx``
     (scalar), ``pose_enc_list.<i>`` (B, S, 9) and ``extrinsic_last`` (B, S, 3, 4).
     """
-    from uq4r.state_dict import check_state_dict
     from uq4r.geometry import quaternion_xyzw_to_matrix
+    from uq4r.state_dict import check_state_dict
 
     for key in ("config", "state_dict", "images"):
         if key not in fixture:
@@ -220,9 +230,7 @@ def run_vggt_fixture(fixture: Mapping[str, Any]) -> dict[str, Tensor]:
     return out
 
 
-def make_vggt_fixture(
-    config: Mapping[str, Any], images: Tensor, seed: int = 0, perturb: float = 0.1
-) -> dict[str, Any]:
+def make_vggt_fixture(config: Mapping[str, Any], images: Tensor, seed: int = 0, perturb: float = 0.1) -> dict[str, Any]:
     """A VGGT-format fixture from our own modules with random weights (tests other sizes/shapes).
 
     Parameters are initialised from ``seed`` then perturbed by ``perturb`` * N(0, 1) so that

@@ -13,6 +13,7 @@ levels), ``FUSIONS`` (sampled levels -> q_s), ``DECODERS`` (q_s x M_t -> q_c), `
 (uv -> embedding), ``REFINERS`` (q_c -> refined q_c) and ``MATCHERS`` (q_c -> q_c plus an
 explicit match in the target view).
 """
+
 from __future__ import annotations
 
 import difflib
@@ -20,8 +21,9 @@ import fnmatch
 import importlib
 import inspect
 import warnings
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 __all__ = [
     "Registry",
@@ -111,8 +113,12 @@ class Registry:
             if name in seen:
                 raise KeyError(f"{self.kind} alias cycle: {' -> '.join(seen + [name])}")
         if seen:
-            warnings.warn(f"{self.kind} '{seen[0]}' was renamed to '{name}'; the old name still builds but may "
-                          f"be removed, update the config", DeprecationWarning, stacklevel=3)
+            warnings.warn(
+                f"{self.kind} '{seen[0]}' was renamed to '{name}'; the old name still builds but may "
+                f"be removed, update the config",
+                DeprecationWarning,
+                stacklevel=3,
+            )
         return name
 
     # -- lookup -------------------------------------------------------------------
@@ -135,12 +141,12 @@ class Registry:
         if name not in self._entries:
             for other in _ROLES:
                 if other is not self and name in other._entries:
-                    raise KeyError(f"'{name}' is a {other.kind}, not a {self.kind}; registered {self.kind} names: {self.list()}")
+                    raise KeyError(
+                        f"'{name}' is a {other.kind}, not a {self.kind}; registered {self.kind} names: {self.list()}"
+                    )
             close = difflib.get_close_matches(str(name), list(self._entries), n=1, cutoff=0.0)
             hint = f" Did you mean '{close[0]}'?" if close else ""
-            raise KeyError(
-                f"Unknown {self.kind} '{name}'.{hint} Registered {self.kind} names: {self.list()}"
-            )
+            raise KeyError(f"Unknown {self.kind} '{name}'.{hint} Registered {self.kind} names: {self.list()}")
         return self._entries[name]
 
     def get(self, name: str) -> Callable[..., Any]:
@@ -161,8 +167,7 @@ class Registry:
         return [
             p.name
             for p in sig.parameters.values()
-            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-            and p.name != "self"
+            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY) and p.name != "self"
         ]
 
     def check_kwargs(self, name: str, kwargs: Iterable[str]) -> None:
@@ -177,8 +182,7 @@ class Registry:
                 close = difflib.get_close_matches(k, accepted, n=1)
                 hints.append(f"'{k}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
             raise TypeError(
-                f"{self.kind} '{name}' got unknown argument(s) {', '.join(hints)}; "
-                f"accepted arguments: {accepted}"
+                f"{self.kind} '{name}' got unknown argument(s) {', '.join(hints)}; accepted arguments: {accepted}"
             )
 
     def build(self, cfg: Mapping[str, Any] | str, **extra: Any) -> Any:

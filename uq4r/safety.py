@@ -13,6 +13,7 @@ Rules (docs/reliability.md):
 - temp files of dead processes (``.NAME.partial-PID``, ``.NAME.old-PID``, ``.FILE.PID.*.tmp``)
   are removed at the next start.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -24,8 +25,9 @@ import shutil
 import signal
 import sys
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 from uq4r.errors import UserError
 
@@ -67,7 +69,9 @@ def check_not_input(out: str | os.PathLike, inputs: Iterable[str | os.PathLike |
         if o == i:
             raise UserError(f"{flag} {o} is the input {inp}: writing there would replace it; choose another {flag}")
         if o in i.parents:
-            raise UserError(f"{flag} {o} contains the input {i}: replacing it would delete the input; choose another {flag}")
+            raise UserError(
+                f"{flag} {o} contains the input {i}: replacing it would delete the input; choose another {flag}"
+            )
 
 
 def has_marker(folder: str | os.PathLike) -> bool:
@@ -80,8 +84,12 @@ def write_marker(folder: str | os.PathLike, command: str) -> Path:
     from uq4r._version import __version__
 
     path = Path(folder) / MARKER
-    info = {"written_by": f"uq4r {command}", "uq4r_version": __version__, "pid": os.getpid(),
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    info = {
+        "written_by": f"uq4r {command}",
+        "uq4r_version": __version__,
+        "pid": os.getpid(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
     path.write_text(json.dumps(info) + "\n")
     return path
 
@@ -98,8 +106,10 @@ def check_destination(out: str | os.PathLike, overwrite: bool, flag: str = "--ou
     if not overwrite:
         raise UserError(f"output folder {out} exists; pass --overwrite to replace it")
     if not has_marker(out):
-        raise UserError(f"--overwrite replaces only folders uq4r wrote, and {out} has no {MARKER} marker; "
-                        f"move it away or choose another {flag}")
+        raise UserError(
+            f"--overwrite replaces only folders uq4r wrote, and {out} has no {MARKER} marker; "
+            f"move it away or choose another {flag}"
+        )
 
 
 def pid_alive(pid: int) -> bool:
@@ -176,13 +186,17 @@ class _Lock:
                 os.close(fd)
                 holder = _read_pid(self.path)
                 who = f" (process {holder})" if holder else ""
-                raise UserError(f"another uq4r run{who} is writing {self.out} right now; wait for it or choose "
-                                "another --out") from None
+                raise UserError(
+                    f"another uq4r run{who} is writing {self.out} right now; wait for it or choose another --out"
+                ) from None
             except OSError as err:
                 os.close(fd)
                 if err.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):  # e.g. some network file systems
-                    print(f"uq4r: warning: cannot lock {self.path} ({err.strerror}); concurrent runs on this "
-                          "folder are not detected", file=sys.stderr)
+                    print(
+                        f"uq4r: warning: cannot lock {self.path} ({err.strerror}); concurrent runs on this "
+                        "folder are not detected",
+                        file=sys.stderr,
+                    )
                     return
                 raise
             # the holder before us may have removed the file after we opened it: lock the live one
@@ -235,7 +249,10 @@ def snapshot(folder: str | os.PathLike) -> dict[str, tuple[int, int]]:
                 st = p.lstat()
             except FileNotFoundError:
                 continue
-            out[p.relative_to(root).as_posix()] = (st.st_size if not p.is_dir() else 0, st.st_mtime_ns if not p.is_dir() else 0)
+            out[p.relative_to(root).as_posix()] = (
+                st.st_size if not p.is_dir() else 0,
+                st.st_mtime_ns if not p.is_dir() else 0,
+            )
     return out
 
 
@@ -301,8 +318,10 @@ def publish(tmp: str | os.PathLike, out: str | os.PathLike, before: dict[str, tu
         if change:  # written into between the check and the swap: keep it where the user can see it
             previous = out.parent / f"{out.name}.previous-{pid}"
             os.rename(old, previous)
-            print(f"uq4r: warning: {out} changed during the swap ({change}); the previous folder is kept as {previous}",
-                  file=sys.stderr)
+            print(
+                f"uq4r: warning: {out} changed during the swap ({change}); the previous folder is kept as {previous}",
+                file=sys.stderr,
+            )
         else:
             shutil.rmtree(old, ignore_errors=True)
 
@@ -314,8 +333,13 @@ class AtomicOutput:
     (with the marker); leaving publishes it (see :func:`publish`) or, on an error, removes it.
     """
 
-    def __init__(self, out: str | os.PathLike, command: str, overwrite: bool = False,
-                 inputs: Iterable[str | os.PathLike | None] = ()) -> None:
+    def __init__(
+        self,
+        out: str | os.PathLike,
+        command: str,
+        overwrite: bool = False,
+        inputs: Iterable[str | os.PathLike | None] = (),
+    ) -> None:
         self.out = resolve(out)
         self.command = command
         self.overwrite = bool(overwrite)
@@ -354,6 +378,7 @@ class AtomicOutput:
 @contextlib.contextmanager
 def sigterm_as_exit() -> Iterator[None]:
     """Turn SIGTERM into ``SystemExit(143)`` for the ``with`` body, so ``finally`` clean-ups run."""
+
     def handler(signum: int, frame: Any) -> None:
         raise SystemExit(128 + signum)
 

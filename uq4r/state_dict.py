@@ -3,9 +3,10 @@
 Its own module (below both ``uq4r.checkpoint`` and ``uq4r.backbones.pretrained``) so that
 neither imports the other for it.
 """
+
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 from torch import Tensor, nn
 
@@ -19,7 +20,6 @@ class CheckpointError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-
 def check_state_dict(module: nn.Module, sd: Mapping[str, Tensor], source: str = "checkpoint") -> None:
     """Raise CheckpointError naming missing, unexpected and wrong-shape keys (no partial load)."""
     own = module.state_dict()
@@ -31,7 +31,9 @@ def check_state_dict(module: nn.Module, sd: Mapping[str, Tensor], source: str = 
         if missing:
             parts.append(f"missing keys ({len(missing)}): {missing[:10]}{' ...' if len(missing) > 10 else ''}")
         if unexpected:
-            parts.append(f"unexpected keys ({len(unexpected)}): {unexpected[:10]}{' ...' if len(unexpected) > 10 else ''}")
+            parts.append(
+                f"unexpected keys ({len(unexpected)}): {unexpected[:10]}{' ...' if len(unexpected) > 10 else ''}"
+            )
         if wrong:
             desc = [f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}" for k in wrong[:10]]
             parts.append(f"wrong shapes ({len(wrong)}): {desc}")

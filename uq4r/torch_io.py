@@ -3,6 +3,7 @@
 Kept below ``checkpoint`` (which builds models) so that weight readers such as
 ``backbones/pretrained`` can use it without importing the model.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -81,17 +82,23 @@ def load_torch_file(path: str | os.PathLike, what: str = "checkpoint", mmap: boo
                 with torch.serialization.safe_globals([_import_global(n) for n in needs]):
                     return torch.load(str(path), **kw)
             except Exception as err2:
-                raise UserError(f"could not read {what} {path}: truncated or corrupt ({type(err2).__name__}: {err2})") from err2
+                raise UserError(
+                    f"could not read {what} {path}: truncated or corrupt ({type(err2).__name__}: {err2})"
+                ) from err2
         if needs:
             shown = ", ".join(needs[:6]) + (" ..." if len(needs) > 6 else "")
             raise UserError(
                 f"refusing to load {what} {path}: unpickling it would run code ({shown}); uq4r checkpoints hold only "
                 "tensors and plain containers. If you trust the file, re-save its state_dict with plain torch.save"
             ) from None
-        raise UserError(f"could not read {what} {path}: truncated, corrupt or not a weights-only torch file "
-                        f"({_unpickler_detail(err)})") from None
+        raise UserError(
+            f"could not read {what} {path}: truncated, corrupt or not a weights-only torch file "
+            f"({_unpickler_detail(err)})"
+        ) from None
     except (RuntimeError, EOFError, OSError, ValueError) as err:  # truncated / corrupt files surface as many types
-        raise UserError(f"could not read {what} {path}: truncated or corrupt ({type(err).__name__}: {_first_line(err)})") from err
+        raise UserError(
+            f"could not read {what} {path}: truncated or corrupt ({type(err).__name__}: {_first_line(err)})"
+        ) from err
 
 
 def _unpickler_detail(err: BaseException) -> str:

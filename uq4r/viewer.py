@@ -5,13 +5,15 @@ its image, and the 3D tracks up to the current frame; a slider (or "play") moves
 time. Everything is drawn in the frame of camera 0 with OpenCV axes (y down), so the
 viewer's up direction is set to -y. Install with ``pip install 'uq4r[viewer]'``.
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +45,9 @@ def _subsample(n: int, k: int) -> np.ndarray:
     return np.arange(n) if n <= k else np.linspace(0, n - 1, k).round().astype(np.int64)
 
 
-def build_scene(server: Any, out_dir: str | Path, max_points: int = 300_000, point_size: float | None = None) -> dict[str, Any]:
+def build_scene(
+    server: Any, out_dir: str | Path, max_points: int = 300_000, point_size: float | None = None
+) -> dict[str, Any]:
     """Populate a viser server from a predict folder -> handles {"static", "dynamic": [T], "cameras": [T], "tracks": [T], "slider"}."""
     from uq4r.export import load_predictions, read_ply
 
@@ -89,8 +93,14 @@ def build_scene(server: Any, out_dir: str | Path, max_points: int = 300_000, poi
         )
         handles["cameras"].append(
             server.scene.add_camera_frustum(
-                f"/cameras/{i:04d}", fov=float(fov_v[i]), aspect=W / H, scale=0.08 * extent, image=thumbs[i],
-                wxyz=wxyz[i], position=centres[i], color=(255, 120, 0) if i == 0 else (60, 60, 60),
+                f"/cameras/{i:04d}",
+                fov=float(fov_v[i]),
+                aspect=W / H,
+                scale=0.08 * extent,
+                image=thumbs[i],
+                wxyz=wxyz[i],
+                position=centres[i],
+                color=(255, 120, 0) if i == 0 else (60, 60, 60),
             )
         )
         # tracks up to frame i: segments between consecutive frames where both ends are visible
@@ -103,7 +113,9 @@ def build_scene(server: Any, out_dir: str | Path, max_points: int = 300_000, poi
             segs = np.zeros((0, 2, 3), np.float32)
             cols = np.zeros((0, 2, 3), np.uint8)
         handles["tracks"].append(
-            server.scene.add_line_segments(f"/frames/{i:04d}/tracks", segs, cols, thickness=0.002 * extent, visible=i == 0)
+            server.scene.add_line_segments(
+                f"/frames/{i:04d}/tracks", segs, cols, thickness=0.002 * extent, visible=i == 0
+            )
         )
     slider = server.gui.add_slider("frame", min=0, max=max(T - 1, 0), step=1, initial_value=0, disabled=T == 1)
     playing = server.gui.add_checkbox("play", initial_value=False)
@@ -121,7 +133,9 @@ def build_scene(server: Any, out_dir: str | Path, max_points: int = 300_000, poi
     return handles
 
 
-def serve(out_dir: str | Path, host: str = "0.0.0.0", port: int = 8080, max_points: int = 300_000, verbose: bool = True) -> tuple[Any, dict[str, Any]]:
+def serve(
+    out_dir: str | Path, host: str = "0.0.0.0", port: int = 8080, max_points: int = 300_000, verbose: bool = True
+) -> tuple[Any, dict[str, Any]]:
     """Start a viser server on host:port showing ``out_dir`` -> (server, handles); call ``server.stop()`` to end it."""
     viser = require_viser()
     server = viser.ViserServer(host=host, port=port, verbose=verbose)

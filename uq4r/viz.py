@@ -4,6 +4,7 @@ a top-down camera trajectory plot, an overview montage and MP4 writing.
 Images are numpy ``uint8`` RGB ``(H, W, 3)``; pixel coordinates follow OpenCV (centre of
 pixel (row i, col j) at x = j, y = i). Plots use matplotlib's Agg backend (no display).
 """
+
 from __future__ import annotations
 
 import os
@@ -118,7 +119,7 @@ def draw_tracks(
         length = np.where(ok, np.linalg.norm(b - a, axis=-1), 0.0)
         n = int(min(np.ceil(2 * length.max()) + 1, 4 * max(H, W))) if ok.any() else 1
         w = np.linspace(0.0, 1.0, max(n, 2))[:, None, None, None]
-        pts = (a[None] * (1 - w) + b[None] * w)  # (n, L, Q, 2)
+        pts = a[None] * (1 - w) + b[None] * w  # (n, L, Q, 2)
         sel = np.broadcast_to(ok[None], pts.shape[:3])
         qi = np.broadcast_to(np.arange(Q)[None, None], pts.shape[:3])[sel]
         _scatter(img, pts[sel], cols[qi])
@@ -143,7 +144,9 @@ def _scatter(img: np.ndarray, xy: np.ndarray, colours: np.ndarray) -> None:
     img[ij[inside, 1], ij[inside, 0]] = colours[inside]
 
 
-def overlay_mask(frame: np.ndarray, mask: np.ndarray, color: tuple[int, int, int] = (255, 40, 40), alpha: float = 0.55) -> np.ndarray:
+def overlay_mask(
+    frame: np.ndarray, mask: np.ndarray, color: tuple[int, int, int] = (255, 40, 40), alpha: float = 0.55
+) -> np.ndarray:
     """Blend ``color`` over frame (H, W, 3) where mask (h, w) is true (resized nearest to H x W) -> new image."""
     img = _check_image(frame, "frame")
     m = np.asarray(mask, dtype=bool)
@@ -158,7 +161,9 @@ def overlay_mask(frame: np.ndarray, mask: np.ndarray, color: tuple[int, int, int
     return out.round().astype(np.uint8)
 
 
-def plot_trajectory_topdown(extrinsics_w2c: np.ndarray, path: str | os.PathLike | None = None, title: str = "camera trajectory (top-down, x-z)") -> np.ndarray:
+def plot_trajectory_topdown(
+    extrinsics_w2c: np.ndarray, path: str | os.PathLike | None = None, title: str = "camera trajectory (top-down, x-z)"
+) -> np.ndarray:
     """Top-down (x right, z up the page) plot of camera centres and viewing directions from w2c (T, 4, 4) -> RGB image.
 
     World = camera of frame 0 (OpenCV: y points down, so looking along -y shows the x-z
@@ -183,8 +188,17 @@ def plot_trajectory_topdown(extrinsics_w2c: np.ndarray, path: str | os.PathLike 
     T = E.shape[0]
     colours = _cmap("viridis")(np.linspace(0, 1, max(T, 2)))[:T]
     ax.plot(centres[:, 0], centres[:, 2], "-", color="0.6", lw=1)
-    ax.quiver(centres[:, 0], centres[:, 2], forward[:, 0], forward[:, 2], color=colours, angles="xy",
-              scale_units="xy", scale=1.0 / (0.15 * span), width=0.004)
+    ax.quiver(
+        centres[:, 0],
+        centres[:, 2],
+        forward[:, 0],
+        forward[:, 2],
+        color=colours,
+        angles="xy",
+        scale_units="xy",
+        scale=1.0 / (0.15 * span),
+        width=0.004,
+    )
     ax.scatter(centres[:, 0], centres[:, 2], c=colours, s=18, zorder=3)
     ax.scatter(centres[:1, 0], centres[:1, 2], marker="*", s=120, c="k", zorder=4, label="frame 0")
     ax.set_aspect("equal", adjustable="datalim")

@@ -15,14 +15,16 @@ Files are ``.safetensors`` or torch files read with ``weights_only=True``. On th
 ``freeze_backbone`` for the fine-tuning variants (``train.freeze_backbone``,
 ``train.unfreeze_last_blocks``).
 """
+
 from __future__ import annotations
 
 import contextlib
 import os
 import sys
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 from torch import Tensor, nn
 
@@ -67,8 +69,10 @@ class WeightsReport:
     def line(self) -> str:
         """One log line: file, layout and key counts."""
         verb = "checked (meta device, nothing loaded)" if self.checked_only else "loaded"
-        return (f"model.{self.part}.weights: {Path(self.path).name} ({self.layout} layout): {self.loaded} keys {verb}, "
-                f"{self.skipped} skipped by the prefix filter")
+        return (
+            f"model.{self.part}.weights: {Path(self.path).name} ({self.layout} layout): {self.loaded} keys {verb}, "
+            f"{self.skipped} skipped by the prefix filter"
+        )
 
 
 def detect_layout(keys: list[str] | Mapping[str, Any]) -> str:
@@ -116,12 +120,14 @@ def select_part(sd: Mapping[str, Tensor], part: str) -> tuple[dict[str, Tensor],
     prefix = LAYOUTS[layout].get(part)
     if prefix is None:
         have = sorted(p for p, parts in LAYOUTS.items() if part in parts and p != "bare")
-        raise CheckpointError(f"a {layout}-layout checkpoint holds no weights for model.{part} "
-                              f"(layouts that do: {have})")
-    sel = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+        raise CheckpointError(
+            f"a {layout}-layout checkpoint holds no weights for model.{part} (layouts that do: {have})"
+        )
+    sel = {k[len(prefix) :]: v for k, v in sd.items() if k.startswith(prefix)}
     if not sel:
-        raise CheckpointError(f"model.{part}.weights: no keys under '{prefix}' in this {layout}-layout file "
-                              f"(first keys: {list(sd)[:5]})")
+        raise CheckpointError(
+            f"model.{part}.weights: no keys under '{prefix}' in this {layout}-layout file (first keys: {list(sd)[:5]})"
+        )
     return sel, layout, len(sd) - len(sel)
 
 
@@ -140,8 +146,10 @@ def load_part_weights(module: nn.Module, part: str, path: str | os.PathLike, qui
     try:
         check_state_dict(module, sel, f"model.{part}.weights {path}")
     except CheckpointError as err:
-        raise CheckpointError(f"{err} (detected {layout} layout: {len(sel)} keys taken from prefix "
-                              f"'{LAYOUTS[layout][part]}', {skipped} skipped)") from None
+        raise CheckpointError(
+            f"{err} (detected {layout} layout: {len(sel)} keys taken from prefix "
+            f"'{LAYOUTS[layout][part]}', {skipped} skipped)"
+        ) from None
     if not meta:
         module.load_state_dict(sel, strict=True)
     report = WeightsReport(part, str(path), layout, len(sel), skipped, meta)
@@ -197,7 +205,7 @@ def freeze_backbone(backbone: nn.Module, unfreeze_last_blocks: int = 0) -> tuple
         depth = min(len(b) for b in lists)
         if n > depth:
             raise ValueError(f"train.unfreeze_last_blocks={n} but {type(backbone).__name__} has {depth} blocks")
-        keep = [blk for b in lists for blk in b[len(b) - n:]]
+        keep = [blk for b in lists for blk in b[len(b) - n :]]
         norm = getattr(backbone, "norm", None)
         keep += [norm] if isinstance(norm, nn.Module) else []
         for m in keep:

@@ -24,9 +24,11 @@ hand-off frame is marked invisible from there on (its 2D position there is a gue
 points that leave the view are not re-found later; the track source frame must lie in
 the first window.
 """
+
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -109,8 +111,14 @@ def fit_overlap_sim3(
             raise ValueError(f"overlap '{k}' differs in shape: {np.shape(ref[k])} vs {np.shape(win[k])}")
     p_ref = world_points(ref["depth"], ref["intrinsics"], ref["extrinsics_w2c"]).astype(np.float64)
     p_win = world_points(win["depth"], win["intrinsics"], win["extrinsics_w2c"]).astype(np.float64)
-    ok = (np.isfinite(p_ref).all(-1) & np.isfinite(p_win).all(-1) & (ref["depth"] > 0) & (win["depth"] > 0)
-          & np.isfinite(ref["depth_conf"]) & np.isfinite(win["depth_conf"]))
+    ok = (
+        np.isfinite(p_ref).all(-1)
+        & np.isfinite(p_win).all(-1)
+        & (ref["depth"] > 0)
+        & (win["depth"] > 0)
+        & np.isfinite(ref["depth_conf"])
+        & np.isfinite(win["depth_conf"])
+    )
     idx = _select(ref["depth_conf"], win["depth_conf"], ok, conf_percentile, max_points)
     if idx.size < 3:
         raise ValueError(f"window alignment needs >= 3 valid overlapping points, found {idx.size}")
@@ -160,8 +168,15 @@ def predict_windows(
     for key in _PER_FRAME + _TRACK + ("flow",):
         a = first[key]
         merged[key] = np.zeros((T, *a.shape[1:]), dtype=a.dtype)
-    for key in ("track_queries", "track_source", "flow_stride", "metres_per_unit", "motion_threshold_m", "image_size",
-                "original_size"):
+    for key in (
+        "track_queries",
+        "track_source",
+        "flow_stride",
+        "metres_per_unit",
+        "motion_threshold_m",
+        "image_size",
+        "original_size",
+    ):
         merged[key] = first[key]
     owned = np.zeros(T, dtype=bool)
     flow_done = np.zeros(T, dtype=bool)
@@ -172,8 +187,9 @@ def predict_windows(
         else:
             prev_end = ranges[k - 1][1]
             handoff = prev_end - 1  # last frame the merged result already holds
-            pred = predictor.predict(frames[a:b], track_points=merged["tracks_2d"][handoff], track_source=handoff - a,
-                                     progress=stage(k))
+            pred = predictor.predict(
+                frames[a:b], track_points=merged["tracks_2d"][handoff], track_source=handoff - a, progress=stage(k)
+            )
             ov = slice(0, prev_end - a)
             ref = {key: merged[key][a:prev_end] for key in ("depth", "intrinsics", "extrinsics_w2c", "depth_conf")}
             winv = {key: pred[key][ov] for key in ref}

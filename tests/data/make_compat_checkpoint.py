@@ -4,6 +4,7 @@ uq4r would defeat its purpose.
 
     OMP_NUM_THREADS=1 python tests/data/make_compat_checkpoint.py
 """
+
 from __future__ import annotations
 
 import shutil
@@ -18,13 +19,22 @@ from uq4r.lit.train import fit
 
 HERE = Path(__file__).parent
 OVERRIDES = [
-    "model.dim=32", "model.decoder.num_blocks=1",
-    "model.backbone.stem_dims=[8,8,16]", "model.backbone.embed_dim=32", "model.backbone.depth=2",
-    "model.backbone.num_heads=2", "model.backbone.out_dim=32",
-    "data.train.datasets.synthetic.height=56", "data.train.datasets.synthetic.width=56",
-    "data.train.datasets.synthetic.num_views=3", "data.train.datasets.synthetic.num_queries=128",
-    "train.uniform_depth_queries=128", "train.max_steps=2", "train.checkpoint_every=2",
-    "train.warmup_steps=1", "train.log_every=1",
+    "model.dim=32",
+    "model.decoder.num_blocks=1",
+    "model.backbone.stem_dims=[8,8,16]",
+    "model.backbone.embed_dim=32",
+    "model.backbone.depth=2",
+    "model.backbone.num_heads=2",
+    "model.backbone.out_dim=32",
+    "data.train.datasets.synthetic.height=56",
+    "data.train.datasets.synthetic.width=56",
+    "data.train.datasets.synthetic.num_views=3",
+    "data.train.datasets.synthetic.num_queries=128",
+    "train.uniform_depth_queries=128",
+    "train.max_steps=2",
+    "train.checkpoint_every=2",
+    "train.warmup_steps=1",
+    "train.log_every=1",
 ]
 
 

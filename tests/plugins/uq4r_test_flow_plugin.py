@@ -1,4 +1,5 @@
 """A third-party flow parameterization living outside the package: one file, picked up through YAML ``imports:``."""
+
 import torch
 from torch import Tensor
 from torch.nn import functional as F

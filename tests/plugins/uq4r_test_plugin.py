@@ -1,4 +1,5 @@
 """A third-party head living outside the package: one file, picked up through YAML ``imports:``."""
+
 import torch
 from torch import Tensor, nn
 

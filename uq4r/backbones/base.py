@@ -15,17 +15,25 @@ families), exposes ``patch_size``, ``layer_dims`` (``C_l`` per returned layer, s
 ``num_levels == len(layer_dims)`` is known at build time) and ``camera_dim``, and must work
 for any ``T >= 1``.
 """
+
 from __future__ import annotations
 
 import operator
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BackboneOutput", "Backbone", "check_images", "check_out_layers", "per_view_tokens",
-           "IMAGENET_MEAN", "IMAGENET_STD"]
+__all__ = [
+    "BackboneOutput",
+    "Backbone",
+    "check_images",
+    "check_out_layers",
+    "per_view_tokens",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+]
 
 # The DINOv2 families normalize [0, 1] input with these (so do our from-scratch ViTs).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -35,13 +35,15 @@ Checkpoints: DA3 releases prefix keys with ``model.``; the encoder sits under
 ``module.`` / ``.net.`` / ``camera_token_extra`` spellings) to ours; everything else in the
 file (heads, camera encoder/decoder) is dropped. Nothing is downloaded.
 """
+
 from __future__ import annotations
 
 import difflib
 import inspect
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import torch
 from timm.layers import PatchEmbed
@@ -56,12 +58,13 @@ from uq4r.backbones.base import (
     check_out_layers,
     per_view_tokens,
 )
+from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained
 from uq4r.layers.attention import Attention as DA3Attention
-from uq4r.layers.block import Block as DA3Block, maybe_checkpoint
+from uq4r.layers.block import Block as DA3Block
+from uq4r.layers.block import maybe_checkpoint
 from uq4r.layers.ffn import SwiGLUFused as DA3SwiGLU
 from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, apply_rope_2d, grid_positions, rope_2d_tables
-from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained
 from uq4r.registry import BACKBONES
 
 __all__ = [
@@ -386,11 +389,13 @@ def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
     # The encoder is wherever its position embedding is; its prefix locates everything else.
     prefixes = sorted({k[: -len("pos_embed")] for k in sd if k.endswith("pos_embed")})
     if len(prefixes) > 1:
-        raise ValueError(f"state dict holds {len(prefixes)} DA3 encoders under prefixes {prefixes}; "
-                         "strip the prefix of the one to load first")
+        raise ValueError(
+            f"state dict holds {len(prefixes)} DA3 encoders under prefixes {prefixes}; "
+            "strip the prefix of the one to load first"
+        )
     if prefixes and prefixes[0]:
         prefix = prefixes[0]
-        sd = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+        sd = {k[len(prefix) :]: v for k, v in sd.items() if k.startswith(prefix)}
     if "camera_token_extra" in sd:
         # Legacy checkpoints keep a stale ``camera_token`` next to the trained ``_extra`` one.
         sd["camera_token"] = sd.pop("camera_token_extra")
@@ -398,7 +403,12 @@ def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
 
 
 _SOURCE = "https://github.com/ByteDance-Seed/Depth-Anything-3"
-for _name, _lic in (("small", "Apache-2.0"), ("base", "Apache-2.0"), ("large", "CC-BY-NC-4.0"), ("giant", "CC-BY-NC-4.0")):
+for _name, _lic in (
+    ("small", "Apache-2.0"),
+    ("base", "Apache-2.0"),
+    ("large", "CC-BY-NC-4.0"),
+    ("giant", "CC-BY-NC-4.0"),
+):
     register_pretrained(
         PretrainedCfg(
             name=f"da3_{_name}.depth_anything_3",
@@ -416,17 +426,28 @@ for _name, _lic in (("small", "Apache-2.0"), ("base", "Apache-2.0"), ("large", "
 # ----------------------------------------------------------------------------- configs
 DA3_CONFIGS: dict[str, dict[str, Any]] = {
     # sizes from DA3's configs/da3-*.yaml; img_size 518 -> 37 x 37 position grid
-    "da3_giant": dict(embed_dim=1536, depth=40, num_heads=24, ffn_layer="swiglu", img_size=518,
-                      out_layers=(19, 27, 33, 39), alt_start=13),
-    "da3_large": dict(embed_dim=1024, depth=24, num_heads=16, ffn_layer="mlp", img_size=518,
-                      out_layers=(11, 15, 19, 23), alt_start=8),
-    "da3_base": dict(embed_dim=768, depth=12, num_heads=12, ffn_layer="mlp", img_size=518,
-                     out_layers=(5, 7, 9, 11), alt_start=4),
-    "da3_small": dict(embed_dim=384, depth=12, num_heads=6, ffn_layer="mlp", img_size=518,
-                      out_layers=(5, 7, 9, 11), alt_start=4),
+    "da3_giant": dict(
+        embed_dim=1536,
+        depth=40,
+        num_heads=24,
+        ffn_layer="swiglu",
+        img_size=518,
+        out_layers=(19, 27, 33, 39),
+        alt_start=13,
+    ),
+    "da3_large": dict(
+        embed_dim=1024, depth=24, num_heads=16, ffn_layer="mlp", img_size=518, out_layers=(11, 15, 19, 23), alt_start=8
+    ),
+    "da3_base": dict(
+        embed_dim=768, depth=12, num_heads=12, ffn_layer="mlp", img_size=518, out_layers=(5, 7, 9, 11), alt_start=4
+    ),
+    "da3_small": dict(
+        embed_dim=384, depth=12, num_heads=6, ffn_layer="mlp", img_size=518, out_layers=(5, 7, 9, 11), alt_start=4
+    ),
     # the parity fixture's config: CPU-sized, same block pattern as the released models
-    "da3_tiny": dict(embed_dim=48, depth=12, num_heads=3, ffn_layer="swiglu", img_size=98,
-                     out_layers=(5, 7, 9, 11), alt_start=3),
+    "da3_tiny": dict(
+        embed_dim=48, depth=12, num_heads=3, ffn_layer="swiglu", img_size=98, out_layers=(5, 7, 9, 11), alt_start=3
+    ),
 }
 
 # Conformance tests run every registered name: keep each family's FFN and block pattern,
@@ -438,8 +459,10 @@ def _check_overrides(kwargs: Mapping[str, Any]) -> None:
     accepted = [p for p in inspect.signature(DA3ViT.__init__).parameters if p != "self"]
     bad = [k for k in kwargs if k not in accepted]
     if bad:
-        hints = [f"'{k}'" + (f" (did you mean '{c[0]}'?)" if (c := difflib.get_close_matches(k, accepted, 1)) else "")
-                 for k in bad]
+        hints = [
+            f"'{k}'" + (f" (did you mean '{c[0]}'?)" if (c := difflib.get_close_matches(k, accepted, 1)) else "")
+            for k in bad
+        ]
         raise TypeError(f"DA3ViT got unknown argument(s) {', '.join(hints)}; accepted arguments: {accepted}")
 
 
@@ -463,8 +486,10 @@ def da3_vit(
     """DA3 multi-view ViT of a named size (``variant``) with any architecture argument overridden."""
     if variant not in DA3_CONFIGS:
         close = difflib.get_close_matches(variant, list(DA3_CONFIGS), n=1)
-        raise KeyError(f"unknown DA3 variant {variant!r}{f' (did you mean {close[0]!r}?)' if close else ''}; "
-                       f"choose one of {sorted(DA3_CONFIGS)}")
+        raise KeyError(
+            f"unknown DA3 variant {variant!r}{f' (did you mean {close[0]!r}?)' if close else ''}; "
+            f"choose one of {sorted(DA3_CONFIGS)}"
+        )
     return _create(variant, pretrained, device, **overrides)
 
 
@@ -502,8 +527,7 @@ def da3_tiny(pretrained: str | None = None, device: str | torch.device | None = 
 def config_from_reference(cfg: Mapping[str, Any], out_layers: Sequence[int]) -> dict[str, Any]:
     """DA3 ``DinoVisionTransformer`` kwargs (as stored in a parity fixture) -> DA3ViT kwargs."""
     if int(cfg.get("num_register_tokens", 0)) != 0:
-        raise ValueError("DA3ViT has no register tokens; the reference config asks for "
-                         f"{cfg['num_register_tokens']}")
+        raise ValueError(f"DA3ViT has no register tokens; the reference config asks for {cfg['num_register_tokens']}")
     if int(cfg.get("in_chans", 3)) != 3:
         raise ValueError(f"DA3ViT takes RGB input; the reference config has in_chans={cfg['in_chans']}")
     if int(cfg.get("alt_start", -1)) < 0:
@@ -553,14 +577,18 @@ def run_fixture(fixture: Mapping[str, Any], variant: str = "outputs") -> dict[st
             raise KeyError(f"DA3 parity fixture lacks '{key}' (has {sorted(fixture)})")
     if variant == "outputs":
         strategy = "first"
-    elif variant.startswith("outputs_") and variant[len("outputs_"):] in REF_VIEW_STRATEGIES:
-        strategy = variant[len("outputs_"):]
+    elif variant.startswith("outputs_") and variant[len("outputs_") :] in REF_VIEW_STRATEGIES:
+        strategy = variant[len("outputs_") :]
     else:
-        raise KeyError(f"unknown DA3 fixture variant {variant!r}; use 'outputs' or one of "
-                       f"{['outputs_' + s for s in REF_VIEW_STRATEGIES]}")
+        raise KeyError(
+            f"unknown DA3 fixture variant {variant!r}; use 'outputs' or one of "
+            f"{['outputs_' + s for s in REF_VIEW_STRATEGIES]}"
+        )
     images = fixture["images"]
     if not isinstance(images, Tensor) or images.ndim != 5:
-        raise ValueError(f"fixture images must be a (B, T, 3, H, W) tensor, got {getattr(images, 'shape', type(images))}")
+        raise ValueError(
+            f"fixture images must be a (B, T, 3, H, W) tensor, got {getattr(images, 'shape', type(images))}"
+        )
     kwargs = config_from_reference(fixture["config"], fixture["out_layers"])
     model = DA3ViT(**kwargs, ref_view_strategy=strategy)
     model.load_state_dict(checkpoint_filter_fn(fixture["state_dict"]), strict=True)

@@ -13,6 +13,7 @@ the model's pyramid uses factors ``(1, 1, 1, 1)`` (per-level projections only; s
 works in normalized coordinates at any resolution). Sizes round up (``ceil(H / s)``), so
 any H, W that are multiples of ``patch_size`` (14, the data pipeline's unit) work.
 """
+
 from __future__ import annotations
 
 import torch
@@ -34,8 +35,12 @@ class ConvBlock(nn.Module):
         super().__init__()
         g = groups if c_out % groups == 0 else 1
         self.body = nn.Sequential(
-            nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out), nn.GELU(),
-            nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out), nn.GELU(),
+            nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False),
+            nn.GroupNorm(g, c_out),
+            nn.GELU(),
+            nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False),
+            nn.GroupNorm(g, c_out),
+            nn.GELU(),
         )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -83,7 +88,9 @@ class HybridViT(Backbone):
         self.camera_token = nn.Parameter(torch.randn(2, embed_dim) * 0.02)  # [reference view, other views]
         self.blocks = nn.ModuleList(
             # eps 1e-6: the timm Block this replaced (checkpoints keep its keys and numbers).
-            Block(embed_dim, num_heads, mlp_ratio, qkv_bias=True, qk_norm=qk_norm, init_values=init_values, norm_eps=1e-6)
+            Block(
+                embed_dim, num_heads, mlp_ratio, qkv_bias=True, qk_norm=qk_norm, init_values=init_values, norm_eps=1e-6
+            )
             for _ in range(depth)
         )
         self.norm = nn.LayerNorm(embed_dim)

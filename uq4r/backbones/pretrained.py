@@ -5,12 +5,14 @@ Each backbone family registers its published checkpoints as ``PretrainedCfg`` en
 (architecture arguments stay in the constructors) and a ``filter_fn`` that maps the
 published key layout onto our module's keys.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from torch import Tensor, nn
 
@@ -80,7 +82,9 @@ def read_state_dict(path: str | os.PathLike, shapes_only: bool = False) -> State
     except (ValueError, FileNotFoundError):
         raise
     except Exception as err:  # truncated / corrupt files surface as many exception types
-        raise ValueError(f"could not read checkpoint {path}: it is truncated or corrupt ({type(err).__name__}: {err})") from err
+        raise ValueError(
+            f"could not read checkpoint {path}: it is truncated or corrupt ({type(err).__name__}: {err})"
+        ) from err
     for key in ("state_dict", "model", "module"):
         if isinstance(sd, Mapping) and key in sd and isinstance(sd[key], Mapping) and not isinstance(sd[key], Tensor):
             sd = sd[key]
@@ -106,9 +110,20 @@ def _read_safetensors(path: Path, shapes_only: bool) -> StateDict:
     with safe_open(str(path), framework="pt") as f:
         for k in f.keys():
             sl = f.get_slice(k)
-            dtype = getattr(torch, {"BF16": "bfloat16", "F16": "float16", "F32": "float32", "F64": "float64",
-                                    "I64": "int64", "I32": "int32", "I8": "int8", "U8": "uint8",
-                                    "BOOL": "bool"}.get(sl.get_dtype(), "float32"))
+            dtype = getattr(
+                torch,
+                {
+                    "BF16": "bfloat16",
+                    "F16": "float16",
+                    "F32": "float32",
+                    "F64": "float64",
+                    "I64": "int64",
+                    "I32": "int32",
+                    "I8": "int8",
+                    "U8": "uint8",
+                    "BOOL": "bool",
+                }.get(sl.get_dtype(), "float32"),
+            )
             out[k] = torch.empty(sl.get_shape(), dtype=dtype, device="meta")  # only shapes are checked
     return out
 
@@ -118,7 +133,7 @@ def strip_prefix(sd: Mapping[str, Tensor], prefix: str, keep_others: bool = Fals
     out: StateDict = {}
     for k, v in sd.items():
         if k.startswith(prefix):
-            out[k[len(prefix):]] = v
+            out[k[len(prefix) :]] = v
         elif keep_others:
             out[k] = v
     return out

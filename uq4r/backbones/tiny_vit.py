@@ -5,6 +5,7 @@ a laptop. Tokens per view are ``[camera, patches]``; view 0 uses its own learned
 token (it is the reference frame), the other views share a second one, as in VGGT.
 Patches carry a fixed 2D sin-cos embedding so the backbone sees where each token is.
 """
+
 from __future__ import annotations
 
 import torch

@@ -23,10 +23,12 @@ Key layout: our aggregator's state dict equals VGGT's ``aggregator.*`` keys with
 removed; our ``CameraHead`` (``uq4r.heads.camera``) equals ``camera_head.*`` with the prefix
 removed. Point/depth/track heads of a VGGT checkpoint are dropped by the filters.
 """
+
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -68,6 +70,7 @@ _DINOV2_SIZES: dict[str, tuple[int, int, int]] = {
     "dinov2_vitb14_reg": (768, 12, 12),
     "dinov2_vitl14_reg": (1024, 24, 16),
 }
+
 
 # ----------------------------------------------------------------------------- layers
 class ConvPatchEmbed(nn.Module):
@@ -133,7 +136,7 @@ class DinoV2Embed(nn.Module):
         t = torch.cat([t[:, :1], self.register_tokens.expand(N, -1, -1), t[:, 1:]], dim=1)
         for blk in self.blocks:
             t = maybe_checkpoint(blk, t, enabled=grad_checkpointing)
-        return self.norm(t)[:, 1 + self.num_register_tokens:]
+        return self.norm(t)[:, 1 + self.num_register_tokens :]
 
 
 # ------------------------------------------------------------------------- aggregator
@@ -199,8 +202,14 @@ class VGGTAggregator(Backbone):
                     "give patch_embed_depth and patch_embed_heads for a resized DINOv2 embedding"
                 )
             self.patch_embed = DinoV2Embed(
-                img_size, patch_size, embed_dim, patch_embed_depth or pe_depth, patch_embed_heads or pe_heads,
-                mlp_ratio=4.0, num_register_tokens=num_register_tokens, init_values=1.0,
+                img_size,
+                patch_size,
+                embed_dim,
+                patch_embed_depth or pe_depth,
+                patch_embed_heads or pe_heads,
+                mlp_ratio=4.0,
+                num_register_tokens=num_register_tokens,
+                init_values=1.0,
             )
         else:
             raise ValueError(f"unknown patch_embed '{patch_embed}'; use 'conv' or one of {sorted(_DINOV2_SIZES)}")
@@ -208,7 +217,9 @@ class VGGTAggregator(Backbone):
         dpr = [float(x) for x in torch.linspace(0, drop_path_rate, depth)] if drop_path_rate > 0 else [0.0] * depth
 
         def make(i: int) -> Block:
-            return Block(embed_dim, num_heads, mlp_ratio, qkv_bias, proj_bias, ffn_bias, init_values, qk_norm, drop_path=dpr[i])
+            return Block(
+                embed_dim, num_heads, mlp_ratio, qkv_bias, proj_bias, ffn_bias, init_values, qk_norm, drop_path=dpr[i]
+            )
 
         self.frame_blocks = nn.ModuleList(make(i) for i in range(depth))
         self.global_blocks = nn.ModuleList(make(i) for i in range(depth))
@@ -297,7 +308,7 @@ class VGGTAggregator(Backbone):
         B, T, _, H, W = images.shape
         h, w = H // self.patch_size, W // self.patch_size
         out = self._aggregate(images, set(self.out_layers) | {self.depth - 1})
-        layers = [out[i][:, :, self.patch_start_idx:].reshape(B, T, h, w, -1) for i in self.out_layers]
+        layers = [out[i][:, :, self.patch_start_idx :].reshape(B, T, h, w, -1) for i in self.out_layers]
         return BackboneOutput(layers=layers, camera=out[self.depth - 1][:, :, 0])
 
 
@@ -312,15 +323,33 @@ def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
 VGGT_CFGS: dict[str, dict[str, Any]] = {
     # VGGT-1B: DINOv2 ViT-L/14 (4 registers) embedding, 24 frame + 24 global blocks.
     "vggt_1b": dict(
-        img_size=518, patch_size=14, embed_dim=1024, depth=24, num_heads=16, mlp_ratio=4.0,
-        num_register_tokens=4, patch_embed="dinov2_vitl14_reg", qk_norm=True, rope_freq=100,
-        init_values=0.01, out_layers=(4, 11, 17, 23),
+        img_size=518,
+        patch_size=14,
+        embed_dim=1024,
+        depth=24,
+        num_heads=16,
+        mlp_ratio=4.0,
+        num_register_tokens=4,
+        patch_embed="dinov2_vitl14_reg",
+        qk_norm=True,
+        rope_freq=100,
+        init_values=0.01,
+        out_layers=(4, 11, 17, 23),
     ),
     # Smallest CPU config (same family as the shipped parity fixture).
     "vggt_tiny": dict(
-        img_size=70, patch_size=14, embed_dim=32, depth=4, num_heads=2, mlp_ratio=4.0,
-        num_register_tokens=4, patch_embed="conv", qk_norm=True, rope_freq=100,
-        init_values=0.01, out_layers=(0, 1, 2, 3),
+        img_size=70,
+        patch_size=14,
+        embed_dim=32,
+        depth=4,
+        num_heads=2,
+        mlp_ratio=4.0,
+        num_register_tokens=4,
+        patch_embed="conv",
+        qk_norm=True,
+        rope_freq=100,
+        init_values=0.01,
+        out_layers=(0, 1, 2, 3),
     ),
 }
 
@@ -330,21 +359,29 @@ VGGT_CAMERA_HEAD_CFGS: dict[str, dict[str, Any]] = {
     "vggt_tiny": dict(name="camera", dim_in=64, trunk_depth=1, num_heads=2, mlp_ratio=4.0, init_values=0.01),
 }
 
-register_pretrained(PretrainedCfg(
-    name="vggt_1b", family="vggt", architecture="vggt_1b",
-    licence="VGGT License (custom Meta licence, non-commercial research use)",
-    source="https://huggingface.co/facebook/VGGT-1B (model.pt; keys aggregator.*, camera_head.*, ...)",
-    input_size=(3, 518, 518),
-    notes="Load with uq4r.backbones.pretrained.load_pretrained(aggregator, path); the camera head with "
-          "CameraHead.checkpoint_filter_fn. Point/depth/track heads are dropped.",
-))
-register_pretrained(PretrainedCfg(
-    name="vggt_1b_commercial", family="vggt", architecture="vggt_1b",
-    licence="VGGT License (custom Meta licence; this checkpoint is released for commercial use under its terms)",
-    source="https://huggingface.co/facebook/VGGT-1B-Commercial",
-    input_size=(3, 518, 518),
-    notes="Same architecture and key layout as vggt_1b.",
-))
+register_pretrained(
+    PretrainedCfg(
+        name="vggt_1b",
+        family="vggt",
+        architecture="vggt_1b",
+        licence="VGGT License (custom Meta licence, non-commercial research use)",
+        source="https://huggingface.co/facebook/VGGT-1B (model.pt; keys aggregator.*, camera_head.*, ...)",
+        input_size=(3, 518, 518),
+        notes="Load with uq4r.backbones.pretrained.load_pretrained(aggregator, path); the camera head with "
+        "CameraHead.checkpoint_filter_fn. Point/depth/track heads are dropped.",
+    )
+)
+register_pretrained(
+    PretrainedCfg(
+        name="vggt_1b_commercial",
+        family="vggt",
+        architecture="vggt_1b",
+        licence="VGGT License (custom Meta licence; this checkpoint is released for commercial use under its terms)",
+        source="https://huggingface.co/facebook/VGGT-1B-Commercial",
+        input_size=(3, 518, 518),
+        notes="Same architecture and key layout as vggt_1b.",
+    )
+)
 
 
 def _build(cfg_name: str, overrides: Mapping[str, Any], pretrained: str | None, device: Any) -> VGGTAggregator:
@@ -364,8 +401,15 @@ def vggt(pretrained: str | None = None, device: Any = None, **kwargs: Any) -> VG
 
 @BACKBONES.register(
     "vggt_1b",
-    test_config=dict(embed_dim=32, depth=2, num_heads=2, img_size=28, out_layers=(0, 0, 1, 1),
-                     patch_embed_depth=1, patch_embed_heads=2),
+    test_config=dict(
+        embed_dim=32,
+        depth=2,
+        num_heads=2,
+        img_size=28,
+        out_layers=(0, 0, 1, 1),
+        patch_embed_depth=1,
+        patch_embed_heads=2,
+    ),
 )
 def vggt_1b(pretrained: str | None = None, device: Any = None, **overrides: Any) -> VGGTAggregator:
     """VGGT-1B aggregator (DINOv2 ViT-L/14 embedding, 2x24 blocks, outputs 4/11/17/23 at 2048-D).

@@ -5,9 +5,10 @@ jitter uses one draw per clip (views of one clip keep consistent colours, as a r
 does); blur and JPEG quality are drawn per view (they vary frame to frame in real video).
 Deterministic for a given ``seed``: kornia draws from the global RNG, which is forked.
 """
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import kornia.augmentation as KA
 import torch

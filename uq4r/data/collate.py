@@ -5,9 +5,11 @@ invertible) and flagged in ``view_mask (B,T)``; queries are padded with zeros, f
 ``query_mask (B,Q)`` and marked invalid (``query_valid`` False), so masked losses ignore them.
 All clips of a batch must share H and W (resizing is the dataset's job).
 """
+
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -17,8 +19,17 @@ from uq4r.data.sample import TENSOR_KEYS
 __all__ = ["collate_samples", "VIEW_KEYS", "QUERY_KEYS"]
 
 VIEW_KEYS = ("images", "depth", "depth_valid", "intrinsics", "extrinsics")
-QUERY_KEYS = ("query_uv", "query_s", "query_t", "target_uv", "target_point", "flow", "target_visible",
-              "query_valid", "dynamic")
+QUERY_KEYS = (
+    "query_uv",
+    "query_s",
+    "query_t",
+    "target_uv",
+    "target_point",
+    "flow",
+    "target_visible",
+    "query_valid",
+    "dynamic",
+)
 
 
 def _pad(x: Tensor, n: int, mode: str) -> Tensor:

@@ -11,6 +11,7 @@
 principal point ``c = size/2 - p_ndc * scale - 0.5`` (PyTorch3D screen coordinates put pixel
 corners at integers; ours put pixel centres there). Only the ``left`` camera is read.
 """
+
 from __future__ import annotations
 
 import gzip
@@ -73,8 +74,9 @@ class DynamicReplicaDataset(ClipDataset):
 
     dataset_name = "dynamic_replica"
 
-    def __init__(self, root: str, split: str = "train", camera: str = "left", strict: bool = False,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self, root: str, split: str = "train", camera: str = "left", strict: bool = False, **kwargs: Any
+    ) -> None:
         super().__init__(**kwargs)
         self.root = resolve_root(root, "dynamic_replica")
         ann_path = self.root / f"frame_annotations_{split}.jgz"
@@ -103,8 +105,16 @@ class DynamicReplicaDataset(ClipDataset):
                 raise ValueError(f"sequence {name}: {e}") from e
             return name, frames
 
-        self.sequences.extend(scan_sequences("dynamic_replica", sorted(by_seq), read, strict,
-                                             f"no readable Dynamic Replica sequences in {ann_path}", errors=(ValueError,)))
+        self.sequences.extend(
+            scan_sequences(
+                "dynamic_replica",
+                sorted(by_seq),
+                read,
+                strict,
+                f"no readable Dynamic Replica sequences in {ann_path}",
+                errors=(ValueError,),
+            )
+        )
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""
@@ -121,8 +131,12 @@ class DynamicReplicaDataset(ClipDataset):
         K = torch.stack([c[1] for c in cams])
         depth = None
         if all(r.get("depth") and r["depth"].get("path") for r in recs):
-            depth = torch.stack([read_float16_png(self.root / r["depth"]["path"]) * float(
-                r["depth"].get("scale_adjustment") or 1.0) for r in recs])
+            depth = torch.stack(
+                [
+                    read_float16_png(self.root / r["depth"]["path"]) * float(r["depth"].get("scale_adjustment") or 1.0)
+                    for r in recs
+                ]
+            )
         t3 = vis = None
         if all(r.get("trajectories") and r["trajectories"].get("path") for r in recs):
             trajs = [torch.load(self.root / r["trajectories"]["path"], weights_only=True) for r in recs]
@@ -133,5 +147,6 @@ class DynamicReplicaDataset(ClipDataset):
                     vis[j, torch.as_tensor(t["verts_inds_vis"]).long()] = True
                 else:
                     vis[j] = True
-        return RawClip(images=images, intrinsics=K, extrinsics=E, depth=depth, tracks_3d=t3, track_visible=vis,
-                       name=name)
+        return RawClip(
+            images=images, intrinsics=K, extrinsics=E, depth=depth, tracks_3d=t3, track_visible=vis, name=name
+        )

@@ -7,14 +7,15 @@ Sintel or plain-folder data. Each format registers a tiny-clip writer with
 (this is how registered readers get a smallest test config without any downloaded data).
 ``resolve_root``, ``SINTEL_TAG`` and ``P3D_FLIP`` are re-exported here for older imports.
 """
+
 from __future__ import annotations
 
 import functools
 import gzip
 import json
 import struct
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -41,16 +42,25 @@ __all__ = [
 ]
 
 
-
-def synthetic_raw_clip(seed: int = 0, num_views: int = 4, height: int = 32, width: int = 40,
-                       num_tracks: int = 64) -> RawClip:
+def synthetic_raw_clip(
+    seed: int = 0, num_views: int = 4, height: int = 32, width: int = 40, num_tracks: int = 64
+) -> RawClip:
     """A procedural clip with depth and ``num_tracks`` dense 3-D tracks (world = view 0)."""
     scene = SyntheticScene(seed, num_views, height, width)
     c = scene.render()
     tr = scene.tracks(num_tracks)
-    return RawClip(images=c.images, intrinsics=c.intrinsics, extrinsics=c.extrinsics, depth=c.depth,
-                   depth_valid=c.depth_valid, tracks_3d=tr["trajs_3d"], tracks_2d=tr["trajs_2d"],
-                   track_visible=tr["visibs"], track_valid=tr["valids"], name=f"synthetic_{seed:05d}")
+    return RawClip(
+        images=c.images,
+        intrinsics=c.intrinsics,
+        extrinsics=c.extrinsics,
+        depth=c.depth,
+        depth_valid=c.depth_valid,
+        tracks_3d=tr["trajs_3d"],
+        tracks_2d=tr["trajs_2d"],
+        track_visible=tr["visibs"],
+        track_valid=tr["valids"],
+        name=f"synthetic_{seed:05d}",
+    )
 
 
 def _u8(img: Tensor) -> np.ndarray:
@@ -69,8 +79,12 @@ def write_png(path: Path, img: Tensor) -> None:
 def _tracks_np(clip: RawClip) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     if clip.tracks_3d is None:
         raise ValueError(f"{clip.name}: exporting this format needs tracks")
-    return (clip.tracks_3d.numpy().astype(np.float32), clip.tracks_2d.numpy().astype(np.float32),
-            clip.track_visible.numpy(), clip.track_valid.numpy())
+    return (
+        clip.tracks_3d.numpy().astype(np.float32),
+        clip.tracks_2d.numpy().astype(np.float32),
+        clip.track_visible.numpy(),
+        clip.track_valid.numpy(),
+    )
 
 
 def export_pointodyssey(clip: RawClip, root: str | Path) -> Path:
@@ -82,8 +96,15 @@ def export_pointodyssey(clip: RawClip, root: str | Path) -> Path:
         d16 = np.clip(clip.depth[i].numpy() / 1000.0 * 65535.0 + 0.5, 0, 65535).astype(np.uint16)
         (seq / "depths").mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(seq / "depths" / f"depth_{i:05d}.png"), d16)
-    np.savez(seq / "anno.npz", trajs_2d=t2, trajs_3d=t3, valids=val, visibs=vis,
-             intrinsics=clip.intrinsics.numpy(), extrinsics=clip.extrinsics.numpy())
+    np.savez(
+        seq / "anno.npz",
+        trajs_2d=t2,
+        trajs_3d=t3,
+        valids=val,
+        visibs=vis,
+        intrinsics=clip.intrinsics.numpy(),
+        extrinsics=clip.extrinsics.numpy(),
+    )
     return seq
 
 
@@ -101,10 +122,16 @@ def export_tapvid3d(clip: RawClip, root: str | Path, with_depth: bool = True, jp
     extra = {"depth_map": clip.depth.numpy().astype(np.float32)} if with_depth else {}
     path = Path(root) / f"{clip.name}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, images_jpeg_bytes=jpgs, tracks_XYZ=cam.astype(np.float32), visibility=vis,
-             queries_xyt=np.stack([t2[first, n, 0], t2[first, n, 1], first.astype(np.float32)], -1).astype(np.float32),
-             fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=np.float32),
-             extrinsics_w2c=clip.extrinsics.numpy().astype(np.float32), **extra)
+    np.savez(
+        path,
+        images_jpeg_bytes=jpgs,
+        tracks_XYZ=cam.astype(np.float32),
+        visibility=vis,
+        queries_xyt=np.stack([t2[first, n, 0], t2[first, n, 1], first.astype(np.float32)], -1).astype(np.float32),
+        fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=np.float32),
+        extrinsics_w2c=clip.extrinsics.numpy().astype(np.float32),
+        **extra,
+    )
     return path
 
 
@@ -119,9 +146,14 @@ def export_kubric(clip: RawClip, root: str | Path) -> Path:
     t3, t2, vis, val = _tracks_np(clip)
     for i in range(clip.num_frames):
         write_png(seq / "frames" / f"{i:03d}.png", clip.images[i])
-    ann = {"coords": np.transpose(t2, (1, 0, 2)), "visibility": np.transpose(vis & val), "tracks_3d": t3,
-           "depths": clip.depth.numpy().astype(np.float32), "intrinsics": clip.intrinsics.numpy(),
-           "extrinsics": clip.extrinsics.numpy()}
+    ann = {
+        "coords": np.transpose(t2, (1, 0, 2)),
+        "visibility": np.transpose(vis & val),
+        "tracks_3d": t3,
+        "depths": clip.depth.numpy().astype(np.float32),
+        "intrinsics": clip.intrinsics.numpy(),
+        "extrinsics": clip.extrinsics.numpy(),
+    }
     np.save(seq / f"{clip.name}.npy", ann, allow_pickle=True)
     return seq
 
@@ -139,7 +171,6 @@ def export_dynamic_replica(clip: RawClip, root: str | Path, split: str = "train"
     +x left, +y up), the inverse of the reader's conversion to OpenCV.
     """
     root = Path(root)
-    seq = root / clip.name
     t3, t2, vis, val = _tracks_np(clip)
     H, W = clip.images.shape[-2:]
     s = min(H, W) / 2.0
@@ -152,22 +183,37 @@ def export_dynamic_replica(clip: RawClip, root: str | Path, split: str = "train"
         _write_float16_png(root / dep_rel, clip.depth[i].numpy())
         (root / tr_rel).parent.mkdir(parents=True, exist_ok=True)
         ok = vis[i] & val[i]
-        torch.save({"traj_3d_world": torch.from_numpy(t3[i]), "traj_2d": torch.from_numpy(t2[i]),
-                    "verts_inds_vis": torch.from_numpy(np.nonzero(ok)[0])}, root / tr_rel)
+        torch.save(
+            {
+                "traj_3d_world": torch.from_numpy(t3[i]),
+                "traj_2d": torch.from_numpy(t2[i]),
+                "verts_inds_vis": torch.from_numpy(np.nonzero(ok)[0]),
+            },
+            root / tr_rel,
+        )
         E = clip.extrinsics[i].double()
         R_p3d = (P3D_FLIP.double() @ E[:3, :3]).T
         T_p3d = P3D_FLIP.double() @ E[:3, 3]
         K = clip.intrinsics[i].double()
         pp = [-((K[0, 2] + 0.5) - W / 2.0) / s, -((K[1, 2] + 0.5) - H / 2.0) / s]
-        frames.append({
-            "sequence_name": clip.name, "camera_name": "left", "frame_number": i, "frame_timestamp": float(i),
-            "image": {"path": img_rel, "size": [H, W]},
-            "depth": {"path": dep_rel, "scale_adjustment": 1.0, "mask_path": None},
-            "trajectories": {"path": tr_rel},
-            "viewpoint": {"R": R_p3d.tolist(), "T": T_p3d.tolist(),
-                          "focal_length": [float(K[0, 0] / s), float(K[1, 1] / s)],
-                          "principal_point": [float(pp[0]), float(pp[1])], "intrinsics_format": "ndc_isotropic"},
-        })
+        frames.append(
+            {
+                "sequence_name": clip.name,
+                "camera_name": "left",
+                "frame_number": i,
+                "frame_timestamp": float(i),
+                "image": {"path": img_rel, "size": [H, W]},
+                "depth": {"path": dep_rel, "scale_adjustment": 1.0, "mask_path": None},
+                "trajectories": {"path": tr_rel},
+                "viewpoint": {
+                    "R": R_p3d.tolist(),
+                    "T": T_p3d.tolist(),
+                    "focal_length": [float(K[0, 0] / s), float(K[1, 1] / s)],
+                    "principal_point": [float(pp[0]), float(pp[1])],
+                    "intrinsics_format": "ndc_isotropic",
+                },
+            }
+        )
     path = root / f"frame_annotations_{split}.jgz"
     old = []
     if path.exists():
@@ -202,8 +248,12 @@ def export_folder(clip: RawClip, root: str | Path) -> Path:
     seq = Path(root) / clip.name
     for i in range(clip.num_frames):
         write_png(seq / "rgb" / f"{i}.png", clip.images[i])
-    np.savez(seq / "condition.npz", poses=invert_extrinsics(clip.extrinsics).numpy(),
-             depths=clip.depth.numpy(), intrinsics=clip.intrinsics.numpy())
+    np.savez(
+        seq / "condition.npz",
+        poses=invert_extrinsics(clip.extrinsics).numpy(),
+        depths=clip.depth.numpy(),
+        intrinsics=clip.intrinsics.numpy(),
+    )
     return seq
 
 

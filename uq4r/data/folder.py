@@ -8,6 +8,7 @@ cameras default to identity poses and a 60 degree horizontal FoV centred princip
 ``root`` is a scene folder or a folder of scene folders. Scenes are assumed static
 (``static_scene=True``), so cross-view targets come from depth reprojection.
 """
+
 from __future__ import annotations
 
 import math
@@ -87,8 +88,9 @@ class FolderDataset(ClipDataset):
             first = read_image(files[0])
             return scene, files, read_condition(scene / "condition.npz", len(files), first.shape[1], first.shape[2])
 
-        self.sequences.extend(scan_sequences("folder dataset", candidates, read, strict,
-                                             f"no readable image folders under {root_p}"))
+        self.sequences.extend(
+            scan_sequences("folder dataset", candidates, read, strict, f"no readable image folders under {root_p}")
+        )
 
     @staticmethod
     def _images_dir(p: Path) -> Path | None:
@@ -108,5 +110,11 @@ class FolderDataset(ClipDataset):
         E = cond["extrinsics"][frames] if cond["extrinsics"] is not None else torch.eye(4).repeat(L, 1, 1)
         K = cond["intrinsics"][frames] if cond["intrinsics"] is not None else default_intrinsics(H, W).expand(L, 3, 3)
         depth = cond["depth"][frames] if cond["depth"] is not None else None
-        return RawClip(images=images, intrinsics=K.clone(), extrinsics=E.clone(), depth=depth,
-                       static_scene=self.static_scene, name=scene.name)
+        return RawClip(
+            images=images,
+            intrinsics=K.clone(),
+            extrinsics=E.clone(),
+            depth=depth,
+            static_scene=self.static_scene,
+            name=scene.name,
+        )

@@ -3,12 +3,14 @@
 Readers import this small module instead of ``uq4r.data.exporters`` (the fixture writer, which pulls
 in the procedural generator); the exporters register themselves here for ``resolve_root``.
 """
+
 from __future__ import annotations
 
 import tempfile
 import warnings
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable, TypeVar
+from typing import TypeVar
 
 import torch
 
@@ -34,8 +36,10 @@ def resolve_root(root: str | Path, fmt: str) -> Path:
     if str(root) != "synthetic":
         return Path(root)
     if fmt not in _SYNTHETIC_WRITERS:
-        raise KeyError(f"no synthetic writer for format '{fmt}'; known: {sorted(_SYNTHETIC_WRITERS)} "
-                       "(uq4r.data.exporters registers them when uq4r.data is imported)")
+        raise KeyError(
+            f"no synthetic writer for format '{fmt}'; known: {sorted(_SYNTHETIC_WRITERS)} "
+            "(uq4r.data.exporters registers them when uq4r.data is imported)"
+        )
     out = Path(tempfile.gettempdir()) / f"uq4r_synthetic_{fmt}_v1"
     if not (out / ".complete").exists():
         tmp = Path(tempfile.mkdtemp(prefix=f"uq4r_{fmt}_", dir=tempfile.gettempdir()))
@@ -48,9 +52,14 @@ def resolve_root(root: str | Path, fmt: str) -> Path:
     return out
 
 
-def scan_sequences(reader: str, candidates: Iterable[T], read: Callable[[T], R | None], strict: bool,
-                   empty: str, errors: tuple[type[BaseException], ...] = (KeyError, ValueError, OSError),
-                   ) -> list[R]:
+def scan_sequences(
+    reader: str,
+    candidates: Iterable[T],
+    read: Callable[[T], R | None],
+    strict: bool,
+    empty: str,
+    errors: tuple[type[BaseException], ...] = (KeyError, ValueError, OSError),
+) -> list[R]:
     """``read`` every candidate; one that fails raises (``strict``) or is skipped with a warning naming it.
 
     ``read`` returns the sequence entry, or None for a candidate that is not a sequence at all (no

@@ -7,6 +7,7 @@ Per sequence ``<seq>/frames/*.png`` and ``<seq>/<seq>.npy`` (a pickled dict) wit
 and optional ``depths`` (T,H,W) metres. Without ``tracks_3d`` a track's 3-D position is lifted
 from the depth map at its (rounded) 2-D position where it is visible, and is invalid elsewhere.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,8 +38,13 @@ def read_kubric_annotation(path: Path) -> dict[str, np.ndarray]:
     if "tracks_3d" not in ann and "depths" not in ann:
         raise KeyError(f"{path}: needs 'tracks_3d' or 'depths' for 3-D supervision")
     N, T = np.asarray(ann["coords"]).shape[:2]
-    want = {"coords": (N, T, 2), "visibility": (N, T), "intrinsics": (T, 3, 3), "extrinsics": (T, 4, 4),
-            "tracks_3d": (T, N, 3)}
+    want = {
+        "coords": (N, T, 2),
+        "visibility": (N, T),
+        "intrinsics": (T, 3, 3),
+        "extrinsics": (T, 4, 4),
+        "tracks_3d": (T, N, 3),
+    }
     for k, shape in want.items():
         if k in ann and np.asarray(ann[k]).shape != shape:
             raise ValueError(f"{path}: '{k}' must have shape {shape}, got {np.asarray(ann[k]).shape}")
@@ -55,8 +61,11 @@ class KubricDataset(ClipDataset):
         super().__init__(**kwargs)
         root_p = resolve_root(root, "kubric")
         self.visibility_is_occlusion = bool(visibility_is_occlusion)
-        seqs = [root_p] if (root_p / f"{root_p.name}.npy").exists() else sorted(
-            p for p in root_p.iterdir() if p.is_dir() and (p / f"{p.name}.npy").exists())
+        seqs = (
+            [root_p]
+            if (root_p / f"{root_p.name}.npy").exists()
+            else sorted(p for p in root_p.iterdir() if p.is_dir() and (p / f"{p.name}.npy").exists())
+        )
 
         def read(seq: Path) -> tuple[Path, list[Path], dict]:
             ann = read_kubric_annotation(seq / f"{seq.name}.npy")
@@ -65,7 +74,9 @@ class KubricDataset(ClipDataset):
                 raise ValueError(f"{seq}: {len(frames)} frames but tracks for {ann['coords'].shape[1]}")
             return seq, frames, ann
 
-        self.sequences.extend(scan_sequences("kubric", seqs, read, strict, f"no readable Kubric sequences under {root_p}"))
+        self.sequences.extend(
+            scan_sequences("kubric", seqs, read, strict, f"no readable Kubric sequences under {root_p}")
+        )
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""
@@ -97,5 +108,14 @@ class KubricDataset(ClipDataset):
             valid = vis & inside & (z > 0)
             cam = unproject_pixels(t2.reshape(-1, 2), z.reshape(-1), K[view.reshape(-1)]).reshape(L, N, 3)
             t3 = transform_points(invert_extrinsics(E), cam)
-        return RawClip(images=images, intrinsics=K, extrinsics=E, depth=depth, tracks_3d=t3, tracks_2d=t2,
-                       track_visible=vis, track_valid=valid, name=seq.name)
+        return RawClip(
+            images=images,
+            intrinsics=K,
+            extrinsics=E,
+            depth=depth,
+            tracks_3d=t3,
+            tracks_2d=t2,
+            track_visible=vis,
+            track_valid=valid,
+            name=seq.name,
+        )

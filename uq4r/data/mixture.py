@@ -6,9 +6,11 @@ worker-safe). ``PAPER_MIXTURE`` is the supplementary's training mixture (relativ
 members are given as registered dataset configs, e.g.
 ``{name: mixture, datasets: [{name: pointodyssey, root: ...}, {name: synthetic}], weights: [0.4, 1.0]}``.
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch.utils.data import Dataset
@@ -30,16 +32,35 @@ PAPER_MIXTURE: dict[str, float] = {
 }
 
 
-@DATASETS.register("mixture", test_config={
-    "datasets": [{"name": "synthetic", "num_clips": 2, "num_views": 3, "height": 28, "width": 28, "num_queries": 16},
-                 {"name": "synthetic", "num_clips": 2, "num_views": 2, "height": 28, "width": 28, "num_queries": 16,
-                  "seed": 100}],
-    "weights": [1.0, 0.5], "num_samples": 4})
+@DATASETS.register(
+    "mixture",
+    test_config={
+        "datasets": [
+            {"name": "synthetic", "num_clips": 2, "num_views": 3, "height": 28, "width": 28, "num_queries": 16},
+            {
+                "name": "synthetic",
+                "num_clips": 2,
+                "num_views": 2,
+                "height": 28,
+                "width": 28,
+                "num_queries": 16,
+                "seed": 100,
+            },
+        ],
+        "weights": [1.0, 0.5],
+        "num_samples": 4,
+    },
+)
 class MixtureDataset(Dataset):
     """Draw samples from member datasets in proportion to ``weights`` (need not sum to one)."""
 
-    def __init__(self, datasets: Sequence[Mapping[str, Any] | Dataset], weights: Sequence[float] | None = None,
-                 num_samples: int | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        datasets: Sequence[Mapping[str, Any] | Dataset],
+        weights: Sequence[float] | None = None,
+        num_samples: int | None = None,
+        seed: int = 0,
+    ) -> None:
         if not datasets:
             raise ValueError("a mixture needs at least one dataset")
         self.datasets = [d if isinstance(d, Dataset) else DATASETS.build(d) for d in datasets]

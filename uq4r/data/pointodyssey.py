@@ -7,6 +7,7 @@ world-to-camera. Some released sequences hold NaN trajectories: those tracks bec
 (warning); a sequence with a missing key or wrong shapes is skipped with a warning (or raises
 with ``strict=True``).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -44,8 +45,14 @@ def read_pointodyssey_anno(path: Path) -> dict[str, np.ndarray]:
             raise KeyError(f"{path}: missing key(s) {missing} (has {sorted(d.files)})")
         a = {k: np.asarray(d[k]) for k in _KEYS}
     T, N = a["trajs_3d"].shape[:2] if a["trajs_3d"].ndim == 3 else (-1, -1)
-    want = {"trajs_2d": (T, N, 2), "trajs_3d": (T, N, 3), "valids": (T, N), "visibs": (T, N),
-            "intrinsics": (T, 3, 3), "extrinsics": (T, 4, 4)}
+    want = {
+        "trajs_2d": (T, N, 2),
+        "trajs_3d": (T, N, 3),
+        "valids": (T, N),
+        "visibs": (T, N),
+        "intrinsics": (T, 3, 3),
+        "extrinsics": (T, 4, 4),
+    }
     for k, shape in want.items():
         if a[k].shape != shape:
             raise ValueError(f"{path}: '{k}' must have shape {shape} (T={T}, N={N}), got {a[k].shape}")
@@ -71,14 +78,16 @@ class PointOdysseyDataset(ClipDataset):
                 raise ValueError(f"{seq}: {len(rgbs)} images in rgbs/ but annotations for {T} frames")
             bad = ~np.isfinite(anno["trajs_3d"]).all(-1)
             if bad.any():
-                warnings.warn(f"{seq}: {int(bad.any(0).sum())} trajectories contain NaN/inf; masked as invalid",
-                              stacklevel=4)
+                warnings.warn(
+                    f"{seq}: {int(bad.any(0).sum())} trajectories contain NaN/inf; masked as invalid", stacklevel=4
+                )
             if bad.all():
                 raise ValueError(f"{seq}: every trajectory is NaN")
             return seq, rgbs, anno
 
-        self.sequences.extend(scan_sequences("pointodyssey", seqs, read, strict,
-                                             f"no readable PointOdyssey sequences under {root_p}"))
+        self.sequences.extend(
+            scan_sequences("pointodyssey", seqs, read, strict, f"no readable PointOdyssey sequences under {root_p}")
+        )
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of sequence i."""
@@ -92,9 +101,13 @@ class PointOdysseyDataset(ClipDataset):
         dpaths = [seq / "depths" / f"depth_{k:05d}.png" for k in f]
         depth = torch.stack([read_depth_png_u16(p) for p in dpaths]) if all(p.exists() for p in dpaths) else None
         return RawClip(
-            images=images, intrinsics=torch.from_numpy(a["intrinsics"][f]).float(),
-            extrinsics=torch.from_numpy(a["extrinsics"][f]).float(), depth=depth,
-            tracks_3d=torch.from_numpy(a["trajs_3d"][f]).float(), tracks_2d=torch.from_numpy(a["trajs_2d"][f]).float(),
-            track_visible=torch.from_numpy(a["visibs"][f]).bool(), track_valid=torch.from_numpy(a["valids"][f]).bool(),
+            images=images,
+            intrinsics=torch.from_numpy(a["intrinsics"][f]).float(),
+            extrinsics=torch.from_numpy(a["extrinsics"][f]).float(),
+            depth=depth,
+            tracks_3d=torch.from_numpy(a["trajs_3d"][f]).float(),
+            tracks_2d=torch.from_numpy(a["trajs_2d"][f]).float(),
+            track_visible=torch.from_numpy(a["visibs"][f]).bool(),
+            track_valid=torch.from_numpy(a["valids"][f]).bool(),
             name=seq.name,
         )

@@ -24,9 +24,11 @@ dataset            str             dataset name (per-dataset loss weights)
 
 Invalid entries are zero-filled (never NaN) so that masked losses stay finite.
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -93,8 +95,7 @@ def validate_sample(sample: Mapping[str, Any], atol: float = 1e-4) -> None:
                     raise ValueError(f"sample['{key}'] dim {d} must be {want}, got shape {tuple(x.shape)}")
             elif dims.setdefault(want, got) != got:
                 raise ValueError(
-                    f"sample['{key}'] has {want}={got} but another key has {want}={dims[want]} "
-                    f"(shape {tuple(x.shape)})"
+                    f"sample['{key}'] has {want}={got} but another key has {want}={dims[want]} (shape {tuple(x.shape)})"
                 )
         if x.is_floating_point() and not torch.isfinite(x).all():
             raise ValueError(f"sample['{key}'] contains NaN or inf")
@@ -150,8 +151,13 @@ def normalize_sample(sample: dict[str, Any]) -> dict[str, Any]:
     if float(sample["scale"]) != 1.0:
         return sample
     qv = sample["query_valid"]
-    s = clip_scale(sample["depth"], sample["depth_valid"], sample["intrinsics"], sample["extrinsics"],
-                   fallback=sample["target_point"][qv])
+    s = clip_scale(
+        sample["depth"],
+        sample["depth_valid"],
+        sample["intrinsics"],
+        sample["extrinsics"],
+        fallback=sample["target_point"][qv],
+    )
     out = dict(sample)
     out["depth"] = sample["depth"] / s
     ext = sample["extrinsics"].clone()

@@ -16,12 +16,14 @@ world frame). :func:`clip_to_sample` turns it into the sample contract:
 random stride, resizes keeping the aspect ratio (max side, sides multiples of 14), builds the
 sample, optionally augments it, and skips a broken clip with a warning instead of crashing.
 """
+
 from __future__ import annotations
 
 import abc
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -103,7 +105,7 @@ class RawClip:
         """Number of views T."""
         return int(self.images.shape[0])
 
-    def select(self, frames: Tensor) -> "RawClip":
+    def select(self, frames: Tensor) -> RawClip:
         """The clip restricted to views ``frames`` (L,) long, in that order."""
         kw = {}
         for f in fields(self):
@@ -112,8 +114,9 @@ class RawClip:
         return RawClip(**kw)
 
 
-def sample_clip_frames(num_frames: int, num_views: Sequence[int] | int, generator: torch.Generator,
-                       max_stride: int = 1) -> Tensor:
+def sample_clip_frames(
+    num_frames: int, num_views: Sequence[int] | int, generator: torch.Generator, max_stride: int = 1
+) -> Tensor:
     """Temporally sorted frame indices (L,): L drawn in num_views (min, max), a random stride, random start."""
     if num_frames < 1:
         raise ValueError(f"a sequence needs at least one frame, got {num_frames}")
@@ -129,8 +132,9 @@ def sample_clip_frames(num_frames: int, num_views: Sequence[int] | int, generato
     return start + stride * torch.arange(L)
 
 
-def resize_clip(clip: RawClip, max_side: int | None = 504, multiple: int = 14,
-                size: tuple[int, int] | None = None) -> RawClip:
+def resize_clip(
+    clip: RawClip, max_side: int | None = 504, multiple: int = 14, size: tuple[int, int] | None = None
+) -> RawClip:
     """Resize keeping the aspect ratio so the longer side is <= max_side and both sides are multiples.
 
     ``size`` (H, W), when given, is the exact output size instead (aspect not kept).
@@ -167,7 +171,9 @@ def resize_clip(clip: RawClip, max_side: int | None = 504, multiple: int = 14,
 def unproject_pixels(xy: Tensor, depth: Tensor, K: Tensor) -> Tensor:
     """Pixel coords xy (N,2), z-depth (N,), K (N,3,3) -> camera-frame points (N,3)."""
     if xy.ndim != 2 or xy.shape[-1] != 2 or depth.shape != xy.shape[:1] or K.shape != (xy.shape[0], 3, 3):
-        raise ValueError(f"need xy (N,2), depth (N,), K (N,3,3); got {tuple(xy.shape)}, {tuple(depth.shape)}, {tuple(K.shape)}")
+        raise ValueError(
+            f"need xy (N,2), depth (N,), K (N,3,3); got {tuple(xy.shape)}, {tuple(depth.shape)}, {tuple(K.shape)}"
+        )
     x = (xy[:, 0] - K[:, 0, 2]) / K[:, 0, 0]
     y = (xy[:, 1] - K[:, 1, 2]) / K[:, 1, 1]
     return torch.stack([x * depth, y * depth, depth], -1)
@@ -215,8 +221,9 @@ def clip_to_sample(
         cand = (vis[s_p] & val[s_p] & val[t_p]).float()  # (P,N)
         moving = ((X[t_p] - X[s_p]).norm(dim=-1) > DYNAMIC_THRESHOLD_M).float() * cand
         n_mov, n_all = moving.sum(-1, keepdim=True), cand.sum(-1, keepdim=True)
-        frac = torch.where((n_mov > 0) & (n_mov < n_all), torch.full_like(n_mov, dynamic_query_fraction),
-                           (n_mov > 0).float())
+        frac = torch.where(
+            (n_mov > 0) & (n_mov < n_all), torch.full_like(n_mov, dynamic_query_fraction), (n_mov > 0).float()
+        )
         w = moving * frac / n_mov.clamp_min(1) + (cand - moving) * (1 - frac) / (n_all - n_mov).clamp_min(1)
         n_idx, row = _choose(w, counts, generator)
         s, t = s_p[row], t_p[row]
@@ -332,8 +339,15 @@ class ClipDataset(Dataset, metaclass=abc.ABCMeta):
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + index)
         frames = sample_clip_frames(self.sequence_length(i), self.num_views, g, self.max_stride)
         clip = resize_clip(self.load_frames(i, frames), self.max_side, self.multiple)
-        sample = clip_to_sample(clip, self.num_queries, g, self.self_pair_fraction, self.dynamic_query_fraction,
-                                normalize=self.normalize, dataset=self.dataset_name)
+        sample = clip_to_sample(
+            clip,
+            self.num_queries,
+            g,
+            self.self_pair_fraction,
+            self.dynamic_query_fraction,
+            normalize=self.normalize,
+            dataset=self.dataset_name,
+        )
         if self.augment is not None:
             sample["images"] = self.augment(sample["images"], seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
         return sample
@@ -349,6 +363,9 @@ class ClipDataset(Dataset, metaclass=abc.ABCMeta):
                 return self.make_sample(j)
             except (ValueError, KeyError, OSError, IndexError, RuntimeError) as e:
                 err = e
-                warnings.warn(f"{type(self).__name__}: skipping sample {j} "
-                              f"(sequence {self.sequences[j % len(self.sequences)]!r}): {e}", stacklevel=2)
+                warnings.warn(
+                    f"{type(self).__name__}: skipping sample {j} "
+                    f"(sequence {self.sequences[j % len(self.sequences)]!r}): {e}",
+                    stacklevel=2,
+                )
         raise RuntimeError(f"{type(self).__name__}: {self.max_retries + 1} consecutive samples failed; last: {err}")

@@ -6,6 +6,7 @@ Layout: ``<root>/training/<pass>/<scene>/frame_%04d.png``, ``training/depth/<sce
 world-to-camera). Sintel's intrinsics already put pixel centres at integers (cx = 511.5 for
 1024 columns). No scene flow is read, so only self-pairs are supervised (dynamic scenes).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -73,7 +74,9 @@ class SintelDataset(ClipDataset):
             return scene.name, imgs, deps, cams
 
         scenes = sorted(p for p in img_root.iterdir() if p.is_dir())
-        self.sequences.extend(scan_sequences("sintel", scenes, read, strict, f"no readable Sintel scenes under {img_root}"))
+        self.sequences.extend(
+            scan_sequences("sintel", scenes, read, strict, f"no readable Sintel scenes under {img_root}")
+        )
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of scene i."""
@@ -86,5 +89,10 @@ class SintelDataset(ClipDataset):
         images = torch.stack([read_image(imgs[k]) for k in f])
         depth = torch.stack([read_dpt(deps[k]) for k in f])
         kc = [read_cam(cams[k]) for k in f]
-        return RawClip(images=images, intrinsics=torch.stack([c[0] for c in kc]),
-                       extrinsics=torch.stack([c[1] for c in kc]), depth=depth, name=name)
+        return RawClip(
+            images=images,
+            intrinsics=torch.stack([c[0] for c in kc]),
+            extrinsics=torch.stack([c[1] for c in kc]),
+            depth=depth,
+            name=name,
+        )

@@ -20,11 +20,13 @@ moving pixels cover only ~5-20 % of an image) and ``self_pair_fraction`` of the 
 ``(s, t)`` pairs are self-pairs (default 0.25, at least one). Queries sit at pixel centres
 (integer grid) unless ``subpixel=True``.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
@@ -74,8 +76,9 @@ def split_counts(total: int, parts: int) -> Tensor:
     return base
 
 
-def sample_pairs(num_views: int, self_pair_fraction: float, generator: torch.Generator,
-                 num_pairs: int | None = None) -> Tensor:
+def sample_pairs(
+    num_views: int, self_pair_fraction: float, generator: torch.Generator, num_pairs: int | None = None
+) -> Tensor:
     """``num_pairs`` (default N = num_views) ordered (s, t) pairs including >= 1 self-pair: (P, 2) long."""
     if num_views < 1:
         raise ValueError(f"num_views must be >= 1, got {num_views}")
@@ -163,7 +166,9 @@ class SyntheticScene:
         steps = max(T - 1, 1)
 
         def on_circle(az: Tensor, r: float) -> Tensor:
-            return torch.stack([look[0] + r * torch.sin(az), torch.full_like(az, cam_y), look[2] - r * torch.cos(az)], -1)
+            return torch.stack(
+                [look[0] + r * torch.sin(az), torch.full_like(az, cam_y), look[2] - r * torch.cos(az)], -1
+            )
 
         sign = 1.0 if float(torch.rand(1, generator=g)) < 0.5 else -1.0
         if kind == "orbit":
@@ -181,8 +186,14 @@ class SyntheticScene:
             rate = sign * math.radians(float(_uniform(g, 1.0, 3.0))) * min(1.0, 16.0 / steps)
             yaw = (i - (T - 1) / 2) * rate
             base = look - c0[0]
-            dirs = torch.stack([base[0] * torch.cos(yaw) - base[2] * torch.sin(yaw), base[1].expand(T),
-                                base[0] * torch.sin(yaw) + base[2] * torch.cos(yaw)], -1)
+            dirs = torch.stack(
+                [
+                    base[0] * torch.cos(yaw) - base[2] * torch.sin(yaw),
+                    base[1].expand(T),
+                    base[0] * torch.sin(yaw) + base[2] * torch.cos(yaw),
+                ],
+                -1,
+            )
             c2w = _look_at(c0, c0 + dirs)
         else:
             c0 = on_circle(torch.tensor([az0]), radius).expand(T, 3)
@@ -230,16 +241,19 @@ class SyntheticScene:
         # ---- textures: one parameter set per surface (6 room faces, then objects) -----------
         S = _NUM_ROOM_FACES + n_obj
         w = -torch.log(torch.rand(S, 3, generator=g).clamp_min(1e-6))
-        self.tex_params = torch.cat([
-            torch.rand(S, 3, generator=g) * 100.0,  # noise offset
-            torch.rand(S, 3, generator=g) * 0.8 + 0.1,  # colour a
-            torch.rand(S, 3, generator=g) * 0.8 + 0.1,  # colour b
-            torch.nn.functional.normalize(torch.randn(S, 3, generator=g), dim=-1),  # stripe direction
-            _uniform(g, 1.5, 6.0, S, 1),  # noise frequency (1/m)
-            _uniform(g, 6.0, 30.0, S, 1),  # stripe angular frequency (rad/m)
-            _uniform(g, 0.12, 0.5, S, 1),  # checker cell (m)
-            w / w.sum(-1, keepdim=True),  # noise / stripes / checker mix
-        ], dim=1)
+        self.tex_params = torch.cat(
+            [
+                torch.rand(S, 3, generator=g) * 100.0,  # noise offset
+                torch.rand(S, 3, generator=g) * 0.8 + 0.1,  # colour a
+                torch.rand(S, 3, generator=g) * 0.8 + 0.1,  # colour b
+                torch.nn.functional.normalize(torch.randn(S, 3, generator=g), dim=-1),  # stripe direction
+                _uniform(g, 1.5, 6.0, S, 1),  # noise frequency (1/m)
+                _uniform(g, 6.0, 30.0, S, 1),  # stripe angular frequency (rad/m)
+                _uniform(g, 0.12, 0.5, S, 1),  # checker cell (m)
+                w / w.sum(-1, keepdim=True),  # noise / stripes / checker mix
+            ],
+            dim=1,
+        )
         self.noise_table = _noise_lattice(g)
         self._clip: SyntheticClip | None = None
         self.world_from_room = invert_extrinsics(c2w[:1])[0]  # room -> view-0 camera frame
@@ -251,9 +265,17 @@ class SyntheticScene:
         Origins may be (B,1,3) (one camera centre per batch, much cheaper). Returns ray parameter lam (B,N) (hit = o + lam d, d not normalized), surface id (B,N) long
         (0..5 room faces, 6 + k object k) and the hit in that surface's own frame (B,N,3) metres.
         """
-        if dirs.ndim != 3 or dirs.shape[-1] != 3 or origins.ndim != 3 or origins.shape[0] != dirs.shape[0] \
-                or origins.shape[1] not in (1, dirs.shape[1]) or origins.shape[-1] != 3:
-            raise ValueError(f"need dirs (B,N,3) and origins (B,N,3) or (B,1,3), got {tuple(origins.shape)}, {tuple(dirs.shape)}")
+        if (
+            dirs.ndim != 3
+            or dirs.shape[-1] != 3
+            or origins.ndim != 3
+            or origins.shape[0] != dirs.shape[0]
+            or origins.shape[1] not in (1, dirs.shape[1])
+            or origins.shape[-1] != 3
+        ):
+            raise ValueError(
+                f"need dirs (B,N,3) and origins (B,N,3) or (B,1,3), got {tuple(origins.shape)}, {tuple(dirs.shape)}"
+            )
         if time.shape != origins.shape[:1]:
             raise ValueError(f"time must be (B,), got {tuple(time.shape)} for rays {tuple(origins.shape)}")
         lo, hi = -self.room_half, self.room_half
@@ -306,8 +328,15 @@ class SyntheticScene:
             return self._clip
         T, H, W = self.T, self.H, self.W
         uv = pixel_to_normalized(
-            torch.stack(torch.meshgrid(torch.arange(W, dtype=torch.float32), torch.arange(H, dtype=torch.float32),
-                                       indexing="xy"), -1).reshape(-1, 2), H, W)
+            torch.stack(
+                torch.meshgrid(
+                    torch.arange(W, dtype=torch.float32), torch.arange(H, dtype=torch.float32), indexing="xy"
+                ),
+                -1,
+            ).reshape(-1, 2),
+            H,
+            W,
+        )
         view = torch.arange(T)
         o, d = self._camera_rays(uv.expand(T, H * W, 2), view)
         lam, sid, local = self.cast(o, d, view)
@@ -328,7 +357,9 @@ class SyntheticScene:
     def query(self, uv: Tensor, s: Tensor, t: Tensor) -> dict[str, Tensor]:
         """Exact metric ground truth for queries uv (Q,2), s (Q,), t (Q,): sample-contract query fields."""
         if uv.ndim != 2 or uv.shape[-1] != 2 or s.shape != uv.shape[:1] or t.shape != uv.shape[:1]:
-            raise ValueError(f"need uv (Q,2), s (Q,), t (Q,); got {tuple(uv.shape)}, {tuple(s.shape)}, {tuple(t.shape)}")
+            raise ValueError(
+                f"need uv (Q,2), s (Q,), t (Q,); got {tuple(uv.shape)}, {tuple(s.shape)}, {tuple(t.shape)}"
+            )
         if uv.shape[0] and (min(int(s.min()), int(t.min())) < 0 or max(int(s.max()), int(t.max())) >= self.T):
             raise ValueError(f"query views must be in 0..{self.T - 1}")
         s, t = s.long(), t.long()
@@ -368,7 +399,11 @@ class SyntheticScene:
         }
 
     def sample_queries(
-        self, num_queries: int, pairs: Tensor, dynamic_query_fraction: float = 0.5, subpixel: bool = False,
+        self,
+        num_queries: int,
+        pairs: Tensor,
+        dynamic_query_fraction: float = 0.5,
+        subpixel: bool = False,
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Queries split evenly over pairs (P,2): uv (Q,2), s (Q,), t (Q,); a share on moving pixels of view s."""
@@ -400,8 +435,13 @@ class SyntheticScene:
         return pixel_to_normalized(xy, self.H, self.W), s, t
 
     def sample(
-        self, num_queries: int = 2048, dynamic_query_fraction: float = 0.5, self_pair_fraction: float = 0.25,
-        subpixel: bool = False, normalize: bool = True, name: str = "synthetic",
+        self,
+        num_queries: int = 2048,
+        dynamic_query_fraction: float = 0.5,
+        self_pair_fraction: float = 0.25,
+        subpixel: bool = False,
+        normalize: bool = True,
+        name: str = "synthetic",
     ) -> dict[str, Any]:
         """A sample-contract dict for this scene (normalized by the clip scale unless normalize=False)."""
         clip = self.render()
@@ -409,10 +449,17 @@ class SyntheticScene:
         uv, s, t = self.sample_queries(num_queries, pairs, dynamic_query_fraction, subpixel)
         gt = self.query(uv, s, t)
         out: dict[str, Any] = {
-            "images": clip.images, "depth": clip.depth, "depth_valid": clip.depth_valid,
-            "intrinsics": clip.intrinsics, "extrinsics": clip.extrinsics,
-            "query_uv": uv, "query_s": s, "query_t": t, **gt,
-            "scale": torch.tensor(1.0), "dataset": name,
+            "images": clip.images,
+            "depth": clip.depth,
+            "depth_valid": clip.depth_valid,
+            "intrinsics": clip.intrinsics,
+            "extrinsics": clip.extrinsics,
+            "query_uv": uv,
+            "query_s": s,
+            "query_t": t,
+            **gt,
+            "scale": torch.tensor(1.0),
+            "dataset": name,
         }
         return normalize_sample(out) if normalize else out
 
@@ -541,7 +588,9 @@ class SyntheticDataset(Dataset):
         self.object_speed = tuple(object_speed)
         self.dynamic_query_fraction, self.self_pair_fraction = float(dynamic_query_fraction), float(self_pair_fraction)
         self.subpixel, self.normalize, self.seed = bool(subpixel), bool(normalize), int(seed)
-        SyntheticScene(self.seed, 1, 2, 2, num_objects, camera_motion, fov_deg, self.object_speed)  # fail early on bad options
+        SyntheticScene(
+            self.seed, 1, 2, 2, num_objects, camera_motion, fov_deg, self.object_speed
+        )  # fail early on bad options
         self.augment = None
         if augment:
             from uq4r.data.augment import ClipAugment
@@ -559,13 +608,22 @@ class SyntheticDataset(Dataset):
         if not isinstance(T, int):
             g = torch.Generator().manual_seed(10_000_019 * (self.seed + index) + 7)
             T = int(torch.randint(int(T[0]), int(T[1]) + 1, (1,), generator=g))
-        return SyntheticScene(self.seed + index, T, self.height, self.width, self.num_objects,
-                              self.camera_motion, self.fov_deg, self.object_speed)
+        return SyntheticScene(
+            self.seed + index,
+            T,
+            self.height,
+            self.width,
+            self.num_objects,
+            self.camera_motion,
+            self.fov_deg,
+            self.object_speed,
+        )
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         """Sample-contract dict of clip ``index`` (photometrically augmented if ``augment``)."""
-        s = self.scene(int(index)).sample(self.num_queries, self.dynamic_query_fraction, self.self_pair_fraction,
-                                          self.subpixel, self.normalize)
+        s = self.scene(int(index)).sample(
+            self.num_queries, self.dynamic_query_fraction, self.self_pair_fraction, self.subpixel, self.normalize
+        )
         if self.augment is not None:
             s["images"] = self.augment(s["images"], seed=self.seed + int(index))
         return s

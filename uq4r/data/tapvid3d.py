@@ -7,6 +7,7 @@ extrinsics the camera is taken as static (identity), so "flow" then also contain
 motion -- the only reading the file allows. The principal point is taken as given (OpenCV,
 pixel centres).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -71,8 +72,16 @@ def read_tapvid3d(path: Path, frames: Tensor | None = None, name: str | None = N
             raise ValueError(f"{path}: 'depth_map' must be ({T},H,W) matching the frames, got {tuple(depth.shape)}")
         depth = depth[f]
     vis_t = torch.from_numpy(np.asarray(vis[f]).astype(bool))
-    return RawClip(images=images, intrinsics=K, extrinsics=E, depth=depth, tracks_3d=world,
-                   track_visible=vis_t, track_valid=finite, name=name or path.stem)
+    return RawClip(
+        images=images,
+        intrinsics=K,
+        extrinsics=E,
+        depth=depth,
+        tracks_3d=world,
+        track_visible=vis_t,
+        track_valid=finite,
+        name=name or path.stem,
+    )
 
 
 @DATASETS.register("tapvid3d", test_config={"root": "synthetic", "num_views": 3, "num_queries": 32})
@@ -93,8 +102,9 @@ class TapVid3DDataset(ClipDataset):
                     raise KeyError(f"{p}: missing key(s) {missing}")
                 return p, len(d["images_jpeg_bytes"])
 
-        self.sequences.extend(scan_sequences("tapvid3d", files, read, strict,
-                                             f"no readable TAPVid-3D npz files under {root_p}"))
+        self.sequences.extend(
+            scan_sequences("tapvid3d", files, read, strict, f"no readable TAPVid-3D npz files under {root_p}")
+        )
 
     def sequence_length(self, i: int) -> int:
         """Number of frames of clip i."""

@@ -5,6 +5,7 @@ ratio: the longer side becomes ``max_side`` (never upscaled unless asked) and ea
 rounded to the nearest multiple of ``multiple`` (14 = ViT patch), which changes the aspect by
 at most half a patch per side. Normalized uv are invariant to such a resize (align_corners=False).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,13 +16,22 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["IMAGE_EXTENSIONS", "target_size", "resize_frames", "read_image", "list_images", "check_frame_count", "read_frames"]
+__all__ = [
+    "IMAGE_EXTENSIONS",
+    "target_size",
+    "resize_frames",
+    "read_image",
+    "list_images",
+    "check_frame_count",
+    "read_frames",
+]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
-def target_size(height: int, width: int, max_side: int | None = 504, multiple: int = 14,
-                upscale: bool = False) -> tuple[int, int]:
+def target_size(
+    height: int, width: int, max_side: int | None = 504, multiple: int = 14, upscale: bool = False
+) -> tuple[int, int]:
     """(h, w) keeping aspect: longer side -> max_side (None: keep), sides rounded to multiples (>= 1 each)."""
     if height < 1 or width < 1:
         raise ValueError(f"image size must be positive, got {height}x{width}")
@@ -86,13 +96,18 @@ def check_frame_count(path: str | Path, container_count: float, decoded: int) ->
     expected = int(round(container_count)) if container_count and container_count > 0 else 0
     if expected <= 0 or expected == decoded:  # 0: the container does not say (some streams)
         return True
-    warnings.warn(f"video {path}: the container says {expected} frames but {decoded} decoded "
-                  "(truncated or damaged file?); using the decoded frames", RuntimeWarning, stacklevel=2)
+    warnings.warn(
+        f"video {path}: the container says {expected} frames but {decoded} decoded "
+        "(truncated or damaged file?); using the decoded frames",
+        RuntimeWarning,
+        stacklevel=2,
+    )
     return False
 
 
-def read_frames(path: str | Path, max_frames: int | None = None, stride: int = 1, max_side: int | None = None,
-                multiple: int = 14) -> Tensor:
+def read_frames(
+    path: str | Path, max_frames: int | None = None, stride: int = 1, max_side: int | None = None, multiple: int = 14
+) -> Tensor:
     """Frames (T,3,H,W) in [0,1] of a video file or an image folder; resized when max_side is given."""
     path = Path(path)
     if stride < 1:

@@ -1,4 +1,5 @@
 """Source-to-target cross-attention: q_s attends to the whole target map M_t -> q_c."""
+
 from __future__ import annotations
 
 import torch

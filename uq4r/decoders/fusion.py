@@ -1,4 +1,5 @@
 """Source fusion decoders: sampled pyramid features 4 x (B, Q, D_l) -> q_s (B, Q, dim)."""
+
 from __future__ import annotations
 
 import torch
@@ -66,7 +67,9 @@ class GatedFusion(nn.Module):
 class SingleScaleFusion(nn.Module):
     """The "w/o multi-scale" ablation: q_s from one pyramid level (default the deepest), LN + FFN."""
 
-    def __init__(self, in_dims: tuple[int, ...] | list[int], dim: int = 256, level: int = -1, mlp_ratio: float = 4.0) -> None:
+    def __init__(
+        self, in_dims: tuple[int, ...] | list[int], dim: int = 256, level: int = -1, mlp_ratio: float = 4.0
+    ) -> None:
         super().__init__()
         self.in_dims = tuple(in_dims)
         self.level = level

@@ -11,6 +11,7 @@ displacement u_m - uv] to q_c, so the point and flow heads see the match, and a
 ``corr_from_match`` head returns u_m plus a small q_c residual. Off by default
 (``model.matcher: null``).
 """
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,15 @@ __all__ = ["GlobalMatch"]
 class GlobalMatch(nn.Module):
     """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), soft-argmax match u_m (B, Q, 2) in [-1, 1])."""
 
-    def __init__(self, dim: int, level_dims: tuple[int, ...] | list[int], level: int = 1, match_dim: int = 32,
-                 init_scale: float = 10.0, mlp_ratio: float = 2.0) -> None:
+    def __init__(
+        self,
+        dim: int,
+        level_dims: tuple[int, ...] | list[int],
+        level: int = 1,
+        match_dim: int = 32,
+        init_scale: float = 10.0,
+        mlp_ratio: float = 2.0,
+    ) -> None:
         super().__init__()
         level_dims = tuple(int(c) for c in level_dims)
         if not -len(level_dims) <= int(level) < len(level_dims):
@@ -47,8 +55,9 @@ class GlobalMatch(nn.Module):
         # give the soft-argmax a gradient toward the right pixel, not towards the image centre
         self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))
         hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.LayerNorm(2 * match_dim + 2), nn.Linear(2 * match_dim + 2, hidden), nn.GELU(),
-                                 nn.Linear(hidden, dim))
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(2 * match_dim + 2), nn.Linear(2 * match_dim + 2, hidden), nn.GELU(), nn.Linear(hidden, dim)
+        )
         nn.init.normal_(self.mlp[-1].weight, std=1e-3)  # starts as the paper's decoder (q_c almost unchanged)
         nn.init.zeros_(self.mlp[-1].bias)
 

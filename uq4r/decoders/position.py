@@ -5,6 +5,7 @@ where each token is. One shared module embeds normalized (u, v) with Fourier fea
 learned linear map; the same embedding is added to the target tokens and to ``q_s`` so a
 query and the token at its location start out similar.
 """
+
 from __future__ import annotations
 
 import math

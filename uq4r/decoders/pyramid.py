@@ -1,4 +1,5 @@
 """Per-stage Linear + PixelShuffle feature pyramid (paper eq. pixel_shuffle, factors (4, 2, 1, 1))."""
+
 from __future__ import annotations
 
 import torch
@@ -23,13 +24,17 @@ class PixelShufflePyramid(nn.Module):
     goes to sub-pixel (a, b) of channel c).
     """
 
-    def __init__(self, in_dims: tuple[int, ...] | list[int], dim: int = 256, factors: tuple[int, ...] | list[int] = (4, 2, 1, 1)) -> None:
+    def __init__(
+        self, in_dims: tuple[int, ...] | list[int], dim: int = 256, factors: tuple[int, ...] | list[int] = (4, 2, 1, 1)
+    ) -> None:
         super().__init__()
         if len(in_dims) != len(factors):
             # in_dims has one entry per feature level the backbone returns (its out_layers)
-            raise ValueError(f"pixel_shuffle_pyramid has {len(factors)} factors {tuple(factors)} but the backbone returns "
-                             f"{len(in_dims)} feature levels (widths {tuple(in_dims)}); give one factor per level "
-                             f"(model.pyramid.factors) or change the backbone's out_layers")
+            raise ValueError(
+                f"pixel_shuffle_pyramid has {len(factors)} factors {tuple(factors)} but the backbone returns "
+                f"{len(in_dims)} feature levels (widths {tuple(in_dims)}); give one factor per level "
+                f"(model.pyramid.factors) or change the backbone's out_layers"
+            )
         self.factors = tuple(int(f) for f in factors)
         self.dim = dim
         self.out_dims = (dim,) * len(self.factors)
@@ -49,6 +54,10 @@ class PixelShufflePyramid(nn.Module):
             B, T, h, w, _ = x.shape
             y = proj(x)  # (B, T, h, w, dim*f*f)
             if f > 1:
-                y = y.reshape(B, T, h, w, self.dim, f, f).permute(0, 1, 2, 5, 3, 6, 4).reshape(B, T, h * f, w * f, self.dim)
+                y = (
+                    y.reshape(B, T, h, w, self.dim, f, f)
+                    .permute(0, 1, 2, 5, 3, 6, 4)
+                    .reshape(B, T, h * f, w * f, self.dim)
+                )
             out.append(y.permute(0, 4, 1, 2, 3))  # (B, dim, T, H, W) view of channels-last rows
         return out

@@ -9,6 +9,7 @@ MLP update of [q_c, correlations, target feature at u_t, source feature] to q_c.
 layer starts near zero, so the model starts as the paper's. Off by default
 (``model.refiner: null``).
 """
+
 from __future__ import annotations
 
 import math
@@ -37,8 +38,8 @@ class LocalCorrelationRefiner(nn.Module):
     ) -> None:
         super().__init__()
         level_dims = tuple(int(c) for c in level_dims)
-        self.levels = tuple(int(l) for l in levels)
-        if not self.levels or any(not -len(level_dims) <= l < len(level_dims) for l in self.levels):
+        self.levels = tuple(int(lv) for lv in levels)
+        if not self.levels or any(not -len(level_dims) <= lv < len(level_dims) for lv in self.levels):
             raise ValueError(f"levels must name pyramid levels in [0, {len(level_dims)}), got {list(levels)}")
         if radius < 0:
             raise ValueError(f"radius must be >= 0, got {radius}")
@@ -48,9 +49,11 @@ class LocalCorrelationRefiner(nn.Module):
         self.corr_head = corr_head
         r = torch.arange(-self.radius, self.radius + 1, dtype=torch.float32)
         dy, dx = torch.meshgrid(r, r, indexing="ij")
-        self.register_buffer("offsets", torch.stack([dx.reshape(-1), dy.reshape(-1)], -1), persistent=False)  # (K, 2) px
+        self.register_buffer(
+            "offsets", torch.stack([dx.reshape(-1), dy.reshape(-1)], -1), persistent=False
+        )  # (K, 2) px
         K = self.offsets.shape[0]
-        feat = sum(2 * level_dims[l] for l in self.levels)
+        feat = sum(2 * level_dims[lv] for lv in self.levels)
         in_dim = dim + K * len(self.levels) + feat
         hidden = int(dim * mlp_ratio)
         self.norm = nn.LayerNorm(dim)
@@ -72,8 +75,8 @@ class LocalCorrelationRefiner(nn.Module):
         K = self.offsets.shape[0]
         parts = [self.norm(q_c)]
         u_t = u_t.detach().clamp(-1.5, 1.5)  # a wild early estimate still samples the border
-        for l in self.levels:
-            vol = pyramid[l]
+        for lv in self.levels:
+            vol = pyramid[lv]
             H, W = vol.shape[-2:]
             f_s = sample_views(vol, uv, s)  # (B, Q, C)
             step = self.offsets.to(u_t.dtype) * u_t.new_tensor([2.0 / W, 2.0 / H])  # level pixels -> normalized

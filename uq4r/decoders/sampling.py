@@ -1,4 +1,5 @@
 """Bilinear sampling of each query's own source view from a (B, D, T, H, W) feature volume."""
+
 from __future__ import annotations
 
 import torch
@@ -43,8 +44,10 @@ def sample_views(volume: Tensor, uv: Tensor, view: Tensor) -> Tensor:
     newer than mid-2026; training never asks for them, as query coordinates are data).
     """
     if volume.ndim != 5 or uv.ndim != 3 or uv.shape[-1] != 2 or view.shape != uv.shape[:2]:
-        raise ValueError(f"expected volume (B, D, T, H, W), uv (B, Q, 2), view (B, Q); got "
-                         f"{tuple(volume.shape)}, {tuple(uv.shape)}, {tuple(view.shape)}")
+        raise ValueError(
+            f"expected volume (B, D, T, H, W), uv (B, Q, 2), view (B, Q); got "
+            f"{tuple(volume.shape)}, {tuple(uv.shape)}, {tuple(view.shape)}"
+        )
     B, D, T, H, W = volume.shape
     table = volume.permute(0, 2, 3, 4, 1).reshape(B * T * H * W, D)
     idx, w = bilinear_taps(uv, H, W)

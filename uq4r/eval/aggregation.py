@@ -1,8 +1,9 @@
 """Means over sequences: per dataset, then the unweighted macro average over datasets."""
+
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

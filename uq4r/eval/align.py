@@ -14,6 +14,7 @@ Conventions
   all pooled points of one sequence (norms from the view-0 origin). The median of an
   even count is the mean of the two middle values (numpy's convention).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -93,7 +94,9 @@ def _flatten_points(pred: Any, gt: Any, mask: Any | None) -> tuple[Tensor, Tenso
     p = as_tensor64(pred, "pred")
     g = as_tensor64(gt, "gt").to(p.device)
     if p.shape != g.shape or p.ndim < 1 or p.shape[-1] != 3:
-        raise ValueError(f"pred and gt must both be (..., 3) with equal shapes, got {tuple(p.shape)} and {tuple(g.shape)}")
+        raise ValueError(
+            f"pred and gt must both be (..., 3) with equal shapes, got {tuple(p.shape)} and {tuple(g.shape)}"
+        )
     p = p.reshape(-1, 3)
     g = g.reshape(-1, 3)
     if mask is not None:

@@ -1,4 +1,5 @@
 """``uq4r eval``: build or load a model, evaluate it on synthetic or folder clips, write the tables."""
+
 from __future__ import annotations
 
 import argparse
@@ -15,7 +16,9 @@ from uq4r.eval.evaluation import evaluate, write_report
 __all__ = ["main"]
 
 
-def _build_model(config: str | None, checkpoint: str | None, overrides: list[str], device: str) -> tuple[torch.nn.Module, str]:
+def _build_model(
+    config: str | None, checkpoint: str | None, overrides: list[str], device: str
+) -> tuple[torch.nn.Module, str]:
     """(model on ``device``, its display name) from a checkpoint (+ overrides its weights allow) or a config."""
     from uq4r.config import load_config
     from uq4r.errors import UserError
@@ -29,7 +32,9 @@ def _build_model(config: str | None, checkpoint: str | None, overrides: list[str
         if config:
             want = load_config(config, overrides).get("model")
             if want is not None and dict(want) != dict(model.config.get("model", {})):
-                print(f"uq4r eval: note: the model is built from the checkpoint's config, not '{config}'", file=sys.stderr)
+                print(
+                    f"uq4r eval: note: the model is built from the checkpoint's config, not '{config}'", file=sys.stderr
+                )
         return model, str(model.config.get("name", Path(checkpoint).stem))
     if not config:
         raise UserError("give a CONFIG, a --checkpoint, or both")
@@ -39,17 +44,29 @@ def _build_model(config: str | None, checkpoint: str | None, overrides: list[str
 
 def main(argv: list[str] | None = None) -> int:
     """``uq4r eval [CONFIG] [--checkpoint CKPT] --data synthetic|FOLDER ...``: print the tables, write md/csv/json."""
-    p = argparse.ArgumentParser(prog="uq4r eval", description="Evaluate a model: WorldTrack points/flow, camera pose, video depth.")
+    p = argparse.ArgumentParser(
+        prog="uq4r eval", description="Evaluate a model: WorldTrack points/flow, camera pose, video depth."
+    )
     p.add_argument("config", nargs="?", default=None, help="config name or YAML (optional with --checkpoint)")
     p.add_argument("--checkpoint", default=None, help="uq4r checkpoint (omitted: random init, for smoke runs)")
-    p.add_argument("--data", default="synthetic", help="'synthetic' (held-out clips) or a folder rgb/*.png + condition.npz")
+    p.add_argument(
+        "--data", default="synthetic", help="'synthetic' (held-out clips) or a folder rgb/*.png + condition.npz"
+    )
     p.add_argument("--out", default=None, help="output folder (default runs/eval/<model>-<data>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder (only one uq4r wrote)")
     p.add_argument("--num-clips", type=int, default=8)
     p.add_argument("--views", type=int, default=None, help="frames per clip (synthetic default 8; folder default all)")
-    p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="image size (synthetic default 112 112; folder default: --max-side)")
-    p.add_argument("--max-side", type=int, default=224, help="folder data without --size: longer side (patch multiples)")
+    p.add_argument(
+        "--size",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("H", "W"),
+        help="image size (synthetic default 112 112; folder default: --max-side)",
+    )
+    p.add_argument(
+        "--max-side", type=int, default=224, help="folder data without --size: longer side (patch multiples)"
+    )
     p.add_argument("--num-tracks", type=int, default=256)
     p.add_argument("--seed", type=int, default=EVAL_SEED)
     p.add_argument("--max-targets", type=int, default=64)
@@ -69,9 +86,15 @@ def _run_eval(a: argparse.Namespace) -> int:
     from uq4r import safety
     from uq4r.errors import UserError
 
-    for flag, v, lo in (("--num-clips", a.num_clips, 1), ("--views", a.views, 1), ("--num-tracks", a.num_tracks, 1),
-                        ("--max-targets", a.max_targets, 1), ("--depth-stride", a.depth_stride, 1),
-                        ("--chunk-size", a.chunk_size, 1), ("--max-side", a.max_side, 14)):
+    for flag, v, lo in (
+        ("--num-clips", a.num_clips, 1),
+        ("--views", a.views, 1),
+        ("--num-tracks", a.num_tracks, 1),
+        ("--max-targets", a.max_targets, 1),
+        ("--depth-stride", a.depth_stride, 1),
+        ("--chunk-size", a.chunk_size, 1),
+        ("--max-side", a.max_side, 14),
+    ):
         if v is not None and v < lo:
             raise UserError(f"{flag} must be >= {lo}, got {v}")
     if a.size is not None and min(a.size) < 14:
@@ -86,7 +109,9 @@ def _run_eval(a: argparse.Namespace) -> int:
     else:
         tag = Path(a.data).name
     out_dir = Path(a.out) if a.out else Path("runs") / "eval" / f"{model_name}-{tag}"
-    output = safety.AtomicOutput(out_dir, "eval", a.overwrite, inputs=[a.checkpoint, None if a.data == "synthetic" else a.data])
+    output = safety.AtomicOutput(
+        out_dir, "eval", a.overwrite, inputs=[a.checkpoint, None if a.data == "synthetic" else a.data]
+    )
     with safety.sigterm_as_exit(), output as tmp:
         if a.data == "synthetic":
             clips = synthetic_eval_clips(a.num_clips, a.views or 8, H, W, a.num_tracks, a.seed)
@@ -94,7 +119,9 @@ def _run_eval(a: argparse.Namespace) -> int:
             clips = load_folder_clips(Path(a.data), a.views, tuple(a.size) if a.size else None, a.max_side, patch)
         row = "trained" if a.checkpoint else "untrained"
         per_seq: list[dict[str, Any]] = []
-        results = {row: evaluate(model, clips, "model", a.max_targets, a.chunk_size, a.depth_stride, per_sequence=per_seq)}
+        results = {
+            row: evaluate(model, clips, "model", a.max_targets, a.chunk_size, a.depth_stride, per_sequence=per_seq)
+        }
         if not a.no_baseline and any("trajectories" in c for c in clips):
             results["zero_motion"] = evaluate(None, clips, "zero_motion", a.max_targets)
         md = write_report(results, tmp)

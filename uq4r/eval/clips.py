@@ -1,4 +1,5 @@
 """Where evaluation clips come from: held-out synthetic clips and scene folders (the table: ``uq4r.eval.protocols``)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -45,19 +46,26 @@ def synthetic_eval_clips(
         c = scene.render()
         T, N = scene.T, int(num_tracks)
         g = torch.Generator().manual_seed(int(seed) + i + 7_919)
-        uv, _, _ = scene.sample_queries(N, torch.zeros(1, 2, dtype=torch.long), dynamic_fraction, subpixel=True, generator=g)
+        uv, _, _ = scene.sample_queries(
+            N, torch.zeros(1, 2, dtype=torch.long), dynamic_fraction, subpixel=True, generator=g
+        )
         gt = scene.query(uv.repeat(T, 1), torch.zeros(T * N, dtype=torch.long), torch.arange(T).repeat_interleave(N))
-        clips.append({
-            "images": c.images, "depth": c.depth, "depth_valid": c.depth_valid,
-            "intrinsics": c.intrinsics, "extrinsics": c.extrinsics,
-            "query_uv": uv,
-            "trajectories": gt["target_point"].reshape(T, N, 3),
-            "track_valid": gt["query_valid"].reshape(T, N),
-            "track_visible": gt["target_visible"].reshape(T, N),
-            "scale": clip_scale(c.depth, c.depth_valid, c.intrinsics, c.extrinsics),
-            "dataset": "synthetic",
-            "seed": int(seed) + i,
-        })
+        clips.append(
+            {
+                "images": c.images,
+                "depth": c.depth,
+                "depth_valid": c.depth_valid,
+                "intrinsics": c.intrinsics,
+                "extrinsics": c.extrinsics,
+                "query_uv": uv,
+                "trajectories": gt["target_point"].reshape(T, N, 3),
+                "track_valid": gt["query_valid"].reshape(T, N),
+                "track_visible": gt["target_visible"].reshape(T, N),
+                "scale": clip_scale(c.depth, c.depth_valid, c.intrinsics, c.extrinsics),
+                "dataset": "synthetic",
+                "seed": int(seed) + i,
+            }
+        )
     return clips
 
 
@@ -73,7 +81,9 @@ def _check_condition_files(root: Path) -> None:
                 for key in d.files:
                     d[key]  # noqa: B018  (reads and checks every array)
         except Exception as err:  # numpy reports a corrupt archive as many types, none naming the file
-            raise ValueError(f"cannot read {f}: not a valid .npz archive of arrays ({' '.join(str(err).split())[:160]})") from None
+            raise ValueError(
+                f"cannot read {f}: not a valid .npz archive of arrays ({' '.join(str(err).split())[:160]})"
+            ) from None
 
 
 def load_folder_clips(
@@ -105,8 +115,10 @@ def load_folder_clips(
             raise ValueError(f"num_views must be in 1..{len(files)} for {scene}, got {num_views}")
         has_cameras = cond["extrinsics"] is not None and cond["intrinsics"] is not None
         if not has_cameras and cond["depth"] is None:
-            raise ValueError(f"{scene}: condition.npz has neither cameras (poses/extrinsics + intrinsics) nor depths: "
-                             "nothing to evaluate")
+            raise ValueError(
+                f"{scene}: condition.npz has neither cameras (poses/extrinsics + intrinsics) nor depths: "
+                "nothing to evaluate"
+            )
         raw = ds.load_frames(i, torch.arange(n))
         raw = resize_clip(raw, max_side, multiple, size=size)
         images, depth, valid, K = raw.images, raw.depth, raw.depth_valid, raw.intrinsics
@@ -114,8 +126,12 @@ def load_folder_clips(
         # World -> view-0 camera: E_i <- E_i inv(E_0).
         w2c = (E @ invert_extrinsics(E[:1])).float()
         clip: dict[str, Any] = {
-            "images": images.contiguous(), "intrinsics": K.float(), "extrinsics": w2c,
-            "dataset": name or root.name, "has_cameras": has_cameras, "scene": scene.name,
+            "images": images.contiguous(),
+            "intrinsics": K.float(),
+            "extrinsics": w2c,
+            "dataset": name or root.name,
+            "has_cameras": has_cameras,
+            "scene": scene.name,
         }
         if depth is not None:
             clip.update(depth=depth, depth_valid=valid, scale=clip_scale(depth, valid, clip["intrinsics"], w2c))
@@ -130,9 +146,20 @@ def first_frames(clip: dict[str, Any], T: int) -> dict[str, Any]:
     if clip["images"].shape[0] <= T:
         return clip
     out = dict(clip)
-    for key in ("images", "extrinsics", "intrinsics", "depth", "depth_valid", "trajectories", "track_valid", "track_visible"):
+    for key in (
+        "images",
+        "extrinsics",
+        "intrinsics",
+        "depth",
+        "depth_valid",
+        "trajectories",
+        "track_valid",
+        "track_visible",
+    ):
         if key in clip:
             out[key] = clip[key][:T]
     if "depth" in clip:
-        out["scale"] = clip_scale(out["depth"], out["depth_valid"], out["intrinsics"].float(), out["extrinsics"].float())
+        out["scale"] = clip_scale(
+            out["depth"], out["depth_valid"], out["intrinsics"].float(), out["extrinsics"].float()
+        )
     return out

@@ -12,6 +12,7 @@ zero motion. These numbers are alignment-free and are reported beside them:
 - ``flow_epe_t1_unaligned``: mean flow end-point error on dynamic tracks, t >= 1, in metres
   (the prediction restored with the clip's recorded scale, no alignment).
 """
+
 from __future__ import annotations
 
 import torch
@@ -41,7 +42,9 @@ def pearson(x: Tensor, y: Tensor) -> float:
 def depth_pearson(pred: Tensor, gt: Tensor, valid: Tensor) -> float:
     """pred, gt (T, H, W) depth, valid (T, H, W) bool -> Pearson correlation over the valid pixels."""
     if pred.shape != gt.shape or valid.shape != gt.shape:
-        raise ValueError(f"depth_pearson: pred {tuple(pred.shape)}, gt {tuple(gt.shape)}, valid {tuple(valid.shape)} differ")
+        raise ValueError(
+            f"depth_pearson: pred {tuple(pred.shape)}, gt {tuple(gt.shape)}, valid {tuple(valid.shape)} differ"
+        )
     m = valid.bool() & torch.isfinite(pred) & torch.isfinite(gt)
     if int(m.sum()) < 2:
         raise ValueError("fewer than two valid depth pixels")

@@ -1,4 +1,5 @@
 """Whether each number evaluation reports is better high or low: the one table sweeps and reports read."""
+
 from __future__ import annotations
 
 __all__ = ["HIGHER_IS_BETTER", "higher_is_better"]

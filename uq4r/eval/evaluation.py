@@ -1,8 +1,10 @@
 """``evaluate``: validate every clip, score each with ``evaluate_clip``, aggregate; ``write_report``."""
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -42,7 +44,9 @@ def evaluate(
             m = evaluate_clip(model, c, predictor, max_targets, chunk_size, depth_stride, index=i)
             rows.append((c["dataset"], m))
             if per_sequence is not None:
-                per_sequence.append({"dataset": c["dataset"], "index": i, **({"seed": c["seed"]} if "seed" in c else {}), **m})
+                per_sequence.append(
+                    {"dataset": c["dataset"], "index": i, **({"seed": c["seed"]} if "seed" in c else {}), **m}
+                )
     finally:
         if model is not None and was_training:
             model.train()

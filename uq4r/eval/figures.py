@@ -11,6 +11,7 @@ model learned: each row pairs a prediction with its ground truth at a readable s
   a line per track (dynamic tracks first);
 - camera centres top-down (x-z), truth vs prediction after Sim(3) alignment.
 """
+
 from __future__ import annotations
 
 import os
@@ -28,8 +29,13 @@ def _img(x: torch.Tensor) -> np.ndarray:
 
 
 @torch.no_grad()
-def comparison_figure(model: torch.nn.Module, clip: dict[str, Any], path: str | os.PathLike, scene: Any | None = None,
-                      max_tracks: int = 48) -> Path:
+def comparison_figure(
+    model: torch.nn.Module,
+    clip: dict[str, Any],
+    path: str | os.PathLike,
+    scene: Any | None = None,
+    max_tracks: int = 48,
+) -> Path:
     """Draw the figure for an evaluation clip (see ``uq4r.eval.protocols``) -> the PNG path."""
     import matplotlib
 
@@ -38,8 +44,8 @@ def comparison_figure(model: torch.nn.Module, clip: dict[str, Any], path: str | 
 
     from uq4r.eval.align import align_trajectory
     from uq4r.eval.diagnostics import gt_track_uv
-    from uq4r.eval.scoring import dense_source_depth
     from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
+    from uq4r.eval.scoring import dense_source_depth
     from uq4r.geometry import invert_extrinsics, normalized_to_pixel, pixel_grid
 
     images = clip["images"]
@@ -55,7 +61,9 @@ def comparison_figure(model: torch.nn.Module, clip: dict[str, Any], path: str | 
     valid = clip["depth_valid"][:, ::stride, ::stride]
     scale = (gt_d[valid].median() / pred_d[valid].median()).item() if bool(valid.any()) else 1.0
     pred_d = pred_d * scale
-    flow = model.query_dense(enc, s=0, t=T - 1, stride=stride, heads=["flow"]).flow[0].norm(dim=-1).cpu() * float(clip["scale"])
+    flow = model.query_dense(enc, s=0, t=T - 1, stride=stride, heads=["flow"]).flow[0].norm(dim=-1).cpu() * float(
+        clip["scale"]
+    )
     gt_flow = None
     if scene is not None:
         g = scene.query(grid.cpu(), torch.zeros(grid.shape[0], dtype=torch.long), torch.full((grid.shape[0],), T - 1))

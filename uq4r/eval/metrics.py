@@ -15,11 +15,13 @@ Units and conventions (chosen to match the published tables and reference code):
   non-finite poses or points, non-SO(3) rotations, fewer than 3 poses for an aligned
   trajectory, empty masks.
 """
+
 from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -128,7 +130,9 @@ def worldtrack_points(
     return out
 
 
-def scene_flow_metrics(pred_flow: Any, gt_flow: Any, valid: Any | None = None, threshold: float = 0.1) -> dict[str, float]:
+def scene_flow_metrics(
+    pred_flow: Any, gt_flow: Any, valid: Any | None = None, threshold: float = 0.1
+) -> dict[str, float]:
     """WorldTrack scene flow of one sequence, flows (..., 3): median-scale the flow vectors, then tau (%) and EPE.
 
     Returns {"tau", "epe", "scale"}.
@@ -162,7 +166,11 @@ def _pair_errors(P: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     if bool(zero.any()):
         # No direction to compare: score it as the worst sign-ambiguous angle (VGGT's
         # normalisation also ends at 90 degrees there) rather than a free 0.
-        warnings.warn(f"{int(zero.sum())} camera pair(s) have zero relative translation; scored as 90 degrees", RuntimeWarning)
+        warnings.warn(
+            f"{int(zero.sum())} camera pair(s) have zero relative translation; scored as 90 degrees",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         trans = torch.where(zero, torch.full_like(trans, 90.0), trans)
     return i, j, rot, trans
 
@@ -312,7 +320,10 @@ def rpe(
 ) -> dict[str, float]:
     """RPE RMSE of camera-to-world poses (N, 4|3, 4) -> {"trans": metres (aligned units), "rot_deg": degrees}."""
     e = rpe_errors(pred_c2w, gt_c2w, delta, align, delta_unit, all_pairs)
-    return {"trans": float(torch.sqrt((e["trans"] ** 2).mean())), "rot_deg": float(torch.sqrt((e["rot_deg"] ** 2).mean()))}
+    return {
+        "trans": float(torch.sqrt((e["trans"] ** 2).mean())),
+        "rot_deg": float(torch.sqrt((e["rot_deg"] ** 2).mean())),
+    }
 
 
 def camera_metrics(
@@ -388,5 +399,12 @@ def depth_metrics(
         shift = float(g.mean() - scale * p.mean())
     p = scale * p + shift
     abs_rel = float(((p - g).abs() / g).mean())
-    ratio = torch.where(p > 0, torch.maximum(p / g, g / p.clamp_min(torch.finfo(p.dtype).tiny)), torch.full_like(p, math.inf))
-    return {"abs_rel": abs_rel, "delta1": float((ratio < 1.25).to(torch.float64).mean()), "scale": scale, "shift": shift}
+    ratio = torch.where(
+        p > 0, torch.maximum(p / g, g / p.clamp_min(torch.finfo(p.dtype).tiny)), torch.full_like(p, math.inf)
+    )
+    return {
+        "abs_rel": abs_rel,
+        "delta1": float((ratio < 1.25).to(torch.float64).mean()),
+        "scale": scale,
+        "shift": shift,
+    }

@@ -11,6 +11,7 @@ These are pure tensor functions; the model is queried by the caller (``model.que
   with source 0, ``tracks_from_queries`` folds the answers back to ``(T, Q, 3)``.
 - WorldTrack's dynamic subset: queries whose ground-truth path length exceeds 0.01 m.
 """
+
 from __future__ import annotations
 
 from typing import Any

@@ -49,6 +49,7 @@ trajectory (fewer than 3 poses, or static / collinear camera centres, for Sim(3)
 point, a zero median flow, non-finite predictions -- is reported as NaN with a
 ``RuntimeWarning`` naming the clip, and left out of the means over sequences.
 """
+
 from __future__ import annotations
 
 # The protocol is implemented by concern; this module is its documentation and keeps every name

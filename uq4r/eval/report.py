@@ -6,6 +6,7 @@ per-dataset means and whose plain keys are the macro average. Files written: ``e
 method, dataset, metric, value; the macro average as dataset ``macro``) and ``eval.json``
 (the input, NaN as null). Missing or NaN cells print as ``-``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -19,20 +20,37 @@ __all__ = ["TABLES", "format_tables", "write_report", "jsonable"]
 # title -> [(key, column label, format)]; the paper's tables first.
 TABLES: dict[str, list[tuple[str, str, str]]] = {
     "WorldTrack scene flow (source = frame 0, median scale; tau@0.1 m in %, EPE in m)": [
-        ("flow_tau", "tau", "{:.2f}"), ("flow_epe", "EPE", "{:.4f}")],
+        ("flow_tau", "tau", "{:.2f}"),
+        ("flow_epe", "EPE", "{:.4f}"),
+    ],
     "WorldTrack dynamic-point tracking (dynamic subset, median scale; APD in %, EPE in m)": [
-        ("dyn_point_apd", "APD", "{:.2f}"), ("dyn_point_epe", "EPE", "{:.4f}")],
+        ("dyn_point_apd", "APD", "{:.2f}"),
+        ("dyn_point_epe", "EPE", "{:.4f}"),
+    ],
     "All tracked points and flow details (point: median scale; flow t>=1 re-aligned; unaligned: recorded clip scale)": [
-        ("point_apd", "APD", "{:.2f}"), ("point_epe", "EPE", "{:.4f}"), ("flow_tau_t1", "tau_t1", "{:.2f}"),
-        ("flow_epe_t1", "EPE_t1", "{:.4f}"), ("flow_epe_unaligned", "EPE_flow_unal", "{:.4f}")],
+        ("point_apd", "APD", "{:.2f}"),
+        ("point_epe", "EPE", "{:.4f}"),
+        ("flow_tau_t1", "tau_t1", "{:.2f}"),
+        ("flow_epe_t1", "EPE_t1", "{:.4f}"),
+        ("flow_epe_unaligned", "EPE_flow_unal", "{:.4f}"),
+    ],
     "Camera pose (AUC@5/@30 fraction; ATE, RPE_t after Sim(3); RPE_r in degrees)": [
-        ("auc@5", "A5", "{:.3f}"), ("auc@30", "A30", "{:.3f}"), ("ate", "ATE", "{:.3f}"),
-        ("rpe_trans", "R_t", "{:.3f}"), ("rpe_rot", "R_r", "{:.3f}")],
+        ("auc@5", "A5", "{:.3f}"),
+        ("auc@30", "A30", "{:.3f}"),
+        ("ate", "ATE", "{:.3f}"),
+        ("rpe_trans", "R_t", "{:.3f}"),
+        ("rpe_rot", "R_r", "{:.3f}"),
+    ],
     "Video depth (median scale; AbsRel, delta<1.25 fraction)": [
-        ("depth_abs_rel", "Rel", "{:.4f}"), ("depth_delta1", "delta", "{:.4f}")],
+        ("depth_abs_rel", "Rel", "{:.4f}"),
+        ("depth_delta1", "delta", "{:.4f}"),
+    ],
     "Learning diagnostics (alignment-free; depth Pearson r, 2D corr. px median s!=t, dynamic flow cos / EPE in m at t>=1)": [
-        ("depth_pearson", "depth_r", "{:.3f}"), ("corr_px_median", "corr_px", "{:.2f}"),
-        ("flow_cos_t1", "flow_cos_t1", "{:.3f}"), ("flow_epe_t1_unaligned", "EPE_t1_unal", "{:.4f}")],
+        ("depth_pearson", "depth_r", "{:.3f}"),
+        ("corr_px_median", "corr_px", "{:.2f}"),
+        ("flow_cos_t1", "flow_cos_t1", "{:.3f}"),
+        ("flow_epe_t1_unaligned", "EPE_t1_unal", "{:.4f}"),
+    ],
 }
 MACRO = "Macro Avg."
 
@@ -68,14 +86,21 @@ def format_tables(results: dict[str, dict[str, float]]) -> str:
             continue
         head1 = ["Method"] + [g if j == 0 else "" for g, _ in groups for j in range(len(cols))]
         head2 = [""] + [label for _ in groups for _, label, _ in cols]
-        lines = [f"### {title}", "", "| " + " | ".join(head1) + " |", "|" + "|".join(["---"] + [":-:"] * (len(head1) - 1)) + "|",
-                 "| " + " | ".join(head2) + " |"]
+        lines = [
+            f"### {title}",
+            "",
+            "| " + " | ".join(head1) + " |",
+            "|" + "|".join(["---"] + [":-:"] * (len(head1) - 1)) + "|",
+            "| " + " | ".join(head2) + " |",
+        ]
         for name, res in results.items():
             cells = [name] + [_cell(res, prefix + key, fmt) for _, prefix in groups for key, _, fmt in cols]
             lines.append("| " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
-    counts = ", ".join(f"{ds}: {int(next((r[f'{ds}/num_sequences'] for r in results.values() if f'{ds}/num_sequences' in r), 0))}"
-                       for ds in datasets)
+    counts = ", ".join(
+        f"{ds}: {int(next((r[f'{ds}/num_sequences'] for r in results.values() if f'{ds}/num_sequences' in r), 0))}"
+        for ds in datasets
+    )
     footer = f"Sequences per dataset: {counts}. Macro Avg. = unweighted mean over datasets." if datasets else ""
     return "\n\n".join(parts + ([footer] if footer else [])) + "\n"
 

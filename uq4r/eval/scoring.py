@@ -3,18 +3,30 @@
 The protocol choices are written down in ``uq4r.eval.protocols``; undefined numbers are NaN with a
 ``RuntimeWarning`` naming the clip.
 """
+
 from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from uq4r.eval.clips import first_frames
 from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, gt_track_uv
-from uq4r.eval.metrics import apd, ate, camera_auc, depth_metrics, epe, flow_tau, rpe, scene_flow_metrics, worldtrack_points
+from uq4r.eval.metrics import (
+    apd,
+    ate,
+    camera_auc,
+    depth_metrics,
+    epe,
+    flow_tau,
+    rpe,
+    scene_flow_metrics,
+    worldtrack_points,
+)
 from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
 from uq4r.eval.validation import clip_name, validate_eval_clip
 from uq4r.geometry import invert_extrinsics, pixel_grid
@@ -31,8 +43,16 @@ __all__ = [
 
 PREDICTORS = ("model", "zero_motion", "constant_depth")
 TRACK_KEYS = (
-    "dyn_point_apd", "dyn_point_epe", "point_apd", "point_epe", "point_epe_unaligned",
-    "flow_tau", "flow_epe", "flow_epe_unaligned", "flow_tau_t1", "flow_epe_t1",
+    "dyn_point_apd",
+    "dyn_point_epe",
+    "point_apd",
+    "point_epe",
+    "point_epe_unaligned",
+    "flow_tau",
+    "flow_epe",
+    "flow_epe_unaligned",
+    "flow_tau_t1",
+    "flow_epe_t1",
 )
 CAMERA_KEYS = ("auc@5", "auc@30", "ate", "rpe_trans", "rpe_rot")
 DEPTH_KEYS = ("depth_abs_rel", "depth_delta1", "depth_pearson")
@@ -51,7 +71,9 @@ def _guarded(fn: Callable[[], dict[str, float]], keys: Sequence[str], who: str, 
         return _nan_dict(keys)
 
 
-def _track_metrics(pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], aligned: bool, who: str) -> dict[str, float]:
+def _track_metrics(
+    pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], aligned: bool, who: str
+) -> dict[str, float]:
     """WorldTrack points/flow of one clip from predictions (T, N, 3) in the clip's metric frame (aligned=False) or up to scale."""
     gt = clip["trajectories"].double()
     valid = clip["track_valid"].bool()
@@ -64,6 +86,7 @@ def _track_metrics(pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], al
     out: dict[str, float] = {}
 
     if aligned:
+
         def points() -> dict[str, float]:
             r = worldtrack_points(pred_pts, gt, valid)
             return {"point_apd": r["apd"], "point_epe": r["epe"]}
@@ -79,11 +102,16 @@ def _track_metrics(pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], al
                 r = scene_flow_metrics(pred_flow, gt_flow, mask)
                 if r["scale"] == 0.0:
                     # More than half the pooled GT flows are zero: the aligned flow collapses to 0.
-                    warnings.warn(f"{who}: median GT flow magnitude{suffix} is 0, the median-aligned flow is all zero",
-                                  RuntimeWarning, stacklevel=4)
+                    warnings.warn(
+                        f"{who}: median GT flow magnitude{suffix} is 0, the median-aligned flow is all zero",
+                        RuntimeWarning,
+                        stacklevel=4,
+                    )
                 return {f"flow_tau{suffix}": r["tau"], f"flow_epe{suffix}": r["epe"]}
+
             return run
     else:
+
         def points() -> dict[str, float]:
             return {"point_apd": apd(pred_pts, gt, mask=valid), "point_epe": epe(pred_pts, gt, mask=valid)}
 
@@ -97,7 +125,11 @@ def _track_metrics(pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], al
             def run() -> dict[str, float]:
                 if not bool(mask.any()):
                     raise ValueError("no target frame t >= 1 (a single-frame clip)")
-                return {f"flow_tau{suffix}": flow_tau(pred_flow, gt_flow, mask=mask), f"flow_epe{suffix}": epe(pred_flow, gt_flow, mask=mask)}
+                return {
+                    f"flow_tau{suffix}": flow_tau(pred_flow, gt_flow, mask=mask),
+                    f"flow_epe{suffix}": epe(pred_flow, gt_flow, mask=mask),
+                }
+
             return run
 
     out.update(_guarded(points, ("point_apd", "point_epe"), who, "point metrics"))
@@ -105,14 +137,28 @@ def _track_metrics(pred_pts: Tensor, pred_flow: Tensor, clip: dict[str, Any], al
     out.update(_guarded(flow(flow_valid, ""), ("flow_tau", "flow_epe"), who, "scene-flow metrics"))
     out.update(_guarded(flow(t1, "_t1"), ("flow_tau_t1", "flow_epe_t1"), who, "scene-flow metrics on t >= 1"))
     s = scale if aligned else 1.0
-    out.update(_guarded(lambda: {"point_epe_unaligned": epe(pred_pts * s, gt, mask=valid)}, ("point_epe_unaligned",), who,
-                        "unaligned point EPE"))
-    out.update(_guarded(lambda: {"flow_epe_unaligned": epe(pred_flow * s, gt_flow, mask=flow_valid)}, ("flow_epe_unaligned",),
-                        who, "unaligned flow EPE"))
+    out.update(
+        _guarded(
+            lambda: {"point_epe_unaligned": epe(pred_pts * s, gt, mask=valid)},
+            ("point_epe_unaligned",),
+            who,
+            "unaligned point EPE",
+        )
+    )
+    out.update(
+        _guarded(
+            lambda: {"flow_epe_unaligned": epe(pred_flow * s, gt_flow, mask=flow_valid)},
+            ("flow_epe_unaligned",),
+            who,
+            "unaligned flow EPE",
+        )
+    )
     return out
 
 
-def _diagnostics(pred_flow: Tensor, pred_corr: Tensor | None, clip: dict[str, Any], restore: float, who: str) -> dict[str, float]:
+def _diagnostics(
+    pred_flow: Tensor, pred_corr: Tensor | None, clip: dict[str, Any], restore: float, who: str
+) -> dict[str, float]:
     """Alignment-free diagnostics (``uq4r.eval.diagnostics``) of one clip's frame-0 tracks (T, N, ...)."""
     gt = clip["trajectories"].double()
     valid = clip["track_valid"].bool()
@@ -170,17 +216,28 @@ def _camera_metrics(pred_w2c: Tensor, gt_w2c: Tensor, scale: float, who: str) ->
     """
     P, G = pred_w2c.double(), gt_w2c.double()
     if not bool(torch.isfinite(P).all()):
-        warnings.warn(f"{who}: the model predicted non-finite cameras; camera metrics reported as NaN", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"{who}: the model predicted non-finite cameras; camera metrics reported as NaN",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return _nan_dict(CAMERA_KEYS)
     kind = gt_trajectory_kind(G, scale) if G.shape[0] >= 2 else "static"
     if kind == "static":
-        warnings.warn(f"{who}: the ground-truth camera does not move; camera AUC / ATE / RPE reported as NaN",
-                      RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"{who}: the ground-truth camera does not move; camera AUC / ATE / RPE reported as NaN",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return _nan_dict(CAMERA_KEYS)
     out = _guarded(lambda: camera_auc(P, G, (5, 30)), ("auc@5", "auc@30"), who, "camera AUC")
     if kind == "collinear":
-        warnings.warn(f"{who}: ground-truth camera centres are collinear, Sim(3) alignment is degenerate; "
-                      "ATE / RPE reported as NaN", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"{who}: ground-truth camera centres are collinear, Sim(3) alignment is degenerate; "
+            "ATE / RPE reported as NaN",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         out.update(_nan_dict(("ate", "rpe_trans", "rpe_rot")))
         return out
     Pc, Gc = invert_extrinsics(P), invert_extrinsics(G)
@@ -254,7 +311,11 @@ def evaluate_clip(
             w2c, _ = enc.camera_matrices()
             out.update(_camera_metrics(w2c[0].cpu(), clip["extrinsics"], float(clip.get("scale", 1.0)), who))
         elif has_cameras and T < 2:
-            warnings.warn(f"{who}: a single view has no camera pairs; camera metrics reported as NaN", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"{who}: a single view has no camera pairs; camera metrics reported as NaN",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             out.update(_nan_dict(CAMERA_KEYS))
         if "depth" in clip:
             pred_d = dense_source_depth(model, enc, int(depth_stride), chunk_size)[0].double().cpu()
@@ -263,7 +324,11 @@ def evaluate_clip(
 
             def depth() -> dict[str, float]:
                 r = depth_metrics(pred_d, gt_d, m, align="median")
-                return {"depth_abs_rel": r["abs_rel"], "depth_delta1": r["delta1"], "depth_pearson": depth_pearson(pred_d, gt_d.double(), m)}
+                return {
+                    "depth_abs_rel": r["abs_rel"],
+                    "depth_delta1": r["delta1"],
+                    "depth_pearson": depth_pearson(pred_d, gt_d.double(), m),
+                }
 
             out.update(_guarded(depth, DEPTH_KEYS, who, "depth metrics"))
     return out

@@ -1,4 +1,5 @@
 """The evaluation-clip contract: ``validate_eval_clip`` names the clip and the problem (table: ``uq4r.eval.protocols``)."""
+
 from __future__ import annotations
 
 import math
@@ -53,13 +54,17 @@ def validate_eval_clip(clip: dict[str, Any], index: int = 0) -> None:
     if not present:
         return
     if len(present) != len(TRACK_FIELDS):
-        raise KeyError(f"{who}: track fields come together: has {present}, lacks {sorted(set(TRACK_FIELDS) - set(present))}")
+        raise KeyError(
+            f"{who}: track fields come together: has {present}, lacks {sorted(set(TRACK_FIELDS) - set(present))}"
+        )
     uv, tr, v = clip["query_uv"], clip["trajectories"], clip["track_valid"]
     if uv.ndim != 2 or uv.shape[-1] != 2 or uv.shape[0] < 1:
         raise ValueError(f"{who}: query_uv must be (N, 2) with N >= 1, got {tuple(uv.shape)}")
     N = uv.shape[0]
     if tuple(tr.shape) != (T, N, 3):
-        raise ValueError(f"{who}: trajectories must be (T, N, 3) = {(T, N, 3)} (T views, N queries), got {tuple(tr.shape)}")
+        raise ValueError(
+            f"{who}: trajectories must be (T, N, 3) = {(T, N, 3)} (T views, N queries), got {tuple(tr.shape)}"
+        )
     if tuple(v.shape) != (T, N):
         raise ValueError(f"{who}: track_valid must be (T, N) = {(T, N)}, got {tuple(v.shape)}")
     if "track_visible" in clip and tuple(clip["track_visible"].shape) != (T, N):

@@ -15,9 +15,10 @@ scalar last, vertical then horizontal field of view in radians.
 As in VGGT, the running sum is detached before it is fed back, so each step's gradient
 only flows through its own delta (the paper applies the camera loss to every step).
 """
+
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 from torch import Tensor, nn
@@ -106,9 +107,7 @@ class CameraHead(nn.Module):
     def forward(self, camera_tokens: Tensor, num_iterations: int | None = None) -> list[Tensor]:
         """camera_tokens (B, T, C) (un-normalized) -> list of ``num_iterations`` activated encodings (B, T, 9)."""
         if camera_tokens.ndim != 3 or camera_tokens.shape[-1] != self.dim_in:
-            raise ValueError(
-                f"camera_tokens must be (B, T, {self.dim_in}), got shape {tuple(camera_tokens.shape)}"
-            )
+            raise ValueError(f"camera_tokens must be (B, T, {self.dim_in}), got shape {tuple(camera_tokens.shape)}")
         iters = self.num_iterations if num_iterations is None else int(num_iterations)
         if iters < 1:
             raise ValueError(f"num_iterations must be >= 1, got {iters}")

@@ -6,6 +6,7 @@ finest pyramid level lets a depth loss see every pixel (``dense_depth_silog``), 
 trains the backbone features that the per-query depth head samples. The query interface
 is unchanged: ``query(..., heads=["depth"])`` still answers depth from q_s.
 """
+
 from __future__ import annotations
 
 import torch
@@ -75,5 +76,9 @@ class DepthFromDense(QueryHead):
             raise KeyError(f"depth_from_dense reads the dense map '{self.key}', the model has {sorted(dense)}")
         raw = self.mlp(x)
         log_d = dense[self.key].to(raw.dtype) + raw[..., 0]
-        return {"depth": torch.exp(log_d), "depth_raw": log_d, "depth_conf": 1.0 + torch.exp(raw[..., 1]),
-                "depth_conf_raw": raw[..., 1]}
+        return {
+            "depth": torch.exp(log_d),
+            "depth_raw": log_d,
+            "depth_conf": 1.0 + torch.exp(raw[..., 1]),
+            "depth_conf_raw": raw[..., 1],
+        }

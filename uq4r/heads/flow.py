@@ -1,4 +1,5 @@
 """Scene-flow parameterizations (FLOW_PARAMS) and the flow head that uses one."""
+
 from __future__ import annotations
 
 import torch
@@ -69,8 +70,10 @@ class FlowHead(QueryHead):
         self.param = FLOW_PARAMS.build(param)
         channels = getattr(self.param, "num_channels", None)
         if not isinstance(channels, int) or channels < 1:
-            raise ContractError(f"flow parameterization {type(self.param).__name__} must declare num_channels "
-                                f"(an int >= 1, the raw channels it reads; subclass uq4r.contracts.FlowParam), got {channels!r}")
+            raise ContractError(
+                f"flow parameterization {type(self.param).__name__} must declare num_channels "
+                f"(an int >= 1, the raw channels it reads; subclass uq4r.contracts.FlowParam), got {channels!r}"
+            )
         self.mlp = mlp2(dim, hidden, self.param.num_channels)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor]:

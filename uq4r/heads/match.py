@@ -7,6 +7,7 @@ soft-argmax (``corr_from_match``, ``input: qc_match``) or the query's own source
 (``corr_offset``, ``input: qc_uv``, i.e. the head predicts the 2D displacement). Their
 residual layer starts near zero.
 """
+
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,5 @@
 """Query heads: two-layer ReLU MLPs (hidden 64) on q_c or q_s, as in the supplementary."""
+
 from __future__ import annotations
 
 import torch
@@ -26,7 +27,9 @@ class MLPHead(QueryHead):
     ``out_channels == 1`` squeezes the channel axis so scalars come out as (B, Q).
     """
 
-    def __init__(self, dim: int, out_channels: int, key: str = "out", activation: str = "identity", hidden: int = 64) -> None:
+    def __init__(
+        self, dim: int, out_channels: int, key: str = "out", activation: str = "identity", hidden: int = 64
+    ) -> None:
         super().__init__()
         self.key = key
         self.dim = dim

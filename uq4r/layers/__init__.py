@@ -7,6 +7,7 @@
 * ``block``: the pre-norm transformer block with LayerScale / drop path / qk-norm;
 * ``activations``: output activations picked by name.
 """
+
 from uq4r.layers.activations import ACTIVATIONS, expp1, get_activation, inv_log
 from uq4r.layers.attention import Attention, attention
 from uq4r.layers.block import Block, DropPath, LayerScale, maybe_checkpoint
@@ -15,10 +16,24 @@ from uq4r.layers.pos_embed import resample_abs_pos_embed
 from uq4r.layers.rope import RopeTables, RotaryEmbedding2D, apply_rope_2d, grid_positions, rope_2d_tables
 
 __all__ = [
-    "ACTIVATIONS", "get_activation", "inv_log", "expp1",
-    "attention", "Attention",
-    "Block", "DropPath", "LayerScale", "maybe_checkpoint",
-    "Mlp", "SwiGLUFused", "FFN_LAYERS", "make_ffn",
+    "ACTIVATIONS",
+    "get_activation",
+    "inv_log",
+    "expp1",
+    "attention",
+    "Attention",
+    "Block",
+    "DropPath",
+    "LayerScale",
+    "maybe_checkpoint",
+    "Mlp",
+    "SwiGLUFused",
+    "FFN_LAYERS",
+    "make_ffn",
     "resample_abs_pos_embed",
-    "RopeTables", "RotaryEmbedding2D", "apply_rope_2d", "grid_positions", "rope_2d_tables",
+    "RopeTables",
+    "RotaryEmbedding2D",
+    "apply_rope_2d",
+    "grid_positions",
+    "rope_2d_tables",
 ]

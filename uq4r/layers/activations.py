@@ -1,7 +1,8 @@
 """Element-wise activations picked by name (VGGT style): one table for every head."""
+
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -37,7 +38,9 @@ ACTIVATIONS: dict[str, Callable[[Tensor], Tensor]] = {
 }
 
 
-def get_activation(name: str, allowed: tuple[str, ...] | None = None, what: str = "activation") -> Callable[[Tensor], Tensor]:
+def get_activation(
+    name: str, allowed: tuple[str, ...] | None = None, what: str = "activation"
+) -> Callable[[Tensor], Tensor]:
     """The activation registered as ``name`` (shape-preserving); KeyError names ``what`` and the valid names.
 
     ``allowed`` restricts the choice to a subset of the table (a head that only

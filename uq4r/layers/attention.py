@@ -1,4 +1,5 @@
 """Multi-head self-attention; every attention product in the backbones goes through ``attention``."""
+
 from __future__ import annotations
 
 import torch.nn.functional as F

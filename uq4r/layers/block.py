@@ -1,7 +1,9 @@
 """Pre-norm transformer block (DINOv2 / VGGT / DA3 layout) with LayerScale, stochastic depth and qk-norm."""
+
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -71,7 +73,9 @@ class Block(nn.Module):
         super().__init__()
         qk_eps = norm_eps if qk_norm_eps is None else qk_norm_eps
         self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
-        self.attn = Attention(dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm, qk_norm_eps=qk_eps)
+        self.attn = Attention(
+            dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm, qk_norm_eps=qk_eps
+        )
         self.ls1: nn.Module = LayerScale(dim, init_values) if init_values else nn.Identity()
         self.drop_path1: nn.Module = DropPath(drop_path) if drop_path > 0 else nn.Identity()
         self.norm2 = nn.LayerNorm(dim, eps=norm_eps)

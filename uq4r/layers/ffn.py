@@ -1,4 +1,5 @@
 """Feed-forward blocks: GELU MLP (timm ``Mlp`` keys) and DINOv2's fused SwiGLU."""
+
 from __future__ import annotations
 
 import torch

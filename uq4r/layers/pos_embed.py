@@ -1,4 +1,5 @@
 """Learned absolute position embeddings on a square grid, resampled to another patch grid (DINOv2 style)."""
+
 from __future__ import annotations
 
 import math
@@ -11,9 +12,7 @@ from torch import Tensor
 __all__ = ["resample_abs_pos_embed"]
 
 
-def resample_abs_pos_embed(
-    pos_embed: Tensor, h: int, w: int, offset: float = 0.0, antialias: bool = False
-) -> Tensor:
+def resample_abs_pos_embed(pos_embed: Tensor, h: int, w: int, offset: float = 0.0, antialias: bool = False) -> Tensor:
     """pos_embed (1, 1 + M*M, C) with the cls entry first -> (1, 1 + h*w, C), bicubic on the M x M grid.
 
     ``offset`` > 0 is DINOv2's kludge (DA3 uses 0.1): the kernel is given the scale

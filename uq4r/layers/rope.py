@@ -4,6 +4,7 @@ The first half of each head is rotated by the row (y) position, the second half 
 column (x); within a half, channels ``j`` and ``j + head_dim / 4`` form a rotation pair
 (rotate-half convention), with frequencies ``base ** (-4 j / head_dim)``.
 """
+
 from __future__ import annotations
 
 import torch
@@ -14,9 +15,7 @@ __all__ = ["RopeTables", "rope_2d_tables", "apply_rope_2d", "grid_positions", "R
 RopeTables = tuple[Tensor, Tensor]
 
 
-def rope_2d_tables(
-    pos: Tensor, head_dim: int, base: float = 100.0, dtype: torch.dtype = torch.float32
-) -> RopeTables:
+def rope_2d_tables(pos: Tensor, head_dim: int, base: float = 100.0, dtype: torch.dtype = torch.float32) -> RopeTables:
     """Integer positions ``pos`` (L, 2) = (row, col) -> (cos, sin) tables, each (L, head_dim).
 
     The rotation's sign is folded into ``sin`` so that ``apply_rope_2d`` needs a single

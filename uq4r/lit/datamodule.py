@@ -6,9 +6,11 @@ augmentation randomness runs under the same seed. After ``--resume`` the sampler
 at ``global_step * batch_size``, so an interrupted run sees the very batches an
 uninterrupted one would.
 """
+
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -41,7 +43,9 @@ class StepMixture(MixtureDataset):
     Item i depends only on ``(seed, i)``; ``length`` (mutable) is the number of items.
     """
 
-    def __init__(self, datasets: Mapping[str, Dataset], weights: Mapping[str, float] | None, length: int, seed: int) -> None:
+    def __init__(
+        self, datasets: Mapping[str, Dataset], weights: Mapping[str, float] | None, length: int, seed: int
+    ) -> None:
         self.names = list(datasets)
         unknown = sorted(set(weights or {}) - set(self.names))
         if unknown:
@@ -113,7 +117,9 @@ class UQ4RDataModule(pl.LightningDataModule):
             weights = dict(d.train.get("weights") or {})
             unknown = sorted(set(weights) - set(d.train.datasets))
             if unknown:
-                raise KeyError(f"data.train.weights name unknown datasets {unknown}; datasets: {list(d.train.datasets)}")
+                raise KeyError(
+                    f"data.train.weights name unknown datasets {unknown}; datasets: {list(d.train.datasets)}"
+                )
             weights = {k: v for k, v in weights.items() if k in datasets}  # members switched off with null
             self.train_set = StepMixture(datasets, weights, steps * int(d.batch_size), self.seed)
         if self.val_set is None and d.get("val"):

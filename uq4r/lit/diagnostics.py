@@ -5,11 +5,13 @@ learn: which term drives the shared parameters, whether predicted motion is shri
 zero (the failure mode of small models, see docs/small_scale.md), and whether the raw
 direction vector's norm grows (which slows the cosine's effective learning rate as 1/|v~|).
 """
+
 from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -69,6 +71,9 @@ class FlowCollapseMonitor:
             warnings.warn(
                 f"flow is collapsing at step {step}: the median predicted magnitude on moving queries is {pred:.3g}, "
                 f"{pred / true:.1%} of the truth ({true:.3g}) for {self.count} logs in a row "
-                "(see docs/small_scale.md for what helps)", RuntimeWarning, stacklevel=2)
+                "(see docs/small_scale.md for what helps)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             return True
         return False

@@ -6,6 +6,7 @@ Every dataset reader is built over its root and one sample is drawn from each me
 wrong root or reader argument fails here, naming the member and the key, before any queue
 wait. Without data roots (``uq4r_paper``) the configs train on the procedural generator.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -17,8 +18,12 @@ from uq4r.errors import UserError
 
 __all__ = ["part_counts", "dry_run"]
 
-_PARTS = {"backbone": ("backbone",), "decoder": ("pyramid", "fusion", "decoder", "position", "refiner"),
-          "heads": ("heads", "dense_heads"), "camera head": ("camera_head",)}
+_PARTS = {
+    "backbone": ("backbone",),
+    "decoder": ("pyramid", "fusion", "decoder", "position", "refiner"),
+    "heads": ("heads", "dense_heads"),
+    "camera head": ("camera_head",),
+}
 
 
 def part_counts(model: torch.nn.Module) -> dict[str, tuple[int, int]]:
@@ -26,7 +31,12 @@ def part_counts(model: torch.nn.Module) -> dict[str, tuple[int, int]]:
     out: dict[str, tuple[int, int]] = {}
     seen: set[str] = set()
     for part, children in _PARTS.items():
-        ps = [p for c in children if isinstance(getattr(model, c, None), torch.nn.Module) for p in getattr(model, c).parameters()]
+        ps = [
+            p
+            for c in children
+            if isinstance(getattr(model, c, None), torch.nn.Module)
+            for p in getattr(model, c).parameters()
+        ]
         seen.update(children)
         out[part] = (sum(p.numel() for p in ps), sum(p.numel() for p in ps if p.requires_grad))
     rest = [p for n, m in model.named_children() if n not in seen for p in m.parameters()]
@@ -69,8 +79,8 @@ def dry_run(cfg: DictConfig) -> str:
 
     from uq4r.data.sample import validate_sample
     from uq4r.lit.datamodule import StepMixture
-    from uq4r.lit.module import UQ4RModule
     from uq4r.lit.freezing import apply_freezing
+    from uq4r.lit.module import UQ4RModule
     from uq4r.lit.validate import validate_train_config
 
     validate_train_config(cfg)
@@ -94,16 +104,28 @@ def dry_run(cfg: DictConfig) -> str:
     opt = module.configure_optimizers()["optimizer"]
     lines.append(f"optimizer {type(opt).__name__} groups:")
     for g in opt.param_groups:
-        lines.append(f"  {g.get('name', '?'):<10} lr {g.get('initial_lr', g['lr']):.3g}  {sum(p.numel() for p in g['params']):,} parameters")
+        lines.append(
+            f"  {g.get('name', '?'):<10} lr {g.get('initial_lr', g['lr']):.3g}  {sum(p.numel() for p in g['params']):,} parameters"
+        )
     t = cfg.train
-    known = set(StrategyRegistry.available_strategies()) | {"auto", "ddp", "fsdp", "deepspeed", "ddp_spawn", "single_device", "dp"}
+    known = set(StrategyRegistry.available_strategies()) | {
+        "auto",
+        "ddp",
+        "fsdp",
+        "deepspeed",
+        "ddp_spawn",
+        "single_device",
+        "dp",
+    }
     if str(t.strategy) not in known:
         raise UserError(f"train.strategy '{t.strategy}' is not a Lightning strategy; known: {sorted(known)}")
     devices = t.devices
     world = int(t.num_nodes) * (int(devices) if str(devices).lstrip("-").isdigit() and int(devices) > 0 else 1)
-    lines.append(f"strategy {t.strategy}, precision {t.precision}, accelerator {t.accelerator}, devices {devices} x "
-                 f"{t.num_nodes} node(s): global batch {int(cfg.data.batch_size) * world} "
-                 f"({cfg.data.batch_size} per device{'' if str(devices).isdigit() else ', devices not a count'})")
+    lines.append(
+        f"strategy {t.strategy}, precision {t.precision}, accelerator {t.accelerator}, devices {devices} x "
+        f"{t.num_nodes} node(s): global batch {int(cfg.data.batch_size) * world} "
+        f"({cfg.data.batch_size} per device{'' if str(devices).isdigit() else ', devices not a count'})"
+    )
     members = _build_members(cfg)
     weights = {k: v for k, v in dict(cfg.data.train.get("weights") or {}).items() if k in members}
     mix = StepMixture(members, weights, length=1, seed=int(cfg.seed))
@@ -113,7 +135,9 @@ def dry_run(cfg: DictConfig) -> str:
             sample = ds[0]
             validate_sample(sample)
         except Exception as err:
-            raise UserError(f"dry run: data.train.datasets.{name}: its first sample fails: {type(err).__name__}: {err}") from err
+            raise UserError(
+                f"dry run: data.train.datasets.{name}: its first sample fails: {type(err).__name__}: {err}"
+            ) from err
         lines.append(f"  {name:<18} p={prob:.3f}  {len(ds):>8,} clips  {_describe_sample(sample)}")
     if cfg.data.get("val"):
         from uq4r.registry import DATASETS

@@ -1,11 +1,13 @@
 """Fit -> reload -> evaluate: the one path from a config to held-out numbers (sweep runs and quickstart)."""
+
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from omegaconf import DictConfig
@@ -25,9 +27,16 @@ class FitEval:
     eval_seconds: float = 0.0
 
 
-def fit_and_evaluate(cfg: DictConfig, out_dir: str | os.PathLike, clips: Sequence[dict[str, Any]] | None, *,
-                     resume: bool = False, budget_minutes: float | None = None, progress: bool = True,
-                     **eval_kwargs: Any) -> FitEval:
+def fit_and_evaluate(
+    cfg: DictConfig,
+    out_dir: str | os.PathLike,
+    clips: Sequence[dict[str, Any]] | None,
+    *,
+    resume: bool = False,
+    budget_minutes: float | None = None,
+    progress: bool = True,
+    **eval_kwargs: Any,
+) -> FitEval:
     """Train into ``out_dir``, reload the final checkpoint with ``checkpoint.load_model``, evaluate it on ``clips``.
 
     The model is reloaded from disk (not taken from the trainer) so the numbers are those of the

@@ -1,4 +1,5 @@
 """Fine-tuning variants: a frozen backbone, optionally with its last blocks trainable (``train.freeze_backbone``)."""
+
 from __future__ import annotations
 
 import os
@@ -24,7 +25,9 @@ def is_primary_process() -> bool:
 class FrozenBackboneEval(Callback):
     """Keep a wholly frozen backbone in eval mode (Lightning switches the module to train mode each epoch)."""
 
-    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int) -> None:
+    def on_train_batch_start(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
         pl_module.model.backbone.eval()
 
 
@@ -39,5 +42,8 @@ def apply_freezing(cfg: DictConfig, module: pl.LightningModule) -> None:
     if trainable == 0:
         module.model.backbone.eval()
     if is_primary_process():
-        print(f"uq4r train: backbone frozen ({frozen:,} parameters; {trainable:,} trainable in its last "
-              f"{int(t.get('unfreeze_last_blocks', 0) or 0)} blocks)", file=sys.stderr)
+        print(
+            f"uq4r train: backbone frozen ({frozen:,} parameters; {trainable:,} trainable in its last "
+            f"{int(t.get('unfreeze_last_blocks', 0) or 0)} blocks)",
+            file=sys.stderr,
+        )

@@ -5,11 +5,13 @@ backbone at ``backbone_lr_mult`` (0.1) x the new modules' learning rate, linear 
 then cosine decay to ``min_lr``. Gradient clipping (global norm 1) and precision are
 Trainer settings (see ``uq4r.lit.train.build_trainer``).
 """
+
 from __future__ import annotations
 
 import math
 import time
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -54,7 +56,9 @@ class UQ4RModule(pl.LightningModule):
             raise ValueError(f"train.uniform_depth_queries must be >= 0, got {self.uniform_queries}")
         wanted = self.loss.query_sets()
         if "uniform" in wanted and self.uniform_queries == 0:
-            raise ValueError("a loss term reads the 'uniform' query set but train.uniform_depth_queries is 0; set it (e.g. 1024)")
+            raise ValueError(
+                "a loss term reads the 'uniform' query set but train.uniform_depth_queries is 0; set it (e.g. 1024)"
+            )
         unknown = sorted(wanted - {"uniform"})
         if unknown:
             raise ValueError(f"loss terms read unknown query set(s) {unknown}; known: 'sampled', 'uniform'")
@@ -107,9 +111,15 @@ class UQ4RModule(pl.LightningModule):
             # one extra backward through the backbone (shared by every term) per term
             logs.update(term_grad_norms(self.loss.last_weighted, self.model.backbone.parameters()))
         # after warm-up only: the first steps of any run shrink every output
-        if (stage == "train" and "diag/flow_mag_pred" in logs and self.global_step >= int(self.cfg.train.get("warmup_steps", 0))
-                and self.global_step % max(1, int(self.cfg.train.log_every)) == 0):
-            self.collapse.update(int(self.global_step), float(logs["diag/flow_mag_pred"]), float(logs["diag/flow_mag_true"]))
+        if (
+            stage == "train"
+            and "diag/flow_mag_pred" in logs
+            and self.global_step >= int(self.cfg.train.get("warmup_steps", 0))
+            and self.global_step % max(1, int(self.cfg.train.log_every)) == 0
+        ):
+            self.collapse.update(
+                int(self.global_step), float(logs["diag/flow_mag_pred"]), float(logs["diag/flow_mag_true"])
+            )
         self.log(f"{stage}/loss", total.detach(), prog_bar=True, batch_size=bs, sync_dist=stage != "train")
         self.log_dict({f"{stage}/{k}": v.detach() for k, v in logs.items()}, batch_size=bs, sync_dist=stage != "train")
         return total

@@ -6,6 +6,7 @@ synthetic clips (seeds never used in training) next to two reference rows -- the
 model and the zero-motion predictor -- and writes ``metrics.json``, ``results.md`` and
 pictures into the run folder.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -61,8 +62,15 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
     return max(10, int(share * budget_minutes * 60 / per_step)), per_step
 
 
-def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: list[str] | None = None,
-                   eval_clips: int = 8, progress: bool = True, config: str = "quickstart", overwrite: bool = False) -> dict:
+def run_quickstart(
+    out_dir: str | Path,
+    budget_minutes: float = 8.0,
+    overrides: list[str] | None = None,
+    eval_clips: int = 8,
+    progress: bool = True,
+    config: str = "quickstart",
+    overwrite: bool = False,
+) -> dict:
     """Train, evaluate and draw; returns {"trained": {...}, "untrained": {...}, "zero_motion": {...}}."""
     from uq4r.eval.clips import synthetic_eval_clips
     from uq4r.eval.evaluation import evaluate, write_report
@@ -71,7 +79,9 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
 
     out_dir = Path(out_dir)
     cfg = load_config(config, overrides or [])
-    check_quickstart(cfg, out_dir, budget_minutes, overwrite)  # values and --out, before the probe or anything is written
+    check_quickstart(
+        cfg, out_dir, budget_minutes, overwrite
+    )  # values and --out, before the probe or anything is written
     if overwrite and out_dir.is_dir():
         import shutil
 
@@ -86,21 +96,28 @@ def run_quickstart(out_dir: str | Path, budget_minutes: float = 8.0, overrides: 
         cfg.train.max_steps = 10**9
     cfg.train.warmup_steps = min(int(cfg.train.warmup_steps), max(1, steps // 10))
     train_minutes = share * budget_minutes
-    print(f"uq4r quickstart: {per_step:.2f} s/step (probe) -> about {steps} steps in {train_minutes:.1f} min "
-          f"of training, {share:.0%} of the {budget_minutes:g}-minute budget")
+    print(
+        f"uq4r quickstart: {per_step:.2f} s/step (probe) -> about {steps} steps in {train_minutes:.1f} min "
+        f"of training, {share:.0%} of the {budget_minutes:g}-minute budget"
+    )
 
     d = cfg.data.train.datasets.synthetic
     scene = held_out_regime(d)  # held-out clips come from the training generator's regime
-    clips = synthetic_eval_clips(num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width), **scene)
-    from uq4r.lit.module import UQ4RModule
-
+    clips = synthetic_eval_clips(
+        num_clips=eval_clips, num_views=int(d.num_views), height=int(d.height), width=int(d.width), **scene
+    )
     import lightning.pytorch as pl
+
+    from uq4r.lit.module import UQ4RModule
 
     pl.seed_everything(int(cfg.seed), verbose=False)  # the same seed as fit(): the trained run's initial weights
     untrained = UQ4RModule(cfg).model.eval()
     ev = dict(depth_stride=2)  # dense depth at every other pixel keeps CPU evaluation short
-    results = {"untrained": evaluate(untrained, clips, **ev), "zero_motion": evaluate(untrained, clips, predictor="zero_motion"),
-               "constant_depth": evaluate(None, clips, predictor="constant_depth", **ev)}
+    results = {
+        "untrained": evaluate(untrained, clips, **ev),
+        "zero_motion": evaluate(untrained, clips, predictor="zero_motion"),
+        "constant_depth": evaluate(None, clips, predictor="constant_depth", **ev),
+    }
 
     run = fit_and_evaluate(cfg, out_dir, clips, budget_minutes=train_minutes, progress=progress, **ev)
     model, results["trained"] = run.model, run.metrics
@@ -150,7 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-clips", type=int, default=8)
     p.add_argument("--config", default="quickstart")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--overwrite", action="store_true", help="replace an earlier quickstart's --out (only a folder uq4r wrote)")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier quickstart's --out (only a folder uq4r wrote)"
+    )
     a = p.parse_args(argv)
     run_quickstart(a.out, a.budget_minutes, a.overrides, a.eval_clips, not a.no_progress, a.config, a.overwrite)
     return 0

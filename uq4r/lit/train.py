@@ -17,6 +17,7 @@ SLURM: on the requeue signal (SIGUSR1) Lightning's ``SLURMEnvironment`` (auto-re
 ``hpc_ckpt_N.ckpt`` and requeues the job, run at the next step boundary (``GracefulStop``); a
 requeued job (``SLURM_RESTART_COUNT`` > 0) resumes from the newest checkpoint without ``--resume``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,9 @@ import shutil
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -73,7 +75,9 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def save_checkpoint(self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options: Any = None) -> None:
         atomic_torch_save(checkpoint, path)
 
-    def load_checkpoint(self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+    def load_checkpoint(
+        self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None
+    ) -> dict[str, Any]:
         # weights_only is forced: Lightning's loop state is plain containers (see uq4r.checkpoint.SAFE_GLOBALS)
         return load_torch_file(path, "checkpoint")
 
@@ -96,10 +100,18 @@ class PeriodicCheckpoint(Callback):
         if trainer.global_step != self._last_saved:
             bad = _first_non_finite(trainer.lightning_module)
             if bad is not None:  # a finite loss with non-finite gradients: keep the last good checkpoint
-                kept = f"the last finite checkpoint is kept: {self.last_path}" if self.last_path.is_file() else "no checkpoint was written"
-                raise NonFiniteLossError(f"training stopped: weight {bad} is NaN or inf after step {trainer.global_step}; "
-                                         f"{kept}. Lower train.lr or check the data")
-            trainer.save_checkpoint(self.last_path, weights_only=False)  # full state for --resume (and no per-save log line)
+                kept = (
+                    f"the last finite checkpoint is kept: {self.last_path}"
+                    if self.last_path.is_file()
+                    else "no checkpoint was written"
+                )
+                raise NonFiniteLossError(
+                    f"training stopped: weight {bad} is NaN or inf after step {trainer.global_step}; "
+                    f"{kept}. Lower train.lr or check the data"
+                )
+            trainer.save_checkpoint(
+                self.last_path, weights_only=False
+            )  # full state for --resume (and no per-save log line)
             self._last_saved = trainer.global_step
         return self.last_path
 
@@ -113,7 +125,7 @@ class PeriodicCheckpoint(Callback):
 
 def _first_non_finite(module: torch.nn.Module | None) -> str | None:
     """Name of the first parameter holding NaN / inf, or None."""
-    for name, p in (module.named_parameters() if module is not None else ()):
+    for name, p in module.named_parameters() if module is not None else ():
         if p.is_floating_point() and not bool(torch.isfinite(p.detach()).all()):
             return name
     return None
@@ -144,9 +156,14 @@ class NonFiniteLossGuard(Callback):
         # name the loss terms themselves ("loss/flow"), not their parts or the diagnostics, when there are such
         top = {k: v for k, v in bad.items() if k.count("/") == 1 and k.startswith("loss/") and k != "loss/total"} or bad
         shown = [f"{k}={v:g}" for k, v in list(top.items())[:6]] + (["..."] if len(top) > 6 else [])
-        which = f"non-finite terms: {', '.join(shown)}" if top else "every term is finite: their weighted sum overflowed"
-        kept = (f"the last finite checkpoint is kept: {self.checkpoint.last_path}" if self.checkpoint.last_path.is_file()
-                else "no checkpoint was written before it")
+        which = (
+            f"non-finite terms: {', '.join(shown)}" if top else "every term is finite: their weighted sum overflowed"
+        )
+        kept = (
+            f"the last finite checkpoint is kept: {self.checkpoint.last_path}"
+            if self.checkpoint.last_path.is_file()
+            else "no checkpoint was written before it"
+        )
         raise NonFiniteLossError(
             f"training stopped: the loss is {float(loss.detach().float()):g} at step {trainer.global_step + 1} ({which}); "
             f"{kept}. Lower train.lr or check the data"
@@ -226,8 +243,10 @@ class GracefulStop(Callback):
         """The RunStopped for a stop at ``step`` with the checkpoint at ``path``."""
         sig = signal.Signals(self.signum or signal.SIGTERM)
         saved = f"checkpoint {path}" if path is not None else "no checkpoint saved"
-        return RunStopped(f"stopped at step {step} ({sig.name}; {saved}); resume with: {self.resume_command}",
-                          exit_code=128 + int(sig))
+        return RunStopped(
+            f"stopped at step {step} ({sig.name}; {saved}); resume with: {self.resume_command}",
+            exit_code=128 + int(sig),
+        )
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
         if self._requeue_pending is not None and self._requeue_handler is not None:
@@ -255,7 +274,11 @@ class PlainProgress(Callback):
 
     def on_train_start(self, trainer: pl.Trainer, pl_module) -> None:
         self._t0, self._step0 = time.perf_counter(), trainer.global_step
-        print(f"uq4r train: training from step {trainer.global_step} (max_steps {trainer.max_steps})", file=sys.stderr, flush=True)
+        print(
+            f"uq4r train: training from step {trainer.global_step} (max_steps {trainer.max_steps})",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
@@ -267,14 +290,26 @@ class PlainProgress(Callback):
         print(f"uq4r train: step {step}{text} ({per:.2f} s/step)", file=sys.stderr, flush=True)
 
 
-def build_trainer(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes: float | None = None, progress: bool = True,
-                  resume_command: str | None = None) -> pl.Trainer:
+def build_trainer(
+    cfg: DictConfig,
+    out_dir: str | os.PathLike,
+    budget_minutes: float | None = None,
+    progress: bool = True,
+    resume_command: str | None = None,
+) -> pl.Trainer:
     """A Trainer configured from ``cfg.train`` (precision, devices, strategy, clipping, logging, safe stops)."""
     t = cfg.train
     out_dir = Path(out_dir)
     periodic = PeriodicCheckpoint(out_dir / "checkpoints", int(t.checkpoint_every))
-    hint = resume_command or shlex.join(["uq4r", "train", str(out_dir / "config.yaml"), "--out", str(out_dir), "--resume"])
-    callbacks: list[Callback] = [periodic, NonFiniteLossGuard(periodic), GracefulStop(periodic, hint), LearningRateMonitor("step")]
+    hint = resume_command or shlex.join(
+        ["uq4r", "train", str(out_dir / "config.yaml"), "--out", str(out_dir), "--resume"]
+    )
+    callbacks: list[Callback] = [
+        periodic,
+        NonFiniteLossGuard(periodic),
+        GracefulStop(periodic, hint),
+        LearningRateMonitor("step"),
+    ]
     if t.get("stop_at_step"):
         callbacks.append(StopAtStep(int(t.stop_at_step)))
     if t.get("freeze_backbone", False) and not int(t.get("unfreeze_last_blocks", 0) or 0):
@@ -329,8 +364,9 @@ def prepare(cfg: DictConfig):
 
 
 def _holds_run(out: Path) -> bool:
-    return out.is_dir() and (safety.has_marker(out) or any((out / n).exists() for n in RUN_ARTEFACTS)
-                             or any(out.glob("hpc_ckpt_*.ckpt")))
+    return out.is_dir() and (
+        safety.has_marker(out) or any((out / n).exists() for n in RUN_ARTEFACTS) or any(out.glob("hpc_ckpt_*.ckpt"))
+    )
 
 
 def _resume_checkpoint(out: Path) -> Path | None:
@@ -347,11 +383,14 @@ def _check_folder(out: Path, resume: bool, overwrite: bool) -> None:
     if not overwrite:
         ckpt = _resume_checkpoint(out)
         what = f"an earlier run (checkpoint {ckpt})" if ckpt else "an earlier run"
-        raise UserError(f"{out} holds {what}; pass --resume to continue it, --overwrite to start it again, "
-                        "or choose another --out")
+        raise UserError(
+            f"{out} holds {what}; pass --resume to continue it, --overwrite to start it again, or choose another --out"
+        )
     if not safety.has_marker(out):
-        raise UserError(f"--overwrite replaces only run folders uq4r wrote, and {out} has no {safety.MARKER} marker; "
-                        "move it away or choose another --out")
+        raise UserError(
+            f"--overwrite replaces only run folders uq4r wrote, and {out} has no {safety.MARKER} marker; "
+            "move it away or choose another --out"
+        )
 
 
 def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -373,16 +412,24 @@ def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: pl.Light
     new = _flat(OmegaConf.to_container(cfg.model, resolve=True), "model")
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k, "<absent>") != new.get(k, "<absent>")]
     if diff:
-        shown = ", ".join(f"{k} ({old.get(k, '<absent>')!r} in the checkpoint, {new.get(k, '<absent>')!r} now)" for k in diff[:5])
+        shown = ", ".join(
+            f"{k} ({old.get(k, '<absent>')!r} in the checkpoint, {new.get(k, '<absent>')!r} now)" for k in diff[:5]
+        )
         more = f" and {len(diff) - 5} more" if len(diff) > 5 else ""
-        raise UserError(f"cannot resume from {ckpt_path} (step {step}): the config differs in {shown}{more}; resume with "
-                        "the run's own config.yaml, or train into another --out")
+        raise UserError(
+            f"cannot resume from {ckpt_path} (step {step}): the config differs in {shown}{more}; resume with "
+            "the run's own config.yaml, or train into another --out"
+        )
     sd = model_state_dict(ckpt)
     want = module.model.state_dict()
-    bad = [k for k in want if k not in sd or tuple(sd[k].shape) != tuple(want[k].shape)] + [k for k in sd if k not in want]
+    bad = [k for k in want if k not in sd or tuple(sd[k].shape) != tuple(want[k].shape)] + [
+        k for k in sd if k not in want
+    ]
     if bad:
-        raise UserError(f"cannot resume from {ckpt_path} (step {step}): its weights do not fit the model "
-                        f"({len(bad)} tensors differ, e.g. {', '.join(bad[:3])})")
+        raise UserError(
+            f"cannot resume from {ckpt_path} (step {step}): its weights do not fit the model "
+            f"({len(bad)} tensors differ, e.g. {', '.join(bad[:3])})"
+        )
     return step
 
 
@@ -404,8 +451,15 @@ def _start_folder(out: Path, overwrite: bool, fresh: bool) -> None:
         safety.write_marker(out, "train")
 
 
-def fit(cfg: DictConfig, out_dir: str | os.PathLike, resume: bool = False, budget_minutes: float | None = None,
-        progress: bool = True, overwrite: bool = False, resume_command: str | None = None) -> Path:
+def fit(
+    cfg: DictConfig,
+    out_dir: str | os.PathLike,
+    resume: bool = False,
+    budget_minutes: float | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+    resume_command: str | None = None,
+) -> Path:
     """Train (or resume) into ``out_dir`` -> path of the final checkpoint; nothing is written before validation.
 
     ``resume`` continues from the newest checkpoint (starts fresh when there is none);
@@ -468,8 +522,11 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--overwrite", action="store_true", help="start again in a run folder uq4r wrote")
     p.add_argument("--budget-minutes", type=float, default=None, help="stop training after this many minutes")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--dry-run", action="store_true",
-                   help="build everything (model on the meta device), draw one sample per dataset, print counts; no training")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="build everything (model on the meta device), draw one sample per dataset, print counts; no training",
+    )
     a = p.parse_intermixed_args(argv)
 
     def run() -> int:
@@ -481,8 +538,15 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         out = safety.resolve(a.out or os.path.join("runs", str(cfg.get("name", "uq4r"))))
         torch.set_float32_matmul_precision("high")
-        ckpt = fit(cfg, out, resume=a.resume, budget_minutes=a.budget_minutes, progress=not a.no_progress,
-                   overwrite=a.overwrite, resume_command=_resume_hint(a, out))
+        ckpt = fit(
+            cfg,
+            out,
+            resume=a.resume,
+            budget_minutes=a.budget_minutes,
+            progress=not a.no_progress,
+            overwrite=a.overwrite,
+            resume_command=_resume_hint(a, out),
+        )
         print(f"uq4r train: checkpoint {ckpt}")
         return 0
 

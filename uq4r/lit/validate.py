@@ -5,12 +5,14 @@ what it must be and what it is (``train.lr must be a number > 0, got 'abc'``). L
 the optimizer would otherwise fail late (after quickstart's untrained evaluation) or, worse,
 accept a negative learning rate and train into NaN.
 """
+
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from omegaconf import DictConfig, ListConfig
 
@@ -39,8 +41,12 @@ _TRAIN_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "weight_decay": (lambda v: _is_num(v) and v >= 0, "a number >= 0"),
     "eps": (lambda v: _is_num(v) and v > 0, "a number > 0"),
     "backbone_lr_mult": (lambda v: _is_num(v) and v >= 0, "a number >= 0"),
-    "betas": (lambda v: isinstance(v, (list, tuple, ListConfig)) and len(v) == 2 and all(_is_num(b) and 0 <= b < 1 for b in v),
-              "two numbers in [0, 1)"),
+    "betas": (
+        lambda v: (
+            isinstance(v, (list, tuple, ListConfig)) and len(v) == 2 and all(_is_num(b) and 0 <= b < 1 for b in v)
+        ),
+        "two numbers in [0, 1)",
+    ),
     "time_budget_minutes": (lambda v: v is None or (_is_num(v) and v > 0), "a number > 0 or null"),
     "stop_at_step": (lambda v: v is None or (_is_int(v) and v >= 1), "an integer >= 1 or null"),
     "val_every": (lambda v: v is None or (_is_int(v) and v >= 1), "an integer >= 1 or null"),
@@ -81,7 +87,9 @@ def validate_train_config(cfg: DictConfig) -> None:
         _check(cfg.data, "data", _DATA_RULES, problems)
     t = cfg.get("train") if isinstance(cfg.get("train"), DictConfig) else {}
     if t.get("unfreeze_last_blocks") and not t.get("freeze_backbone"):
-        problems.append("train.unfreeze_last_blocks needs train.freeze_backbone: true (it says which blocks stay trainable)")
+        problems.append(
+            "train.unfreeze_last_blocks needs train.freeze_backbone: true (it says which blocks stay trainable)"
+        )
     if "seed" in cfg and not _is_int(cfg.seed):
         problems.append(f"seed must be an integer, got {cfg.seed!r}")
     if problems:

@@ -22,13 +22,15 @@ Dataset names are matched case-insensitively ignoring spaces, ``-`` and ``_``
 Every term runs in float32 with autocast disabled, so bf16 model outputs give finite
 losses and gradients (casts back into the bf16 graph are handled by autograd).
 """
+
 from __future__ import annotations
 
 import abc
 import copy
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -48,6 +50,7 @@ __all__ = [
     "discard_outliers",
     "image_size",
 ]
+
 
 def normalize_dataset_name(name: str) -> str:
     """Canonical dataset key: lower case without spaces, '-' or '_'."""
@@ -86,7 +89,9 @@ def masked_mean(x: Tensor, mask: Tensor, dim: int | tuple[int, ...] | None = Non
     return vals.sum(dim) / mask.sum(dim).clamp_min(1).to(x.dtype)
 
 
-def require(batch: Mapping[str, Any], key: str, shape: Sequence[int | None], dtype: torch.dtype | None = None) -> Tensor:
+def require(
+    batch: Mapping[str, Any], key: str, shape: Sequence[int | None], dtype: torch.dtype | None = None
+) -> Tensor:
     """``batch[key]`` checked against ``shape`` (None = any size) and optionally its dtype kind."""
     if key not in batch:
         raise KeyError(f"loss needs batch['{key}'], batch has keys {sorted(batch)}")
@@ -106,7 +111,9 @@ def require(batch: Mapping[str, Any], key: str, shape: Sequence[int | None], dty
 def require_output(value: Tensor | None, what: str, shape: Sequence[int | None]) -> Tensor:
     """A model output checked against ``shape``; KeyError when the model has no such head."""
     if value is None:
-        raise KeyError(f"loss needs the model output '{what}', but the model has no head for it (drop the term with null)")
+        raise KeyError(
+            f"loss needs the model output '{what}', but the model has no head for it (drop the term with null)"
+        )
     if value.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, value.shape)):
         want = tuple("*" if s is None else s for s in shape)
         raise ValueError(f"model output '{what}' must have shape {want}, got {tuple(value.shape)}")
@@ -131,11 +138,15 @@ def confidence_weighted(residual: Tensor, logit: Tensor, reg: float) -> Tensor:
 
 
 @torch.no_grad()
-def discard_outliers(residual: Tensor, valid: Tensor, max_residual: float, top_fraction: float, min_count: int) -> Tensor:
+def discard_outliers(
+    residual: Tensor, valid: Tensor, max_residual: float, top_fraction: float, min_count: int
+) -> Tensor:
     """Keep-mask (B, Q): drop residuals > ``max_residual``, then the top ``top_fraction`` per sample
     when more than ``min_count`` remain (ties broken by position)."""
     if residual.shape != valid.shape or residual.ndim != 2:
-        raise ValueError(f"discard_outliers needs residual and valid (B, Q), got {tuple(residual.shape)}, {tuple(valid.shape)}")
+        raise ValueError(
+            f"discard_outliers needs residual and valid (B, Q), got {tuple(residual.shape)}, {tuple(valid.shape)}"
+        )
     keep = valid & torch.isfinite(residual) & (residual <= max_residual)
     n = keep.sum(1)
     k = torch.where(n > min_count, torch.floor(n.to(torch.float64) * top_fraction).long(), torch.zeros_like(n))
@@ -143,7 +154,9 @@ def discard_outliers(residual: Tensor, valid: Tensor, max_residual: float, top_f
         return keep
     masked = torch.where(keep, residual, torch.full_like(residual, -float("inf")))
     order = torch.argsort(masked, dim=1, descending=True, stable=True)
-    rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1], device=order.device).expand_as(order))
+    rank = torch.empty_like(order).scatter_(
+        1, order, torch.arange(order.shape[1], device=order.device).expand_as(order)
+    )
     return keep & (rank >= k[:, None])
 
 
@@ -169,7 +182,9 @@ class LossTerm(nn.Module, metaclass=abc.ABCMeta):
 
     requires_batch: tuple[str, ...] = ()
 
-    def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None, queries: str = "sampled") -> None:
+    def __init__(
+        self, weight: float | None = None, overrides: Mapping[str, float] | None = None, queries: str = "sampled"
+    ) -> None:
         super().__init__()
         self.weight = float(1.0 if weight is None else weight)
         if not isinstance(queries, str) or not queries:
@@ -243,7 +258,7 @@ class TotalLoss(nn.Module):
             self.terms[key] = term
         self.outer = {k: float(outer.get(k, 1.0)) for k in self.terms}
 
-    def prepare(self, model: nn.Module) -> "TotalLoss":
+    def prepare(self, model: nn.Module) -> TotalLoss:
         """Check before training that ``model``'s heads provide every output the terms read; returns self.
 
         Raises :class:`uq4r.contracts.ContractError` naming the term, the missing key and the
@@ -257,7 +272,11 @@ class TotalLoss(nn.Module):
         return {t.queries for t in self.terms.values() if t.queries != "sampled"}
 
     def forward(
-        self, out: Any, enc: Any, batch: Mapping[str, Any], extra: Mapping[str, tuple[Any, Mapping[str, Any]]] | None = None
+        self,
+        out: Any,
+        enc: Any,
+        batch: Mapping[str, Any],
+        extra: Mapping[str, tuple[Any, Mapping[str, Any]]] | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """(QueryOutput, EncodedClip, batch[, {set: (QueryOutput, batch)}]) -> (total loss (), logs of detached scalars)."""
         if "query_uv" not in batch:
@@ -273,11 +292,15 @@ class TotalLoss(nn.Module):
                 value = term(out, enc, batch)
             else:
                 if not extra or term.queries not in extra:
-                    raise KeyError(f"loss term '{key}' reads the '{term.queries}' query set, which this step did not decode "
-                                   f"(sets given: {sorted(extra or {})}; set train.uniform_depth_queries > 0 for 'uniform')")
+                    raise KeyError(
+                        f"loss term '{key}' reads the '{term.queries}' query set, which this step did not decode "
+                        f"(sets given: {sorted(extra or {})}; set train.uniform_depth_queries > 0 for 'uniform')"
+                    )
                 value = term(extra[term.queries][0], enc, extra[term.queries][1])
             if value.per_sample.shape != (B,):
-                raise ValueError(f"loss term '{key}' returned per_sample {tuple(value.per_sample.shape)}, expected ({B},)")
+                raise ValueError(
+                    f"loss term '{key}' returned per_sample {tuple(value.per_sample.shape)}, expected ({B},)"
+                )
             w = term.sample_weights(datasets, device) * self.outer[key]
             zero = torch.zeros((), dtype=value.per_sample.dtype, device=device)
             weighted = torch.where(value.available & (w != 0), w * value.per_sample, zero).sum() / B

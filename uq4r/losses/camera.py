@@ -16,9 +16,11 @@ Choices where the paper is silent:
   (``q_i (x) conj(q_r)``) so no matrix-to-quaternion conversion sits in the gradient path.
 - Ground-truth FoV comes from the intrinsics as ``2 atan((H/2) / f)`` (geometry's encoding).
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -137,4 +139,3 @@ class CameraLoss(LossTerm):
         per_sample = total / n
         logs = {f"{name}_last": v.detach().mean() for name, v in parts_last.items()}
         return LossValue(per_sample, torch.ones(B, dtype=torch.bool, device=per_sample.device), logs)
-

@@ -13,9 +13,11 @@ Choices where the paper is silent:
   target-time position of the source point, defined under occlusion too.
 - Outlier rejection is decided on the raw residual without gradient.
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -37,8 +39,10 @@ __all__ = ["DepthLoss", "PointLoss", "gather_source_depth", "confidence_l1", "DE
 
 # the head configs (base.yaml's) that provide what these terms read; named in composition errors
 DEPTH_HEAD = "{name: depth, input: qs}"
-POINT_HEADS = {"point": "{name: mlp, out_channels: 3, activation: inv_log}",
-               "point_conf": "{name: mlp, out_channels: 1, activation: expp1}"}
+POINT_HEADS = {
+    "point": "{name: mlp, out_channels: 3, activation: inv_log}",
+    "point_conf": "{name: mlp, out_channels: 1, activation: expp1}",
+}
 
 
 def gather_source_depth(depth: Tensor, depth_valid: Tensor, uv: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
@@ -47,7 +51,9 @@ def gather_source_depth(depth: Tensor, depth_valid: Tensor, uv: Tensor, s: Tenso
     Nearest pixel centre of view s; out-of-image queries are invalid (their d* is 0).
     """
     if depth.ndim != 4 or depth_valid.shape != depth.shape:
-        raise ValueError(f"depth and depth_valid must be (B, T, H, W), got {tuple(depth.shape)}, {tuple(depth_valid.shape)}")
+        raise ValueError(
+            f"depth and depth_valid must be (B, T, H, W), got {tuple(depth.shape)}, {tuple(depth_valid.shape)}"
+        )
     B, T, H, W = depth.shape
     if uv.ndim != 3 or uv.shape[0] != B or uv.shape[2] != 2 or s.shape != uv.shape[:2]:
         raise ValueError(f"uv must be (B={B}, Q, 2) and s (B, Q), got {tuple(uv.shape)}, {tuple(s.shape)}")
@@ -133,7 +139,10 @@ class DepthLoss(_ConfidenceL1):
 
     def requirements(self) -> list[Requirement]:
         """out.depth (B, Q) and out.depth_conf (B, Q) (its raw logit depth_conf_raw when present)."""
-        return [Requirement("depth", ("B", "Q"), "depth", DEPTH_HEAD), Requirement("depth_conf", ("B", "Q"), "depth", DEPTH_HEAD)]
+        return [
+            Requirement("depth", ("B", "Q"), "depth", DEPTH_HEAD),
+            Requirement("depth_conf", ("B", "Q"), "depth", DEPTH_HEAD),
+        ]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.depth (B, Q), raw depth_conf_raw (B, Q); batch depth (B, T, H, W) -> LossValue."""
@@ -157,8 +166,10 @@ class PointLoss(_ConfidenceL1):
 
     def requirements(self) -> list[Requirement]:
         """out.point (B, Q, 3) and out.point_conf (B, Q) (its raw logit point_conf_raw when present)."""
-        return [Requirement("point", ("B", "Q", 3), "point", POINT_HEADS["point"]),
-                Requirement("point_conf", ("B", "Q"), "point_conf", POINT_HEADS["point_conf"])]
+        return [
+            Requirement("point", ("B", "Q", 3), "point", POINT_HEADS["point"]),
+            Requirement("point_conf", ("B", "Q"), "point_conf", POINT_HEADS["point_conf"]),
+        ]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.point (B, Q, 3), raw point_conf_raw (B, Q); batch target_point (B, Q, 3) -> LossValue."""

@@ -19,9 +19,11 @@ Choices where the paper is silent:
   of the image, measured in pixels, prediction detached) on valid visible queries only.
 - ``(e / c_s)^2`` is formed from the squared error directly, so the gradient is finite at e = 0.
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -72,8 +74,10 @@ class CorrespondenceLoss(LossTerm):
 
     def requirements(self) -> list[Requirement]:
         """out.corr (B, Q, 2) and out.corr_conf (B, Q, 4) logits."""
-        return [Requirement("corr", ("B", "Q", 2), "corr", "{name: mlp, out_channels: 2, activation: identity}"),
-                Requirement("corr_conf", ("B", "Q", 4), "corr_conf", "{name: mlp, out_channels: 4, activation: identity}")]
+        return [
+            Requirement("corr", ("B", "Q", 2), "corr", "{name: mlp, out_channels: 2, activation: identity}"),
+            Requirement("corr_conf", ("B", "Q", 4), "corr_conf", "{name: mlp, out_channels: 4, activation: identity}"),
+        ]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """out.corr (B, Q, 2), corr_conf (B, Q, 4) logits; batch target_uv, target_visible, query_valid -> LossValue."""
@@ -119,4 +123,3 @@ class CorrespondenceLoss(LossTerm):
             "within_1px": masked_mean(within, visible),
         }
         return LossValue(per_sample, available, logs)
-

@@ -8,9 +8,11 @@ the relative L1 (weights 1/d*), it does not pull predictions low, and it rewards
 *ordering* across the image, which a position prior cannot fake. Meant for the dense
 ``uniform`` query set (``queries: uniform``), where many pixels per view are available.
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 
@@ -74,8 +76,14 @@ class DenseDepthSILogLoss(LossTerm):
 
     requires_batch = ("depth", "depth_valid")
 
-    def __init__(self, weight: float | None = None, overrides: Mapping[str, float] | None = None, lam: float = 0.5,
-                 key: str = "depth", min_depth: float = 1e-6) -> None:
+    def __init__(
+        self,
+        weight: float | None = None,
+        overrides: Mapping[str, float] | None = None,
+        lam: float = 0.5,
+        key: str = "depth",
+        min_depth: float = 1e-6,
+    ) -> None:
         super().__init__(weight, overrides)
         if not 0.0 <= lam <= 1.0:
             raise ValueError(f"lam must lie in [0, 1], got {lam}")
@@ -92,14 +100,17 @@ class DenseDepthSILogLoss(LossTerm):
         valid = require(batch, "depth_valid", (B, T, H, W), torch.bool)
         dense = getattr(enc, "dense", {}) or {}
         if self.key not in dense:
-            raise KeyError(f"dense_depth_silog needs enc.dense['{self.key}']: add model.dense_heads.{self.key}: "
-                           f"{{name: dense_depth}} (dense outputs: {sorted(dense)})")
+            raise KeyError(
+                f"dense_depth_silog needs enc.dense['{self.key}']: add model.dense_heads.{self.key}: "
+                f"{{name: dense_depth}} (dense outputs: {sorted(dense)})"
+            )
         pred = dense[self.key].float()
         if pred.shape[:2] != (B, T) or pred.ndim != 4:
             raise ValueError(f"enc.dense['{self.key}'] must be (B={B}, T={T}, h, w), got {tuple(pred.shape)}")
         # log-depth upsampled to the ground truth's pixels (bilinear, align_corners=False like the sampling)
-        logp = torch.nn.functional.interpolate(torch.log(pred.clamp_min(self.min_depth)), size=(H, W), mode="bilinear",
-                                               align_corners=False)
+        logp = torch.nn.functional.interpolate(
+            torch.log(pred.clamp_min(self.min_depth)), size=(H, W), mode="bilinear", align_corners=False
+        )
         gt = depth.float()
         valid = valid & torch.isfinite(gt) & (gt > 0)
         g = (logp - torch.log(gt.clamp_min(self.min_depth))).reshape(B, -1)

@@ -18,9 +18,11 @@ Choices where the paper is silent:
 - The rejection at 10 applies to the displacement residual only (the direction residual is
   bounded by 2 and the static magnitude is what the term is meant to shrink).
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -130,7 +132,10 @@ class FlowDirectionLoss(LossTerm):
 
     def requirements(self) -> list[Requirement]:
         """raw flow_dir (B, Q, 3) and flow_mag (B, Q), which every flow parameterization returns."""
-        return [Requirement("flow_dir", ("B", "Q", 3), "flow", FLOW_HEAD), Requirement("flow_mag", ("B", "Q"), "flow", FLOW_HEAD)]
+        return [
+            Requirement("flow_dir", ("B", "Q", 3), "flow", FLOW_HEAD),
+            Requirement("flow_mag", ("B", "Q"), "flow", FLOW_HEAD),
+        ]
 
     def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
         """raw flow_dir (B, Q, 3), flow_mag (B, Q); batch flow, query_valid, dynamic -> LossValue."""

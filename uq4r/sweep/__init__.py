@@ -44,6 +44,7 @@ A run folder whose stored config differs from the one the spec now resolves to i
 training builds every variant's model on the meta device (no memory, no weights) and its
 datasets, so a typo anywhere fails the whole sweep up front with the registry's message.
 """
+
 from __future__ import annotations
 
 # one module per concern; every name below keeps importing from ``uq4r.sweep``

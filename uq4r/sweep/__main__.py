@@ -1,4 +1,5 @@
 """``python -m uq4r.sweep``: the sweep CLI (and the ``_worker`` sub-command each run's process executes)."""
+
 from __future__ import annotations
 
 import sys

@@ -1,4 +1,5 @@
 """``uq4r sweep`` / ``python -m uq4r.sweep``: parse, validate, prepare the folders, run, write the table."""
+
 from __future__ import annotations
 
 import argparse
@@ -6,8 +7,9 @@ import signal
 import sys
 import time
 import traceback
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from omegaconf import DictConfig
 
@@ -21,14 +23,18 @@ __all__ = ["main"]
 
 
 def _print_grid(spec: SweepSpec, cfgs: Mapping[tuple[str, int], DictConfig], cli: Sequence[str], out_dir: Path) -> None:
-    print(f"sweep '{spec.name}': base {spec.base}; {len(spec.variants)} variants x {len(spec.seeds)} seeds = "
-          f"{len(spec.variants) * len(spec.seeds)} runs; budget {spec.budget_minutes or 'none'} min per run; out {out_dir}")
+    print(
+        f"sweep '{spec.name}': base {spec.base}; {len(spec.variants)} variants x {len(spec.seeds)} seeds = "
+        f"{len(spec.variants) * len(spec.seeds)} runs; budget {spec.budget_minutes or 'none'} min per run; out {out_dir}"
+    )
     if spec.overrides or cli:
         print(f"  every variant: {' '.join([*spec.overrides, *cli])}")
     for v in spec.variants:
         cfg = cfgs[(v.name, spec.seeds[0])]
-        print(f"  {v.name:<24} [{v.label}] {' '.join(v.overrides) or '(base)'}  "
-              f"(max_steps {cfg.train.max_steps}, seeds {spec.seeds})")
+        print(
+            f"  {v.name:<24} [{v.label}] {' '.join(v.overrides) or '(base)'}  "
+            f"(max_steps {cfg.train.max_steps}, seeds {spec.seeds})"
+        )
     print(f"  metrics: {', '.join(spec.metrics)}; eval {spec.eval}")
 
 
@@ -46,19 +52,28 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
             return 1
         return 0
-    p = argparse.ArgumentParser(prog="uq4r sweep", description="Run an ablation grid (train + evaluate each variant) and collect a results table.")
+    p = argparse.ArgumentParser(
+        prog="uq4r sweep",
+        description="Run an ablation grid (train + evaluate each variant) and collect a results table.",
+    )
     p.add_argument("spec", help="sweep spec YAML (or a shipped name: flow_param, supervised_tasks, pyramid_blocks)")
-    p.add_argument("overrides", nargs="*", help="key=value overrides for every variant; sweep.<key>=value edits the spec")
+    p.add_argument(
+        "overrides", nargs="*", help="key=value overrides for every variant; sweep.<key>=value edits the spec"
+    )
     p.add_argument("--out", default=None, help="sweep folder (default runs/sweeps/<name>)")
-    p.add_argument("--budget-minutes", type=float, default=None, help="cap on each run's training minutes (overrides the spec)")
+    p.add_argument(
+        "--budget-minutes", type=float, default=None, help="cap on each run's training minutes (overrides the spec)"
+    )
     p.add_argument("--executor", choices=("local", "slurm"), default="local")
-    p.add_argument("--max-parallel", type=int, default=1, help="local executor: runs at once (default 1: trainings use every core)")
+    p.add_argument(
+        "--max-parallel", type=int, default=1, help="local executor: runs at once (default 1: trainings use every core)"
+    )
     p.add_argument("--dry-run", action="store_true", help="print and validate the grid; run nothing")
     p.add_argument("--collect", action="store_true", help="only (re)write results from the run folders")
     p.add_argument("--no-wait", action="store_true", help="slurm: submit and return (collect later with --collect)")
     p.add_argument("--submitit-cluster", default=None, help="submitit cluster (default: auto/slurm; 'local' for tests)")
     a = p.parse_intermixed_args(argv)  # overrides may come after options
-    spec_ovs = [o[len("sweep."):] for o in a.overrides if o.startswith("sweep.")]
+    spec_ovs = [o[len("sweep.") :] for o in a.overrides if o.startswith("sweep.")]
     cli = [o for o in a.overrides if not o.startswith("sweep.")]
     spec = load_spec(a.spec, spec_ovs)
     if a.budget_minutes is not None:
@@ -108,11 +123,15 @@ def _run_and_collect(a: argparse.Namespace, spec: SweepSpec, runs: list[Run], ou
     else:
         codes = run_slurm(todo, out_dir, spec.slurm, wait=not a.no_wait, cluster=a.submitit_cluster)
         if a.no_wait:
-            print(f"uq4r sweep: submitted {len(todo)} job(s); collect with: uq4r sweep {a.spec} --collect --out {out_dir}")
+            print(
+                f"uq4r sweep: submitted {len(todo)} job(s); collect with: uq4r sweep {a.spec} --collect --out {out_dir}"
+            )
             return 0
     md = write_results(out_dir, spec)
     print(md)
     failed = sum(1 for c in codes.values() if c != 0)
-    print(f"uq4r sweep: {len(todo) - failed}/{len(todo)} run(s) finished in {(time.perf_counter() - t0) / 60:.1f} min; "
-          f"results in {out_dir / 'results.md'}, results.csv, results.png")
+    print(
+        f"uq4r sweep: {len(todo) - failed}/{len(todo)} run(s) finished in {(time.perf_counter() - t0) / 60:.1f} min; "
+        f"results in {out_dir / 'results.md'}, results.csv, results.png"
+    )
     return 1 if failed else 0

@@ -1,12 +1,14 @@
 """Executors: each run in a local subprocess (``python -m uq4r.sweep _worker``) or a submitit/SLURM job."""
+
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from uq4r.sweep.spec import Run
 from uq4r.sweep.state import set_status, tail
@@ -39,10 +41,12 @@ def run_local(runs: Sequence[Run], max_parallel: int = 1, poll_s: float = 0.5, e
                 log.flush()
                 if echo:
                     print(f"uq4r sweep: start {r.variant.name} seed {r.seed} -> {r.dir}", flush=True)
-                active.append((r, subprocess.Popen(_worker_cmd(r.dir), stdout=log, stderr=subprocess.STDOUT, env=env), log))
+                active.append(
+                    (r, subprocess.Popen(_worker_cmd(r.dir), stdout=log, stderr=subprocess.STDOUT, env=env), log)
+                )
             time.sleep(poll_s)
             still = []
-            for r, p, log in active:
+            for _r, p, log in active:
                 rc = p.poll()
                 if rc is None:
                     still.append((r, p, log))
@@ -51,14 +55,16 @@ def run_local(runs: Sequence[Run], max_parallel: int = 1, poll_s: float = 0.5, e
                 codes[r.dir] = rc
                 if rc != 0 and not (r.dir / "error.txt").is_file():
                     # killed from outside (OOM, signal): the worker could not write its own error
-                    (r.dir / "error.txt").write_text(f"worker exited with code {rc}; see log.txt\n\n{tail(r.dir / 'log.txt')}")
+                    (r.dir / "error.txt").write_text(
+                        f"worker exited with code {rc}; see log.txt\n\n{tail(r.dir / 'log.txt')}"
+                    )
                     set_status(r.dir, "failed", error=f"exit code {rc}")
                 if echo:
                     what = "done" if rc == 0 else f"FAILED (exit {rc}, see {r.dir / 'error.txt'})"
                     print(f"uq4r sweep: {what}: {r.variant.name} seed {r.seed}", flush=True)
             active = still
     finally:
-        for r, p, log in active:  # the driver was interrupted: leave no orphan trainings behind
+        for _r, p, log in active:  # the driver was interrupted: leave no orphan trainings behind
             p.terminate()
             p.wait()
             log.close()
@@ -71,8 +77,13 @@ def _slurm_job(run_dir: str) -> int:
     return 0
 
 
-def run_slurm(runs: Sequence[Run], out_dir: str | os.PathLike, slurm: Mapping[str, Any], wait: bool = True,
-              cluster: str | None = None) -> dict[Path, int]:
+def run_slurm(
+    runs: Sequence[Run],
+    out_dir: str | os.PathLike,
+    slurm: Mapping[str, Any],
+    wait: bool = True,
+    cluster: str | None = None,
+) -> dict[Path, int]:
     """Submit one submitit job per run (resources from the spec's ``slurm``); wait -> {run dir: 0 ok / 1 failed}.
 
     ``cluster`` is submitit's (None = auto-detect SLURM; "local" runs jobs as local processes,

@@ -1,23 +1,69 @@
 """Sweep specs: the YAML layout (see ``uq4r.sweep``), the grid of variants, each run's resolved config, validation."""
+
 from __future__ import annotations
 
 import itertools
 import os
 import re
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-__all__ = ["Variant", "Run", "SweepSpec", "expand", "load_spec", "metric_higher_is_better", "resolve_run_config", "validate"]
+__all__ = [
+    "Variant",
+    "Run",
+    "SweepSpec",
+    "expand",
+    "load_spec",
+    "metric_higher_is_better",
+    "resolve_run_config",
+    "validate",
+]
 
-_SPEC_KEYS = {"name", "base", "overrides", "axes", "variants", "seeds", "budget_minutes", "eval", "metrics", "labels",
-              "lower_is_better", "higher_is_better", "slurm", "description"}
-_EVAL_CLIP_KEYS = {"num_clips", "num_views", "height", "width", "num_tracks", "seed", "dynamic_fraction", "object_speed", "camera_motion"}
+_SPEC_KEYS = {
+    "name",
+    "base",
+    "overrides",
+    "axes",
+    "variants",
+    "seeds",
+    "budget_minutes",
+    "eval",
+    "metrics",
+    "labels",
+    "lower_is_better",
+    "higher_is_better",
+    "slurm",
+    "description",
+}
+_EVAL_CLIP_KEYS = {
+    "num_clips",
+    "num_views",
+    "height",
+    "width",
+    "num_tracks",
+    "seed",
+    "dynamic_fraction",
+    "object_speed",
+    "camera_motion",
+}
 _EVAL_CALL_KEYS = {"max_targets", "chunk_size", "depth_stride"}
-_SLURM_KEYS = {"nodes", "gpus_per_node", "timeout_min", "partition", "cpus_per_task", "mem_gb", "constraint", "account",
-               "additional", "cluster", "name"}
+_SLURM_KEYS = {
+    "nodes",
+    "gpus_per_node",
+    "timeout_min",
+    "partition",
+    "cpus_per_task",
+    "mem_gb",
+    "constraint",
+    "account",
+    "additional",
+    "cluster",
+    "name",
+}
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
 
@@ -98,19 +144,29 @@ def expand(axes: Mapping[str, Any] | None, variants: Sequence[Mapping[str, Any]]
         for axis, choices in axes.items():
             if not isinstance(choices, (Mapping, DictConfig)) or len(choices) == 0:
                 raise ValueError(f"axis '{axis}' must map at least one label to its overrides, got {choices!r}")
-            levels.append([(_check_name(lab, f"axis '{axis}'"), _as_overrides(ov, f"axis '{axis}', label '{lab}'"))
-                           for lab, ov in choices.items()])
+            levels.append(
+                [
+                    (_check_name(lab, f"axis '{axis}'"), _as_overrides(ov, f"axis '{axis}', label '{lab}'"))
+                    for lab, ov in choices.items()
+                ]
+            )
         for combo in itertools.product(*levels):
             name = "-".join(lab for lab, _ in combo)
             out.append(Variant(name, " / ".join(lab for lab, _ in combo), tuple(o for _, ovs in combo for o in ovs)))
     for i, v in enumerate(variants or []):
         if not isinstance(v, (Mapping, DictConfig)) or "name" not in v:
-            raise ValueError(f"variants[{i}] must be a mapping with a 'name' (and 'overrides', optional 'label'), got {v!r}")
+            raise ValueError(
+                f"variants[{i}] must be a mapping with a 'name' (and 'overrides', optional 'label'), got {v!r}"
+            )
         unknown = set(v.keys()) - {"name", "label", "overrides"}
         if unknown:
-            raise KeyError(f"variants[{i}] ('{v['name']}'): unknown keys {sorted(unknown)}; allowed: label, name, overrides")
+            raise KeyError(
+                f"variants[{i}] ('{v['name']}'): unknown keys {sorted(unknown)}; allowed: label, name, overrides"
+            )
         name = _check_name(v["name"], f"variants[{i}]")
-        out.append(Variant(name, str(v.get("label") or name), tuple(_as_overrides(v.get("overrides"), f"variant '{name}'"))))
+        out.append(
+            Variant(name, str(v.get("label") or name), tuple(_as_overrides(v.get("overrides"), f"variant '{name}'")))
+        )
     if not out:
         raise ValueError("the spec defines no variants: give 'axes' and/or 'variants'")
     names = [v.name for v in out]
@@ -120,11 +176,15 @@ def expand(axes: Mapping[str, Any] | None, variants: Sequence[Mapping[str, Any]]
     return out
 
 
-def load_spec(path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig, overrides: Iterable[str] = ()) -> SweepSpec:
+def load_spec(
+    path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig, overrides: Iterable[str] = ()
+) -> SweepSpec:
     """Parse a spec file (or mapping); ``overrides`` are ``key=value`` edits of the spec (without ``sweep.``)."""
     path: Path | None = None
     if isinstance(path_or_cfg, (Mapping, DictConfig)):
-        raw = OmegaConf.create(OmegaConf.to_container(path_or_cfg) if isinstance(path_or_cfg, DictConfig) else dict(path_or_cfg))
+        raw = OmegaConf.create(
+            OmegaConf.to_container(path_or_cfg) if isinstance(path_or_cfg, DictConfig) else dict(path_or_cfg)
+        )
     else:
         path = Path(path_or_cfg)
         if not path.is_file():
@@ -177,7 +237,10 @@ def load_spec(path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig, o
     base = str(container["base"])
     labels = {str(k): str(v) for k, v in (container.get("labels") or {}).items()}
     # 'labels' names table rows too: an axis label stays folder-safe, its display text need not
-    variants = [Variant(v.name, labels.get(v.name, v.label), v.overrides) for v in expand(container.get("axes"), container.get("variants"))]
+    variants = [
+        Variant(v.name, labels.get(v.name, v.label), v.overrides)
+        for v in expand(container.get("axes"), container.get("variants"))
+    ]
     if path is not None and (path.parent / base).is_file():
         base = str((path.parent / base).resolve())
     return SweepSpec(
@@ -198,7 +261,9 @@ def load_spec(path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig, o
     )
 
 
-def metric_higher_is_better(name: str, lower_is_better: Sequence[str] = (), higher_is_better: Sequence[str] = ()) -> bool:
+def metric_higher_is_better(
+    name: str, lower_is_better: Sequence[str] = (), higher_is_better: Sequence[str] = ()
+) -> bool:
     """Direction of a table column: the spec's own declaration, else the table in ``uq4r.eval.directions``."""
     if name in lower_is_better:
         return False
@@ -209,8 +274,10 @@ def metric_higher_is_better(name: str, lower_is_better: Sequence[str] = (), high
     try:
         return declared(name)
     except KeyError as err:
-        raise KeyError(f"{err.args[0]}; a spec names the direction of any other metric in its "
-                       "'lower_is_better' or 'higher_is_better' list") from None
+        raise KeyError(
+            f"{err.args[0]}; a spec names the direction of any other metric in its "
+            "'lower_is_better' or 'higher_is_better' list"
+        ) from None
 
 
 def resolve_run_config(spec: SweepSpec, variant: Variant, seed: int, cli_overrides: Sequence[str] = ()) -> DictConfig:

@@ -1,11 +1,13 @@
 """Run folders on disk: ``run.json`` / ``status.json`` / ``metrics.json``, written atomically."""
+
 from __future__ import annotations
 
 import json
 import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -46,7 +48,12 @@ def prepare_runs(spec: SweepSpec, out_dir: str | os.PathLike, cfgs: Mapping[tupl
     from uq4r import safety
 
     out_dir = Path(out_dir)
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not safety.has_marker(out_dir) and not (out_dir / "spec.yaml").is_file():
+    if (
+        out_dir.is_dir()
+        and any(out_dir.iterdir())
+        and not safety.has_marker(out_dir)
+        and not (out_dir / "spec.yaml").is_file()
+    ):
         raise ValueError(f"--out {out_dir} is a non-empty folder that holds no sweep; choose another --out")
     out_dir.mkdir(parents=True, exist_ok=True)
     if not safety.has_marker(out_dir):
@@ -59,14 +66,22 @@ def prepare_runs(spec: SweepSpec, out_dir: str | os.PathLike, cfgs: Mapping[tupl
             d = run_dir_for(out_dir, v, s)
             d.mkdir(parents=True, exist_ok=True)
             cfg_yaml = OmegaConf.to_yaml(cfgs[(v.name, s)], resolve=True)
-            job = {"variant": v.name, "label": v.label, "seed": int(s), "overrides": list(v.overrides),
-                   "config_yaml": cfg_yaml, "budget_minutes": spec.budget_minutes,
-                   "eval_clips": spec.eval_clip_kwargs(), "eval_call": spec.eval_call_kwargs()}
+            job = {
+                "variant": v.name,
+                "label": v.label,
+                "seed": int(s),
+                "overrides": list(v.overrides),
+                "config_yaml": cfg_yaml,
+                "budget_minutes": spec.budget_minutes,
+                "eval_clips": spec.eval_clip_kwargs(),
+                "eval_call": spec.eval_call_kwargs(),
+            }
             old = read_json(d / "run.json")
             if old is not None and old.get("config_yaml") != cfg_yaml:
                 raise ValueError(
                     f"run folder {d} was made with a different config than the spec now gives for variant "
-                    f"'{v.name}' seed {s}; use another --out (or delete that folder) instead of mixing experiments")
+                    f"'{v.name}' seed {s}; use another --out (or delete that folder) instead of mixing experiments"
+                )
             if old is None or old != job:
                 atomic_write(d / "run.json", json.dumps(job, indent=2))
             runs.append(Run(v, int(s), d))

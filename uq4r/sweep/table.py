@@ -1,11 +1,13 @@
 """Results: collect the run folders, mean +- std per variant, ``results.md/csv``, ``runs.csv``, the bar chart."""
+
 from __future__ import annotations
 
 import csv
 import math
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from uq4r.sweep.spec import SweepSpec, metric_higher_is_better
 from uq4r.sweep.state import atomic_write, read_json, tail
@@ -26,9 +28,18 @@ def collect(out_dir: str | os.PathLike, spec: SweepSpec | None = None) -> list[d
         err = None
         if status == "failed":
             err = st.get("error") or tail(d / "error.txt", 1)
-        rows.append({"variant": job.get("variant", d.parent.name), "label": job.get("label", d.parent.name),
-                     "seed": job.get("seed"), "dir": str(d), "status": status,
-                     "steps": (m or {}).get("steps"), "metrics": (m or {}).get("metrics", {}), "error": err})
+        rows.append(
+            {
+                "variant": job.get("variant", d.parent.name),
+                "label": job.get("label", d.parent.name),
+                "seed": job.get("seed"),
+                "dir": str(d),
+                "status": status,
+                "steps": (m or {}).get("steps"),
+                "metrics": (m or {}).get("metrics", {}),
+                "error": err,
+            }
+        )
     if spec is not None:  # rows in spec order; folders of variants no longer in the spec are left out
         order = {v.name: i for i, v in enumerate(spec.variants)}
         labels = {v.name: v.label for v in spec.variants}
@@ -62,13 +73,18 @@ def summarize(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str]) -> list
     out = []
     for name, rs in by.items():
         done = [r for r in rs if r["status"] == "done"]
-        out.append({
-            "variant": name, "label": rs[0]["label"], "done": len(done), "total": len(rs),
-            "seeds": [r["seed"] for r in done],
-            "steps": sorted({r["steps"] for r in done if r["steps"] is not None}),
-            "stats": {m: _mean_std([r["metrics"].get(m, math.nan) for r in done]) for m in metrics},
-            "errors": [f"seed {r['seed']}: {r['error']}" for r in rs if r["status"] == "failed"],
-        })
+        out.append(
+            {
+                "variant": name,
+                "label": rs[0]["label"],
+                "done": len(done),
+                "total": len(rs),
+                "seeds": [r["seed"] for r in done],
+                "steps": sorted({r["steps"] for r in done if r["steps"] is not None}),
+                "stats": {m: _mean_std([r["metrics"].get(m, math.nan) for r in done]) for m in metrics},
+                "errors": [f"seed {r['seed']}: {r['error']}" for r in rs if r["status"] == "failed"],
+            }
+        )
     return out
 
 
@@ -77,16 +93,26 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
     out_dir = Path(out_dir)
     rows = collect(out_dir, spec)
     summ = summarize(rows, spec.metrics)
-    hdr = [spec.labels.get(m, m) + (" ↑" if metric_higher_is_better(m, spec.lower_is_better, spec.higher_is_better) else " ↓") for m in spec.metrics]
+    hdr = [
+        spec.labels.get(m, m)
+        + (" ↑" if metric_higher_is_better(m, spec.lower_is_better, spec.higher_is_better) else " ↓")
+        for m in spec.metrics
+    ]
     best: dict[str, float] = {}
     for m in spec.metrics:
         vals = [s["stats"][m][0] for s in summ if s["stats"][m][2] > 0 and math.isfinite(s["stats"][m][0])]
         if vals:
-            best[m] = max(vals) if metric_higher_is_better(m, spec.lower_is_better, spec.higher_is_better) else min(vals)
-    lines = [f"# {title or spec.name}", "",
-             f"base `{Path(spec.base).name}`, seeds {spec.seeds}, mean ± std over finished seeds (sample std); best per column in bold.",
-             "", "| Variant | " + " | ".join(hdr) + " | runs | steps |",
-             "|---|" + "---|" * len(hdr) + "---|---|"]
+            best[m] = (
+                max(vals) if metric_higher_is_better(m, spec.lower_is_better, spec.higher_is_better) else min(vals)
+            )
+    lines = [
+        f"# {title or spec.name}",
+        "",
+        f"base `{Path(spec.base).name}`, seeds {spec.seeds}, mean ± std over finished seeds (sample std); best per column in bold.",
+        "",
+        "| Variant | " + " | ".join(hdr) + " | runs | steps |",
+        "|---|" + "---|" * len(hdr) + "---|---|",
+    ]
     for s in summ:
         cells = []
         for m in spec.metrics:
@@ -102,16 +128,23 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
     atomic_write(out_dir / "results.md", md)
     with open(out_dir / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["variant", "label", "runs_done", "runs_total"] + [f"{m}_{k}" for m in spec.metrics for k in ("mean", "std", "n")])
+        w.writerow(
+            ["variant", "label", "runs_done", "runs_total"]
+            + [f"{m}_{k}" for m in spec.metrics for k in ("mean", "std", "n")]
+        )
         for s in summ:
-            w.writerow([s["variant"], s["label"], s["done"], s["total"]] + [x for m in spec.metrics for x in s["stats"][m]])
+            w.writerow(
+                [s["variant"], s["label"], s["done"], s["total"]] + [x for m in spec.metrics for x in s["stats"][m]]
+            )
     all_metrics = sorted({k for r in rows for k in r["metrics"]})
     with open(out_dir / "runs.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["variant", "seed", "status", "steps", "dir", "error"] + all_metrics)
         for r in rows:
-            w.writerow([r["variant"], r["seed"], r["status"], r["steps"], r["dir"], r["error"] or ""]
-                       + [r["metrics"].get(k, "") for k in all_metrics])
+            w.writerow(
+                [r["variant"], r["seed"], r["status"], r["steps"], r["dir"], r["error"] or ""]
+                + [r["metrics"].get(k, "") for k in all_metrics]
+            )
     _bar_chart(summ, spec, out_dir / "results.png", title or spec.name)
     return md
 
@@ -130,7 +163,11 @@ def _bar_chart(summ: Sequence[Mapping[str, Any]], spec: SweepSpec, path: Path, t
         sds = [s["stats"][m][1] if s["stats"][m][2] else 0.0 for s in summ]
         ax.bar(range(len(summ)), mus, yerr=sds, capsize=4, color=[f"C{i}" for i in range(len(summ))])
         ax.set_xticks(range(len(summ)), labels, rotation=25, ha="right", fontsize=8)
-        ax.set_title(spec.labels.get(m, m) + (" ↑" if metric_higher_is_better(m, spec.lower_is_better, spec.higher_is_better) else " ↓"), fontsize=9)
+        ax.set_title(
+            spec.labels.get(m, m)
+            + (" ↑" if metric_higher_is_better(m, spec.lower_is_better, spec.higher_is_better) else " ↓"),
+            fontsize=9,
+        )
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")

@@ -1,4 +1,5 @@
 """One sweep run in its own process: fit -> reload -> evaluate, every outcome recorded in its folder."""
+
 from __future__ import annotations
 
 import json
@@ -40,13 +41,27 @@ def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, 
             set_status(run_dir, "running", resumed_from_step=resumed_from, pid=os.getpid())
         clips = synthetic_eval_clips(**job.get("eval_clips", {})) if rank == 0 else None
         # resume=True also for a run that never checkpointed: it starts fresh in its own (uq4r-written) folder
-        res = fit_and_evaluate(cfg, run_dir, clips, resume=True, budget_minutes=job.get("budget_minutes"),
-                               progress=progress, **job.get("eval_call", {}))
+        res = fit_and_evaluate(
+            cfg,
+            run_dir,
+            clips,
+            resume=True,
+            budget_minutes=job.get("budget_minutes"),
+            progress=progress,
+            **job.get("eval_call", {}),
+        )
         if rank != 0 or res.metrics is None:
             return {}
-        out = {"variant": job["variant"], "seed": job["seed"], "steps": res.steps, "max_steps": int(cfg.train.max_steps),
-               "train_seconds_this_session": round(res.train_seconds, 1), "eval_seconds": round(res.eval_seconds, 1),
-               "resumed_from_step": resumed_from, "metrics": {k: float(v) for k, v in res.metrics.items()}}
+        out = {
+            "variant": job["variant"],
+            "seed": job["seed"],
+            "steps": res.steps,
+            "max_steps": int(cfg.train.max_steps),
+            "train_seconds_this_session": round(res.train_seconds, 1),
+            "eval_seconds": round(res.eval_seconds, 1),
+            "resumed_from_step": resumed_from,
+            "metrics": {k: float(v) for k, v in res.metrics.items()},
+        }
         atomic_write(run_dir / "metrics.json", json.dumps(out, indent=2))
         set_status(run_dir, "done", steps=res.steps)
         return out["metrics"]
