@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard, cast
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -72,13 +72,20 @@ def _load_file(path: Path, _seen: tuple[Path, ...] = ()) -> DictConfig:
         bases = [bases]
     merged = OmegaConf.create()
     for b in bases:
-        merged = OmegaConf.merge(merged, _load_file(resolve_config_path(b, path.parent), (*_seen, path)))
+        merged = _merge(merged, _load_file(resolve_config_path(b, path.parent), (*_seen, path)))
     return _merge_replacing_lists(merged, cfg)
+
+
+def _merge(*configs: DictConfig) -> DictConfig:
+    """``OmegaConf.merge`` of mappings, typed as the mapping it returns."""
+    out = OmegaConf.merge(*configs)
+    assert isinstance(out, DictConfig)  # merging DictConfigs always yields a DictConfig
+    return out
 
 
 def _merge_replacing_lists(base: DictConfig, top: DictConfig) -> DictConfig:
     """Merge ``top`` over ``base``; a component node whose ``name`` changes is replaced whole."""
-    out = OmegaConf.merge(base, top)
+    out = _merge(base, top)
     _replace_renamed(out, base, top)
     return out
 
@@ -96,7 +103,7 @@ def _replace_renamed(out: Any, base: Any, top: Any) -> None:
                 _replace_renamed(out[k], bv, tv)
 
 
-def _is_component(node: Any) -> bool:
+def _is_component(node: Any) -> TypeGuard[DictConfig]:
     return isinstance(node, DictConfig) and "name" in node
 
 
@@ -116,7 +123,11 @@ def apply_overrides(cfg: DictConfig, overrides: Iterable[str] | Mapping[str, Any
     for key, value in items:
         key = _route_key(cfg, key)
         _check_key(cfg, key)
-        if isinstance(value, (Mapping, list, tuple)):
+        if isinstance(value, DictConfig):
+            value = OmegaConf.create(value)
+        elif isinstance(value, Mapping):
+            value = OmegaConf.create(dict(value))
+        elif isinstance(value, (list, tuple)):
             value = OmegaConf.create(value)
         parent_key, _, leaf = key.rpartition(".")
         parent = OmegaConf.select(cfg, parent_key) if parent_key else cfg
@@ -156,7 +167,7 @@ def _check_key(cfg: DictConfig, key: str) -> None:
             if _is_component(node) or _is_open_map(node) or i == 0:
                 if i == 0 and part not in _TOP_LEVEL:
                     raise KeyError(
-                        f"unknown config section '{part}' in override '{key}'; sections: {sorted(set(cfg.keys()) | _TOP_LEVEL)}"
+                        f"unknown config section '{part}' in override '{key}'; sections: {sorted({str(k) for k in cfg.keys()} | _TOP_LEVEL)}"
                     )
                 return
             import difflib
@@ -186,17 +197,19 @@ def load_config(
     """Load a shipped name, a YAML path or a mapping; compose ``_base_``; apply overrides; import plugins."""
     load_entry_point_plugins()
     if isinstance(name_or_path_or_cfg, (DictConfig, Mapping)):
-        cfg = OmegaConf.create(
+        created = OmegaConf.create(
             OmegaConf.to_container(name_or_path_or_cfg)
             if isinstance(name_or_path_or_cfg, DictConfig)
             else dict(name_or_path_or_cfg)
         )
+        assert isinstance(created, DictConfig)  # created from a mapping
+        cfg = created
         if "_base_" in cfg:
             bases = cfg.pop("_base_")
             bases = [bases] if isinstance(bases, str) else list(bases)
             merged = OmegaConf.create()
             for b in bases:
-                merged = OmegaConf.merge(merged, _load_file(resolve_config_path(b)))
+                merged = _merge(merged, _load_file(resolve_config_path(b)))
             cfg = _merge_replacing_lists(merged, cfg)
     else:
         cfg = _load_file(resolve_config_path(name_or_path_or_cfg))
@@ -214,6 +227,15 @@ def __getattr__(name: str) -> Any:
 
         return importlib.import_module("uq4r.factory").create_model
     raise AttributeError(f"module 'uq4r.config' has no attribute '{name}'")
+
+
+def to_dict(node: DictConfig | Mapping[str, Any]) -> dict[str, Any]:
+    """A mapping config node as a plain dict, interpolations resolved."""
+    if not isinstance(node, DictConfig):
+        return dict(node)
+    out = OmegaConf.to_container(node, resolve=True)
+    assert isinstance(out, dict)  # a DictConfig converts to a dict
+    return cast("dict[str, Any]", out)  # config keys are strings; the stub types them as any DictKeyType
 
 
 def to_yaml(cfg: DictConfig | Mapping[str, Any]) -> str:

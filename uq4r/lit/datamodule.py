@@ -14,9 +14,10 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from uq4r.config import to_dict
 from uq4r.data.collate import collate_samples
 from uq4r.data.mixture import MixtureDataset
 from uq4r.registry import DATASETS
@@ -30,8 +31,7 @@ def build_datasets(nodes: Mapping[str, Any]) -> dict[str, Dataset]:
     for key, node in nodes.items():
         if node is None:
             continue
-        node = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
-        out[key] = DATASETS.build(node)
+        out[key] = DATASETS.build(to_dict(node))
     if not out:
         raise ValueError("no training dataset configured (data.train.datasets is empty)")
     return out
@@ -123,7 +123,7 @@ class UQ4RDataModule(pl.LightningDataModule):
             weights = {k: v for k, v in weights.items() if k in datasets}  # members switched off with null
             self.train_set = StepMixture(datasets, weights, steps * int(d.batch_size), self.seed)
         if self.val_set is None and d.get("val"):
-            self.val_set = DATASETS.build(OmegaConf.to_container(d.val, resolve=True))
+            self.val_set = DATASETS.build(to_dict(d.val))
 
     def train_dataloader(self) -> DataLoader:
         """Step-indexed loader starting where the (restored) trainer left off."""

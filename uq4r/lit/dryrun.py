@@ -12,8 +12,9 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from uq4r.config import to_dict
 from uq4r.errors import UserError
 
 __all__ = ["part_counts", "dry_run"]
@@ -55,7 +56,7 @@ def _build_members(cfg: DictConfig) -> dict[str, Any]:
         if node is None:
             continue
         try:
-            built[key] = DATASETS.build(OmegaConf.to_container(node, resolve=True))
+            built[key] = DATASETS.build(to_dict(node))
         except Exception as err:  # a reader's own error type names the problem; keep them all
             problems.append(f"data.train.datasets.{key} ({node.get('name')}): {type(err).__name__}: {err}")
     if problems:
@@ -142,7 +143,7 @@ def dry_run(cfg: DictConfig) -> str:
     if cfg.data.get("val"):
         from uq4r.registry import DATASETS
 
-        val = DATASETS.build(OmegaConf.to_container(cfg.data.val, resolve=True))
+        val = DATASETS.build(to_dict(cfg.data.val))
         lines.append(f"  val: {cfg.data.val.get('name')} ({len(val):,} clips)")
     lines.append(f"steps {t.max_steps:,}, warm-up {t.warmup_steps:,}, grad clip {t.grad_clip}; dry run OK")
     return "\n".join(lines)

@@ -17,6 +17,7 @@ import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from uq4r.config import to_dict
 from uq4r.factory import create_model
 from uq4r.lit.diagnostics import FlowCollapseMonitor, flow_stats, term_grad_norms
 
@@ -49,7 +50,7 @@ class UQ4RModule(pl.LightningModule):
         self.model = create_model(cfg)
         from uq4r.losses.base import TotalLoss
 
-        loss_cfg = OmegaConf.to_container(cfg.loss, resolve=True) if "loss" in cfg else {}
+        loss_cfg = to_dict(cfg.loss) if "loss" in cfg else {}
         self.loss = TotalLoss(**loss_cfg).prepare(self.model)  # heads must provide what the terms read
         self.uniform_queries = int(cfg.train.get("uniform_depth_queries", 0) or 0) if "train" in cfg else 0
         if self.uniform_queries < 0:

@@ -12,6 +12,8 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from uq4r.config import to_dict
+
 __all__ = [
     "Variant",
     "Run",
@@ -206,12 +208,12 @@ def load_spec(
         if k.split(".", 1)[0] not in _SPEC_KEYS:
             raise KeyError(f"unknown sweep spec key '{k}' in 'sweep.{o}'; spec keys: {sorted(_SPEC_KEYS)}")
         raw.merge_with_dotlist([o])
-    unknown = set(raw.keys()) - _SPEC_KEYS
+    unknown = {str(k) for k in raw.keys()} - _SPEC_KEYS
     if unknown:
         raise KeyError(f"unknown sweep spec keys {sorted(unknown)}; spec keys: {sorted(_SPEC_KEYS)}")
     if "base" not in raw:
         raise KeyError("sweep spec needs 'base' (a config name or path)")
-    container = OmegaConf.to_container(raw, resolve=True)
+    container = to_dict(raw)
     ev = dict(container.get("eval") or {})
     bad = set(ev) - _EVAL_CLIP_KEYS - _EVAL_CALL_KEYS
     if bad:
