@@ -360,3 +360,19 @@ def test_folder_clip_geometry_matches_condition(shared_dir):
     K = torch.as_tensor(cond["intrinsics"][0], dtype=torch.float64)
     assert float(clip["intrinsics"][0, 0, 0]) == pytest.approx(float(K[0, 0]) * 70 / 434, rel=1e-5)
     assert float(clip["intrinsics"][0, 0, 2]) == pytest.approx((float(K[0, 2]) + 0.5) * 70 / 434 - 0.5, rel=1e-5)
+
+
+def test_zero_motion_correspondence_is_the_source_pixel() -> None:
+    """The zero_motion row scores 'no 2D motion': the median pixel distance of each visible track from its frame-0 pixel."""
+    from uq4r.eval.diagnostics import gt_track_uv
+    from uq4r.geometry import normalized_to_pixel
+
+    clips = P.synthetic_eval_clips(num_clips=2, num_views=3, height=56, width=56, num_tracks=64)
+    got = P.evaluate(None, clips, predictor="zero_motion")["corr_px_median"]
+    per_clip = []
+    for c in clips:
+        uv = normalized_to_pixel(gt_track_uv(c["trajectories"], c["extrinsics"], c["intrinsics"], 56, 56), 56, 56)
+        vis = c["track_visible"].bool() & c["track_valid"].bool() & (torch.arange(3)[:, None] >= 1)
+        per_clip.append(float((uv - uv[:1]).norm(dim=-1)[vis].median()))
+    assert got == pytest.approx(sum(per_clip) / len(per_clip), rel=1e-6)
+    assert got > 0.5  # the clips move: a trained corr head has this to beat

@@ -29,7 +29,8 @@ where it is silent):
   are aligned separately); ``_t1`` numbers use targets t >= 1 only (the self-pair t = 0 has
   zero flow by definition) with the scale re-fitted on them. ``flow_epe_unaligned`` /
   ``point_epe_unaligned`` restore metres with the clip's recorded ``scale`` instead.
-- ``zero_motion`` predicts the GT frame-0 point for every t and zero flow. It is metric
+- ``zero_motion`` predicts the GT frame-0 point for every t, zero flow and, as its
+  correspondence, the source pixel in every view (no 2D motion). It is metric
   already, so it is scored *without* scale alignment (a zero flow has no median to align),
   and has no camera or depth numbers (those keys are omitted). ``constant_depth`` predicts
   one depth everywhere (median-aligned: the clip's median depth) and has depth keys only.

@@ -278,7 +278,10 @@ def evaluate_clip(
         gt = clip["trajectories"].double()
         pred = gt[:1].expand_as(gt)
         out = _track_metrics(pred, torch.zeros_like(gt), clip, aligned=False, who=who)
-        return {**out, **_diagnostics(torch.zeros_like(gt), None, clip, 1.0, who)}
+        # its correspondence is the source pixel in every view (no 2D motion): the score a corr
+        # head must beat to have learned any motion
+        uv0 = gt_track_uv(gt[:1], clip["extrinsics"][:1], clip["intrinsics"][:1], H, W).expand(T, -1, -1)
+        return {**out, **_diagnostics(torch.zeros_like(gt), uv0, clip, 1.0, who)}
     if predictor == "constant_depth":
         if "depth" not in clip:
             return {}
