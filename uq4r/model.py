@@ -17,7 +17,7 @@ import inspect
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -28,6 +28,11 @@ from uq4r.contracts import QUERY_FIELDS, RAW_KEY_ALIASES, canonical_raw_key
 from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
 from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIONS, PYRAMIDS, REFINERS, _to_plain
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
+    from uq4r.weights import WeightsReport
 
 __all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS"]
 
@@ -166,6 +171,10 @@ class UniQuery4R(nn.Module):
     for configs and checkpoints that predate ``position``.
     """
 
+    # set outside __init__: by create_model (the full config) and apply_published_weights (its reports)
+    config: DictConfig
+    published_weights: list[WeightsReport]
+
     def __init__(
         self,
         backbone: Mapping[str, Any],
@@ -211,7 +220,7 @@ class UniQuery4R(nn.Module):
             )
         self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=dim))
         self._decoder_tiles = bool(getattr(self.decoder, "supports_tiling", False))
-        self.position = None
+        self.position: nn.Module | None = None
         if query_position or target_position:
             pos = position if position is not None else {"name": "fourier", "num_freqs": position_freqs}
             self.position = POSITIONS.build(_with_defaults(POSITIONS, pos, dim=dim))
@@ -236,21 +245,21 @@ class UniQuery4R(nn.Module):
         for dname, dcfg in (_to_plain(dict(dense_heads or {}))).items():
             if dcfg is not None:
                 self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=dim))
-        self.refiner = None
+        self.refiner: nn.Module | None = None
         if refiner:
-            self.refiner = REFINERS.build(
-                _with_defaults(REFINERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims))
-            )
-            if getattr(self.refiner, "corr_head", None) not in self.heads:
+            built = REFINERS.build(_with_defaults(REFINERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
+            corr_head = getattr(built, "corr_head", None)
+            if not isinstance(corr_head, str) or corr_head not in self.heads:
                 raise ValueError(
-                    f"model.refiner reads the correspondence of head '{getattr(self.refiner, 'corr_head', None)}', "
+                    f"model.refiner reads the correspondence of head '{corr_head}', "
                     f"which this model does not have (heads: {list(self.heads)})"
                 )
-            if self.head_inputs[self.refiner.corr_head] != "qc":
+            if self.head_inputs[corr_head] != "qc":
                 raise ValueError(
-                    f"model.refiner reads head '{self.refiner.corr_head}' from q_c alone, but its input is "
-                    f"'{self.head_inputs[self.refiner.corr_head]}'"
+                    f"model.refiner reads head '{corr_head}' from q_c alone, but its input is "
+                    f"'{self.head_inputs[corr_head]}'"
                 )
+            self.refiner = built
         self.matcher = None
         if matcher:
             self.matcher = MATCHERS.build(
@@ -280,6 +289,7 @@ class UniQuery4R(nn.Module):
         B, D, T, h, w = level.shape
         targets = level.permute(0, 2, 3, 4, 1).reshape(B, T, h * w, D)
         if self.target_position:
+            assert self.position is not None  # built when query_position or target_position is set
             targets = targets + self.position(token_centres(h, w, targets.device, targets.dtype))
         cameras = self.camera_head(feats.camera) if self.camera_head is not None else []
         dense: dict[str, Tensor] = {}
@@ -389,10 +399,12 @@ class UniQuery4R(nn.Module):
 
     def _refine(self, enc: EncodedClip, q_c: Tensor, uv: Tensor, s: Tensor, t: Tensor) -> Tensor:
         """q_c (B, Q, D) -> q_c updated from local correlations around the corr head's estimate."""
-        head = self.refiner.corr_head
+        refiner = self.refiner
+        assert refiner is not None  # _refine is only called with a refiner
+        head = str(refiner.corr_head)  # a head name, checked in __init__
         out = self.heads[head](q_c)
         u_t = out if isinstance(out, Tensor) else out[head]
-        return self.refiner(q_c, enc.pyramid, uv, s, t, u_t)
+        return refiner(q_c, enc.pyramid, uv, s, t, u_t)
 
     @staticmethod
     def _sample_dense(enc: EncodedClip, uv: Tensor, s: Tensor) -> dict[str, Tensor]:
@@ -405,6 +417,7 @@ class UniQuery4R(nn.Module):
         """uv (B, Q, 2), s (B, Q) -> q_s (B, Q, D): pyramid samples of view s, fusion, position."""
         q_s = self.fusion([sample_views(level, uv, s) for level in enc.pyramid])
         if self.query_position:
+            assert self.position is not None  # built when query_position or target_position is set
             q_s = q_s + self.position(uv.to(q_s.dtype))
         return q_s
 

@@ -24,12 +24,15 @@ import sys
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from torch import Tensor, nn
 
 from uq4r.backbones.pretrained import read_state_dict
 from uq4r.state_dict import CheckpointError, check_state_dict
+
+if TYPE_CHECKING:
+    from uq4r.model import UniQuery4R
 
 __all__ = [
     "LAYOUTS",
@@ -158,7 +161,7 @@ def load_part_weights(module: nn.Module, part: str, path: str | os.PathLike, qui
     return report
 
 
-def apply_published_weights(model: nn.Module, weights: Mapping[str, str]) -> list[WeightsReport]:
+def apply_published_weights(model: UniQuery4R, weights: Mapping[str, str]) -> list[WeightsReport]:
     """Load every {part: path} of ``pop_weights`` into ``model.<part>``; kept as ``model.published_weights``."""
     reports: list[WeightsReport] = []
     if not _SKIP:

@@ -133,7 +133,8 @@ def select_reference_view(tokens: Tensor, strategy: str = "saddle_balanced") -> 
         lo, hi = m.min(dim=1, keepdim=True).values, m.max(dim=1, keepdim=True).values
         return (m - lo) / (hi - lo + 1e-8)
 
-    score = sum((minmax(m) - 0.5).abs() for m in (sim.sum(-1) / (T - 1), norm, unit.var(dim=-1)))
+    a, b, c = ((minmax(m) - 0.5).abs() for m in (sim.sum(-1) / (T - 1), norm, unit.var(dim=-1)))
+    score = a + b + c
     return score.argmin(dim=1)
 
 
@@ -159,6 +160,9 @@ class DA3ViT(Backbone):
     switches the feature off. ``rope_freq <= 0`` disables RoPE. See the module docstring
     for the block pattern and the output definition.
     """
+
+    mean: Tensor  # buffer
+    std: Tensor  # buffer
 
     def __init__(
         self,
@@ -298,7 +302,7 @@ class DA3ViT(Backbone):
         cos_g, sin_g = rope_2d_tables(global_pos, hd, self.rope_freq, dtype)
         return local, (cos_g.repeat(T, 1), sin_g.repeat(T, 1))
 
-    def _run_block(self, blk: DA3Block, x: Tensor, rope: RopeTables | None) -> Tensor:
+    def _run_block(self, blk: nn.Module, x: Tensor, rope: RopeTables | None) -> Tensor:
         return maybe_checkpoint(blk, x, rope, enabled=self.grad_checkpointing)
 
     # -- forward ------------------------------------------------------------------------

@@ -55,6 +55,9 @@ class ConvBlock(nn.Module):
 class HybridViT(Backbone):
     """Conv stem (strides 2/4/8) + alternating frame/global ViT on stride-8 tokens + top-down path to strides 4 and 2."""
 
+    mean: Tensor  # buffer
+    std: Tensor  # buffer
+
     def __init__(
         self,
         stem_dims: tuple[int, int, int] | list[int] = (32, 48, 64),
@@ -121,6 +124,7 @@ class HybridViT(Backbone):
             z = alternating_block(blk, z, i, B, T)
             if i == self.mid_layer:
                 mid = self.norm(z)
+        assert mid is not None  # mid_layer lies in [0, depth) (checked in __init__)
         z = self.norm(z)
         camera = z[:, 0].reshape(B, T, -1)
 

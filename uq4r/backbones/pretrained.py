@@ -70,6 +70,7 @@ def read_state_dict(path: str | os.PathLike, shapes_only: bool = False) -> State
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file not found: {path}")
     suffix = path.suffix.lower()
+    sd: object  # a torch file may hold anything; checked to be a {key: tensor} mapping below
     try:
         if suffix == ".safetensors":
             sd = _read_safetensors(path, shapes_only)

@@ -67,6 +67,9 @@ def alternating_block(blk: nn.Module, x: Tensor, i: int, B: int, T: int) -> Tens
 class TinyViT(Backbone):
     """Tiny alternating-attention ViT: block i attends within a view (even i) or over all views (odd i)."""
 
+    mean: Tensor  # buffer
+    std: Tensor  # buffer
+
     def __init__(
         self,
         embed_dim: int = 64,
@@ -124,4 +127,5 @@ class TinyViT(Backbone):
                 y = self.norm(x)
                 layers.append(y[:, 1:].reshape(B, T, h, w, -1))
                 camera = y[:, 0].reshape(B, T, -1)
+        assert camera is not None  # out_layers is non-empty (check_out_layers)
         return BackboneOutput(layers=layers, camera=camera)

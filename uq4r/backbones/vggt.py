@@ -149,6 +149,9 @@ class VGGTAggregator(Backbone):
     depth 24, otherwise the last step of each quarter of the depth).
     """
 
+    _mean: Tensor  # buffer
+    _std: Tensor  # buffer
+
     def __init__(
         self,
         img_size: int = 518,
@@ -256,9 +259,11 @@ class VGGTAggregator(Backbone):
         if self.rope is None:
             return None
         pos = grid_positions(h, w, self.patch_start_idx, device)
-        return self.rope.tables(pos, self.embed_dim // self.frame_blocks[0].attn.num_heads, dtype)
+        first = self.frame_blocks[0]
+        assert isinstance(first, Block)  # the aggregator's blocks are all Blocks
+        return self.rope.tables(pos, self.embed_dim // first.attn.num_heads, dtype)
 
-    def _run_block(self, blk: Block, x: Tensor, rope: RopeTables | None) -> Tensor:
+    def _run_block(self, blk: nn.Module, x: Tensor, rope: RopeTables | None) -> Tensor:
         return maybe_checkpoint(blk, x, rope, enabled=self.grad_checkpointing)
 
     def _aggregate(self, images: Tensor, keep: set[int] | None) -> dict[int, Tensor]:
@@ -274,7 +279,7 @@ class VGGTAggregator(Backbone):
         P, C = tokens.shape[1], tokens.shape[2]
         rope_f = self._rope_tables(h, w, tokens.device, tokens.dtype)
         # Global attention sees the S frames of a clip as one sequence with repeated positions.
-        rope_g = None if rope_f is None else tuple(t.repeat(S, 1) for t in rope_f)
+        rope_g = None if rope_f is None else (rope_f[0].repeat(S, 1), rope_f[1].repeat(S, 1))
         out: dict[int, Tensor] = {}
         f_idx = g_idx = 0
         for _ in range(self.depth // self.aa_block_size):

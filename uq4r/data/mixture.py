@@ -10,7 +10,7 @@ members are given as registered dataset configs, e.g.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Protocol, cast
 
 import torch
 from torch.utils.data import Dataset
@@ -18,6 +18,15 @@ from torch.utils.data import Dataset
 from uq4r.registry import DATASETS
 
 __all__ = ["PAPER_MIXTURE", "MixtureDataset"]
+
+
+class SizedDataset(Protocol):
+    """A map-style dataset: the mixture draws member indices, so each member has a length."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> Any: ...
+
 
 PAPER_MIXTURE: dict[str, float] = {
     "pointodyssey": 0.4,
@@ -63,7 +72,8 @@ class MixtureDataset(Dataset):
     ) -> None:
         if not datasets:
             raise ValueError("a mixture needs at least one dataset")
-        self.datasets = [d if isinstance(d, Dataset) else DATASETS.build(d) for d in datasets]
+        members = [d if isinstance(d, Dataset) else DATASETS.build(d) for d in datasets]
+        self.datasets = cast("list[SizedDataset]", members)  # torch's Dataset declares no __len__; map-style ones do
         w = torch.tensor([1.0] * len(self.datasets) if weights is None else [float(x) for x in weights])
         if w.numel() != len(self.datasets):
             raise ValueError(f"got {w.numel()} weights for {len(self.datasets)} datasets")

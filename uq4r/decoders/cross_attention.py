@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import cast
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -85,6 +88,10 @@ class CrossAttentionDecoder(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.readout = nn.Linear(dim, dim)
 
+    def _blocks(self) -> Iterable[CrossAttentionBlock]:
+        """``self.blocks`` typed as what it holds (ModuleList types its items as Module)."""
+        return cast("Iterable[CrossAttentionBlock]", self.blocks)
+
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, Tensor, Tensor]:
         """(q_s (B, 5, D), t (B, 5), target tokens (B, 3, 6, D))."""
         return (
@@ -110,7 +117,7 @@ class CrossAttentionDecoder(nn.Module):
         x = q_s.new_zeros(G, qmax, D)
         x[inverse, rank] = q_s.reshape(B * Q, D)
         m = targets.reshape(B * T, N, D)[groups]
-        kvs = [blk.keys_values(m) for blk in self.blocks]
+        kvs = [blk.keys_values(m) for blk in self._blocks()]
         if tile_size is None or G * qmax <= int(tile_size):
             out = self._stack(x, kvs)
         else:
@@ -130,6 +137,6 @@ class CrossAttentionDecoder(nn.Module):
         return out[inverse, rank].reshape(B, Q, D)
 
     def _stack(self, x: Tensor, kvs: list[tuple[Tensor, Tensor]]) -> Tensor:
-        for blk, (k, v) in zip(self.blocks, kvs):
+        for blk, (k, v) in zip(self._blocks(), kvs):
             x = blk.attend(x, k, v)
         return self.readout(self.norm(x))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import Tensor, nn
 
@@ -57,7 +59,8 @@ class GatedFusion(nn.Module):
         h = feats[0]
         for k in range(1, len(feats)):
             h_t = self.w_h[k - 1](h)
-            g = torch.sigmoid(_linear_of_concat(self.w_g[k - 1], h_t, feats[k]))
+            w_g = cast(nn.Linear, self.w_g[k - 1])  # w_g holds only Linears
+            g = torch.sigmoid(_linear_of_concat(w_g, h_t, feats[k]))
             z = torch.lerp(feats[k], h_t, g)  # g * h_t + (1 - g) * f_k in one pass
             h = self.ffns[k - 1](self.norms[k - 1](z))
         return self.out(h)

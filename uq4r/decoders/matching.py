@@ -58,8 +58,10 @@ class GlobalMatch(nn.Module):
         self.mlp = nn.Sequential(
             nn.LayerNorm(2 * match_dim + 2), nn.Linear(2 * match_dim + 2, hidden), nn.GELU(), nn.Linear(hidden, dim)
         )
-        nn.init.normal_(self.mlp[-1].weight, std=1e-3)  # starts as the paper's decoder (q_c almost unchanged)
-        nn.init.zeros_(self.mlp[-1].bias)
+        last = self.mlp[-1]
+        assert isinstance(last, nn.Linear)  # the Sequential ends in a Linear
+        nn.init.normal_(last.weight, std=1e-3)  # starts as the paper's decoder (q_c almost unchanged)
+        nn.init.zeros_(last.bias)
 
     def example_inputs(self, batch_size: int = 1) -> tuple:
         """(q_c (B, 5, D), pyramid 4 x (B, C, 2, 6, 6), uv (B, 5, 2), s, t) for a 2-view clip."""

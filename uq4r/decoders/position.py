@@ -30,6 +30,8 @@ def token_centres(h: int, w: int, device=None, dtype=torch.float32) -> Tensor:
 class FourierPosition(nn.Module):
     """uv (..., 2) in [-1, 1] -> learned projection of sin/cos Fourier features (..., dim)."""
 
+    freqs: Tensor  # buffer (F,)
+
     def __init__(self, dim: int, num_freqs: int = 8) -> None:
         super().__init__()
         self.register_buffer("freqs", (2.0 ** torch.arange(num_freqs)) * math.pi, persistent=False)

@@ -27,6 +27,8 @@ __all__ = ["LocalCorrelationRefiner"]
 class LocalCorrelationRefiner(nn.Module):
     """q_c (B, Q, D) + pyramid + (uv, s, t, u_t) -> refined q_c (B, Q, D)."""
 
+    offsets: Tensor  # buffer (K, 2): pixel offsets of the correlation window
+
     def __init__(
         self,
         dim: int,
@@ -59,8 +61,10 @@ class LocalCorrelationRefiner(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         # near-zero (not zero: every weight must get a gradient from step 0) so training starts from the paper's decoder
-        nn.init.normal_(self.mlp[-1].weight, std=1e-3)
-        nn.init.zeros_(self.mlp[-1].bias)
+        last = self.mlp[-1]
+        assert isinstance(last, nn.Linear)  # the Sequential ends in a Linear
+        nn.init.normal_(last.weight, std=1e-3)
+        nn.init.zeros_(last.bias)
 
     def example_inputs(self, batch_size: int = 1) -> tuple:
         """(q_c (B, 5, D), pyramid 4 x (B, C, 2, 6, 6), uv, s, t, u_t) for a 2-view clip."""

@@ -59,8 +59,10 @@ class DepthFromDense(QueryHead):
         self.dim = dim
         self.key = key
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 2))
-        nn.init.normal_(self.mlp[-1].weight, std=1e-3)
-        nn.init.zeros_(self.mlp[-1].bias)
+        last = self.mlp[-1]
+        assert isinstance(last, nn.Linear)  # the Sequential ends in a Linear
+        nn.init.normal_(last.weight, std=1e-3)
+        nn.init.zeros_(last.bias)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, dict[str, Tensor]]:
         """(q_s (batch_size, 5, dim), {key: sampled log-depth (batch_size, 5)})."""

@@ -127,6 +127,7 @@ class UQ4RDataModule(pl.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         """Step-indexed loader starting where the (restored) trainer left off."""
+        assert self.train_set is not None, "setup('fit') builds the training set"
         start: int | Callable[[], int] = 0
         rank, world = 0, 1
         if self.trainer is not None:

@@ -99,7 +99,7 @@ def dry_run(cfg: DictConfig) -> str:
     total = sum(n for n, _ in counts.values())
     lines.append(f"  {'total':<12} {total:>15,} / {sum(t for _, t in counts.values()):,}")
     lines.append("loss terms (weight x outer; per-dataset overrides):")
-    for key, term in module.loss.terms.items():
+    for key, term in module.loss.term_items():
         ov = f"; {dict(term.overrides)}" if getattr(term, "overrides", None) else ""
         lines.append(f"  {key:<18} {term.weight:g} x {module.loss.outer.get(key, 1.0):g}{ov}")
     opt = module.configure_optimizers()["optimizer"]

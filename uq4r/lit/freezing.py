@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback
 from omegaconf import DictConfig
+
+if TYPE_CHECKING:
+    from uq4r.lit.module import UQ4RModule
 
 __all__ = ["FrozenBackboneEval", "apply_freezing", "is_primary_process"]
 
@@ -28,10 +31,10 @@ class FrozenBackboneEval(Callback):
     def on_train_batch_start(
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
     ) -> None:
-        pl_module.model.backbone.eval()
+        cast("UQ4RModule", pl_module).model.backbone.eval()  # the callback is only attached to a UQ4RModule
 
 
-def apply_freezing(cfg: DictConfig, module: pl.LightningModule) -> None:
+def apply_freezing(cfg: DictConfig, module: UQ4RModule) -> None:
     """``train.freeze_backbone`` / ``train.unfreeze_last_blocks``: frozen parameters leave the optimizer (requires_grad off)."""
     t = cfg.train
     if not t.get("freeze_backbone", False):

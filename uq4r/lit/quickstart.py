@@ -13,6 +13,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -44,10 +45,12 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
     module = UQ4RModule(cfg)
     dm = UQ4RDataModule(cfg, seed=int(cfg.seed) + 12345)
     dm.setup("fit")
+    train_set = dm.train_set
+    assert train_set is not None  # setup("fit") builds it
     opt = torch.optim.AdamW(module.parameters(), lr=1e-6)
     times = []
     for i in range(probe_steps + 1):
-        batch = collate([dm.train_set[i]])
+        batch = collate([train_set[i]])
         t0 = time.perf_counter()
         loss = module.compute_loss(batch)[0]
         loss.backward()
@@ -57,7 +60,7 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
             times.append(time.perf_counter() - t0)
     # data time counts too, it runs in the training loop's process
     t_data = time.perf_counter()
-    collate([dm.train_set[probe_steps + 1]])
+    collate([train_set[probe_steps + 1]])
     per_step = sorted(times)[len(times) // 2] + (time.perf_counter() - t_data)
     return max(10, int(share * budget_minutes * 60 / per_step)), per_step
 
@@ -112,7 +115,7 @@ def run_quickstart(
 
     pl.seed_everything(int(cfg.seed), verbose=False)  # the same seed as fit(): the trained run's initial weights
     untrained = UQ4RModule(cfg).model.eval()
-    ev = dict(depth_stride=2)  # dense depth at every other pixel keeps CPU evaluation short
+    ev: dict[str, Any] = {"depth_stride": 2}  # dense depth at every other pixel keeps CPU evaluation short
     results = {
         "untrained": evaluate(untrained, clips, **ev),
         "zero_motion": evaluate(untrained, clips, predictor="zero_motion"),
@@ -120,6 +123,7 @@ def run_quickstart(
     }
 
     run = fit_and_evaluate(cfg, out_dir, clips, budget_minutes=train_minutes, progress=progress, **ev)
+    assert run.metrics is not None  # clips were given, so the run was evaluated
     model, results["trained"] = run.model, run.metrics
     ordered = {k: results[k] for k in ("trained", "untrained", "zero_motion", "constant_depth")}
     (out_dir / "metrics.json").write_text(json.dumps(ordered, indent=2))

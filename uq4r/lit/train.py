@@ -29,8 +29,9 @@ import signal
 import sys
 import time
 from collections.abc import Iterator
+from datetime import timedelta
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import lightning.pytorch as pl
 import torch
@@ -47,6 +48,9 @@ from uq4r.errors import NonFiniteLossError, RunStopped, UserError, run_cli
 from uq4r.lit.freezing import FrozenBackboneEval, apply_freezing
 from uq4r.lit.freezing import is_primary_process as _is_primary_process
 from uq4r.lit.validate import check_budget_minutes, validate_train_config
+
+if TYPE_CHECKING:
+    from uq4r.lit.module import UQ4RModule
 
 __all__ = [
     "AtomicCheckpointIO",
@@ -204,8 +208,8 @@ class GracefulStop(Callback):
         try:
             yield
         finally:
-            for s, h in self._previous.items():
-                signal.signal(s, h)
+            for signum, h in self._previous.items():
+                signal.signal(signum, h)
             self._previous = {}
 
     def _handler(self, signum: int, frame: Any) -> None:
@@ -324,8 +328,8 @@ def build_trainer(
         default_root_dir=str(out_dir),
         max_steps=int(t.max_steps),
         max_epochs=-1,
-        max_time={"minutes": float(budget)} if budget else None,
-        precision=str(t.precision),
+        max_time=timedelta(minutes=float(budget)) if budget else None,
+        precision=str(t.precision),  # type: ignore[arg-type]  # a config string; Lightning checks it against its Literal set
         accelerator=str(t.accelerator),
         devices=t.devices,
         num_nodes=int(t.num_nodes),
@@ -402,7 +406,7 @@ def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix: node}
 
 
-def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: pl.LightningModule) -> int:
+def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: UQ4RModule) -> int:
     """UserError unless the checkpoint's model config and weight shapes match ``cfg`` / ``module`` -> its step."""
     from uq4r.checkpoint import checkpoint_config, model_state_dict, read_checkpoint
 
@@ -488,8 +492,9 @@ def fit(
             _start_folder(out_dir, overwrite, fresh=ckpt is None)
             (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         trainer = build_trainer(cfg, out_dir, budget_minutes, progress, resume_command)
-        stop = next(c for c in trainer.callbacks if isinstance(c, GracefulStop))
-        periodic = next(c for c in trainer.callbacks if isinstance(c, PeriodicCheckpoint))
+        # Trainer.callbacks is assigned by Lightning's callback connector; the class does not declare it
+        stop = next(c for c in trainer.callbacks if isinstance(c, GracefulStop))  # type: ignore[attr-defined]
+        periodic = next(c for c in trainer.callbacks if isinstance(c, PeriodicCheckpoint))  # type: ignore[attr-defined]
         with stop.installed():
             try:
                 trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if ckpt is not None else None)

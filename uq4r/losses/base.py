@@ -30,7 +30,7 @@ import copy
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -267,9 +267,13 @@ class TotalLoss(nn.Module):
         check_composition(model, self)
         return self
 
+    def term_items(self) -> list[tuple[str, LossTerm]]:
+        """(key, term) pairs typed as LossTerm (``__init__`` checks each; ModuleDict types its values as Module)."""
+        return [(k, cast(LossTerm, t)) for k, t in self.terms.items()]
+
     def query_sets(self) -> set[str]:
         """Names of the query sets the terms read besides ``sampled``."""
-        return {t.queries for t in self.terms.values() if t.queries != "sampled"}
+        return {t.queries for _, t in self.term_items() if t.queries != "sampled"}
 
     def forward(
         self,
@@ -287,7 +291,7 @@ class TotalLoss(nn.Module):
         total = torch.zeros((), device=device)
         logs: dict[str, Tensor] = {}
         self.last_weighted: dict[str, Tensor] = {}
-        for key, term in self.terms.items():
+        for key, term in self.term_items():
             if term.queries == "sampled":
                 value = term(out, enc, batch)
             else:
