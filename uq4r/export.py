@@ -27,7 +27,7 @@ __all__ = [
 
 # key -> (shape spec, dtype kind, meaning). Shape letters: T frames, H x W image, Q tracks,
 # Hf x Wf flow grid. Kept here so the writer, the reader check, the docs and the tests agree.
-NPZ_KEYS: dict[str, tuple[tuple[str, ...], str, str]] = {
+NPZ_KEYS: dict[str, tuple[tuple[str | int, ...], str, str]] = {
     "images": (("T", "H", "W", 3), "u", "input frames after resizing, RGB uint8"),
     "frame_indices": (("T",), "i", "index of each frame in the input video / sorted folder"),
     "image_size": ((2,), "i", "(H, W) of the resized frames every other key refers to"),
@@ -223,7 +223,8 @@ def save_predictions(path: str | os.PathLike, pred: Mapping[str, Any]) -> Path:
     """Check then write a predictions mapping (documented keys only) to an uncompressed .npz file."""
     check_predictions(pred)
     path = Path(path)
-    np.savez(path, **{k: np.asarray(v) for k, v in pred.items()})
+    # numpy's stub lets **kwds match savez's keyword allow_pickle: bool; keys here are documented array names
+    np.savez(path, **{k: np.asarray(v) for k, v in pred.items()})  # type: ignore[arg-type]
     return path
 
 

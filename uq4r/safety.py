@@ -139,7 +139,7 @@ def _remove(path: Path) -> None:
 def clean_stale(out: str | os.PathLike) -> list[Path]:
     """Remove ``.NAME.partial-PID`` / ``.NAME.old-PID`` beside ``out`` whose process is gone -> removed paths."""
     out = Path(out)
-    removed = []
+    removed: list[Path] = []
     if not out.parent.is_dir():
         return removed
     for p in out.parent.iterdir():
@@ -153,7 +153,7 @@ def clean_stale(out: str | os.PathLike) -> list[Path]:
 def clean_stale_tmp_files(folder: str | os.PathLike) -> list[Path]:
     """Remove ``.FILE.PID.*.tmp`` of dead processes (and PID-less ones of older versions) in ``folder``."""
     folder = Path(folder)
-    removed = []
+    removed: list[Path] = []
     if not folder.is_dir():
         return removed
     for p in folder.iterdir():
@@ -265,7 +265,7 @@ def _first_change(before: dict[str, tuple[int, int]], now: dict[str, tuple[int, 
 
 def rename_noreplace(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     """Rename ``src`` to ``dst``; FileExistsError if ``dst`` exists (atomic on Linux via renameat2)."""
-    src, dst = os.fsencode(src), os.fsencode(dst)
+    src_b, dst_b = os.fsencode(src), os.fsencode(dst)
     if sys.platform.startswith("linux"):
         import ctypes
 
@@ -273,16 +273,16 @@ def rename_noreplace(src: str | os.PathLike, dst: str | os.PathLike) -> None:
         fn = getattr(libc, "renameat2", None)
         if fn is not None:
             AT_FDCWD, RENAME_NOREPLACE = -100, 1
-            if fn(AT_FDCWD, src, AT_FDCWD, dst, RENAME_NOREPLACE) == 0:
+            if fn(AT_FDCWD, src_b, AT_FDCWD, dst_b, RENAME_NOREPLACE) == 0:
                 return
             e = ctypes.get_errno()
             if e == errno.EEXIST:
-                raise FileExistsError(e, os.strerror(e), os.fsdecode(dst))
+                raise FileExistsError(e, os.strerror(e), os.fsdecode(dst_b))
             if e not in (errno.ENOSYS, errno.EINVAL):  # EINVAL: the file system lacks the flag
-                raise OSError(e, os.strerror(e), os.fsdecode(src))
-    if os.path.lexists(dst):
-        raise FileExistsError(errno.EEXIST, "exists", os.fsdecode(dst))
-    os.rename(src, dst)  # POSIX: never replaces a non-empty folder
+                raise OSError(e, os.strerror(e), os.fsdecode(src_b))
+    if os.path.lexists(dst_b):
+        raise FileExistsError(errno.EEXIST, "exists", os.fsdecode(dst_b))
+    os.rename(src_b, dst_b)  # POSIX: never replaces a non-empty folder
 
 
 def publish(tmp: str | os.PathLike, out: str | os.PathLike, before: dict[str, tuple[int, int]] | None) -> None:

@@ -17,6 +17,13 @@ from torch import Tensor
 __all__ = ["ClipAugment"]
 
 
+def _range(v: Sequence[float], name: str) -> tuple[float, float]:
+    """A (low, high) pair from a config sequence."""
+    if len(v) != 2:
+        raise ValueError(f"{name} must be (low, high), got {tuple(v)}")
+    return v[0], v[1]
+
+
 class ClipAugment:
     """Callable ``(images (T,3,H,W) in [0,1], seed) -> augmented images (T,3,H,W)``."""
 
@@ -33,8 +40,8 @@ class ClipAugment:
         jpeg_quality: Sequence[float] = (40.0, 95.0),
     ) -> None:
         self.jitter = KA.ColorJitter(brightness, contrast, saturation, hue, p=jitter_p, same_on_batch=True)
-        self.blur = KA.RandomGaussianBlur((5, 5), tuple(blur_sigma), p=blur_p) if blur_p > 0 else None
-        self.jpeg = KA.RandomJPEG(jpeg_quality=tuple(jpeg_quality), p=jpeg_p) if jpeg_p > 0 else None
+        self.blur = KA.RandomGaussianBlur((5, 5), _range(blur_sigma, "blur_sigma"), p=blur_p) if blur_p > 0 else None
+        self.jpeg = KA.RandomJPEG(jpeg_quality=_range(jpeg_quality, "jpeg_quality"), p=jpeg_p) if jpeg_p > 0 else None
 
     def __call__(self, images: Tensor, seed: int | None = None) -> Tensor:
         """Augment one clip (T,3,H,W) in [0,1]; same seed -> same output."""

@@ -76,15 +76,30 @@ def write_png(path: Path, img: Tensor) -> None:
         raise OSError(f"cannot write {path}")
 
 
-def _tracks_np(clip: RawClip) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _tracks_3d(clip: RawClip) -> Tensor:
     if clip.tracks_3d is None:
         raise ValueError(f"{clip.name}: exporting this format needs tracks")
+    return clip.tracks_3d
+
+
+def _tracks_np(clip: RawClip) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    t3 = _tracks_3d(clip)
+    if clip.tracks_2d is None:
+        raise ValueError(f"{clip.name}: exporting this format needs 2-D tracks")
+    # RawClip.__post_init__ fills track_visible / track_valid whenever tracks_3d is set
+    assert clip.track_visible is not None and clip.track_valid is not None
     return (
-        clip.tracks_3d.numpy().astype(np.float32),
+        t3.numpy().astype(np.float32),
         clip.tracks_2d.numpy().astype(np.float32),
         clip.track_visible.numpy(),
         clip.track_valid.numpy(),
     )
+
+
+def _depth(clip: RawClip) -> Tensor:
+    if clip.depth is None:
+        raise ValueError(f"{clip.name}: exporting this format needs depth")
+    return clip.depth
 
 
 def export_pointodyssey(clip: RawClip, root: str | Path) -> Path:
@@ -93,7 +108,7 @@ def export_pointodyssey(clip: RawClip, root: str | Path) -> Path:
     t3, t2, vis, val = _tracks_np(clip)
     for i in range(clip.num_frames):
         write_png(seq / "rgbs" / f"rgb_{i:05d}.png", clip.images[i])
-        d16 = np.clip(clip.depth[i].numpy() / 1000.0 * 65535.0 + 0.5, 0, 65535).astype(np.uint16)
+        d16 = np.clip(_depth(clip)[i].numpy() / 1000.0 * 65535.0 + 0.5, 0, 65535).astype(np.uint16)
         (seq / "depths").mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(seq / "depths" / f"depth_{i:05d}.png"), d16)
     np.savez(
@@ -111,7 +126,7 @@ def export_pointodyssey(clip: RawClip, root: str | Path) -> Path:
 def export_tapvid3d(clip: RawClip, root: str | Path, with_depth: bool = True, jpeg_quality: int = 100) -> Path:
     """TAPVid-3D npz (WorldTrack variant with depth_map and extrinsics_w2c): <root>/<name>.npz."""
     t3, t2, vis, val = _tracks_np(clip)
-    cam = transform_points(clip.extrinsics, clip.tracks_3d).numpy()  # (T,N,3) each frame's camera
+    cam = transform_points(clip.extrinsics, _tracks_3d(clip)).numpy()  # (T,N,3) each frame's camera
     jpgs = np.empty(clip.num_frames, dtype=object)
     for i in range(clip.num_frames):
         ok, buf = cv2.imencode(".jpg", _u8(clip.images[i]), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
@@ -119,7 +134,7 @@ def export_tapvid3d(clip: RawClip, root: str | Path, with_depth: bool = True, jp
     first = np.argmax(vis, axis=0)  # query at the first visible frame
     n = np.arange(t2.shape[1])
     K = clip.intrinsics[0]
-    extra = {"depth_map": clip.depth.numpy().astype(np.float32)} if with_depth else {}
+    extra = {"depth_map": _depth(clip).numpy().astype(np.float32)} if with_depth else {}
     path = Path(root) / f"{clip.name}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(
@@ -130,7 +145,7 @@ def export_tapvid3d(clip: RawClip, root: str | Path, with_depth: bool = True, jp
         queries_xyt=np.stack([t2[first, n, 0], t2[first, n, 1], first.astype(np.float32)], -1).astype(np.float32),
         fx_fy_cx_cy=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=np.float32),
         extrinsics_w2c=clip.extrinsics.numpy().astype(np.float32),
-        **extra,
+        **extra,  # type: ignore[arg-type]  # numpy's stub lets **kwds match savez's allow_pickle: bool
     )
     return path
 
@@ -150,11 +165,12 @@ def export_kubric(clip: RawClip, root: str | Path) -> Path:
         "coords": np.transpose(t2, (1, 0, 2)),
         "visibility": np.transpose(vis & val),
         "tracks_3d": t3,
-        "depths": clip.depth.numpy().astype(np.float32),
+        "depths": _depth(clip).numpy().astype(np.float32),
         "intrinsics": clip.intrinsics.numpy(),
         "extrinsics": clip.extrinsics.numpy(),
     }
-    np.save(seq / f"{clip.name}.npy", ann, allow_pickle=True)
+    # a dict is saved as a pickled 0-d object array (CoTracker's format); numpy's stub only lists ArrayLike
+    np.save(seq / f"{clip.name}.npy", ann, allow_pickle=True)  # type: ignore[arg-type]
     return seq
 
 
@@ -180,7 +196,7 @@ def export_dynamic_replica(clip: RawClip, root: str | Path, split: str = "train"
         dep_rel = f"{clip.name}/depths/{clip.name}_left-{i:06d}.geometric.png"
         tr_rel = f"{clip.name}/trajectories/{i:06d}.pth"
         write_png(root / img_rel, clip.images[i])
-        _write_float16_png(root / dep_rel, clip.depth[i].numpy())
+        _write_float16_png(root / dep_rel, _depth(clip)[i].numpy())
         (root / tr_rel).parent.mkdir(parents=True, exist_ok=True)
         ok = vis[i] & val[i]
         torch.save(
@@ -234,7 +250,7 @@ def export_sintel(clip: RawClip, root: str | Path, pass_name: str = "final") -> 
         (tr / "depth" / clip.name).mkdir(parents=True, exist_ok=True)
         with open(tr / "depth" / clip.name / f"{stem}.dpt", "wb") as f:
             f.write(struct.pack("<fii", SINTEL_TAG, W, H))
-            f.write(clip.depth[i].numpy().astype("<f4").tobytes())
+            f.write(_depth(clip)[i].numpy().astype("<f4").tobytes())
         (tr / "camdata_left" / clip.name).mkdir(parents=True, exist_ok=True)
         with open(tr / "camdata_left" / clip.name / f"{stem}.cam", "wb") as f:
             f.write(struct.pack("<f", SINTEL_TAG))
@@ -251,7 +267,7 @@ def export_folder(clip: RawClip, root: str | Path) -> Path:
     np.savez(
         seq / "condition.npz",
         poses=invert_extrinsics(clip.extrinsics).numpy(),
-        depths=clip.depth.numpy(),
+        depths=_depth(clip).numpy(),
         intrinsics=clip.intrinsics.numpy(),
     )
     return seq

@@ -34,8 +34,8 @@ def default_intrinsics(height: int, width: int, fov_h_deg: float = 60.0) -> Tens
     return torch.tensor([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
-def _as_4x4(E: np.ndarray, name: str, path: Path) -> Tensor:
-    E = torch.as_tensor(np.asarray(E, dtype=np.float32))
+def _as_4x4(array: np.ndarray, name: str, path: Path) -> Tensor:
+    E = torch.as_tensor(np.asarray(array, dtype=np.float32))
     if E.ndim != 3 or E.shape[-2:] not in ((4, 4), (3, 4)):
         raise ValueError(f"{path}: '{name}' must be (T,4,4) or (T,3,4), got {tuple(E.shape)}")
     if E.shape[-2] == 3:

@@ -98,6 +98,8 @@ class KubricDataset(ClipDataset):
             t3 = torch.from_numpy(np.asarray(a["tracks_3d"], dtype=np.float32)[f])
             valid = torch.isfinite(t3).all(-1)
         else:
+            if depth is None:  # 3-D tracks come from unprojecting the 2-D ones through the depth maps
+                raise ValueError(f"{seq}: the annotation has neither 'tracks_3d' nor 'depths'")
             L, N = t2.shape[:2]
             H, W = images.shape[-2:]
             px = t2.round().long()

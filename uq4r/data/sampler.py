@@ -107,7 +107,7 @@ class RawClip:
 
     def select(self, frames: Tensor) -> RawClip:
         """The clip restricted to views ``frames`` (L,) long, in that order."""
-        kw = {}
+        kw: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             kw[f.name] = v[frames] if isinstance(v, Tensor) else v
@@ -161,6 +161,7 @@ def resize_clip(
     if clip.depth is not None:
         # nearest keeps depth edges sharp (no mixed foreground/background values)
         depth = F.interpolate(clip.depth[:, None], size=(h, w), mode="nearest-exact")[:, 0]
+        assert clip.depth_valid is not None  # __post_init__ sets it whenever depth is set
         valid = F.interpolate(clip.depth_valid[:, None].float(), size=(h, w), mode="nearest-exact")[:, 0] > 0.5
     t2d = None
     if clip.tracks_2d is not None:
@@ -205,7 +206,8 @@ def clip_to_sample(
     ext = clip.extrinsics @ invert_extrinsics(E0)
     ext[0] = torch.eye(4)
     K = clip.intrinsics.float()
-    has_tracks = clip.tracks_3d is not None and clip.tracks_3d.shape[1] > 0
+    tracks = clip.tracks_3d
+    has_tracks = tracks is not None and tracks.shape[1] > 0
     pairs = sample_pairs(T, self_pair_fraction, generator)
     if not has_tracks and not clip.static_scene:
         pairs[:, 1] = pairs[:, 0]
@@ -215,9 +217,10 @@ def clip_to_sample(
     depth = clip.depth if clip.depth is not None else torch.zeros(T, H, W)
     dvalid = clip.depth_valid if clip.depth_valid is not None else torch.zeros(T, H, W, dtype=torch.bool)
 
-    if has_tracks:
-        X = transform_points(E0, clip.tracks_3d)  # (T,N,3) view-0 frame
+    if has_tracks and tracks is not None:
+        X = transform_points(E0, tracks)  # (T,N,3) view-0 frame
         vis, val = clip.track_visible, clip.track_valid
+        assert vis is not None and val is not None  # __post_init__ sets both whenever tracks_3d is set
         cand = (vis[s_p] & val[s_p] & val[t_p]).float()  # (P,N)
         moving = ((X[t_p] - X[s_p]).norm(dim=-1) > DYNAMIC_THRESHOLD_M).float() * cand
         n_mov, n_all = moving.sum(-1, keepdim=True), cand.sum(-1, keepdim=True)
