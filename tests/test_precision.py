@@ -1,0 +1,101 @@
+"""uq4r.precision: choosing bf16 / fp32, the bf16 region, and how far bf16 outputs stray from fp32."""
+from __future__ import annotations
+
+import argparse
+
+import pytest
+import torch
+
+from uq4r import precision as P
+from uq4r.config import create_model, load_config
+from uq4r.model import QUERY_FIELDS
+
+# Bounds on |bf16 - fp32| per output (tiny and paper-width models, docs/precision.md): measured medians
+# are 2e-4 .. 2e-3 and maxima 1e-3 .. 1e-2 (bf16 keeps 8 mantissa bits: 4e-3 relative per rounding,
+# a few roundings deep); the bounds leave ~5x room. The flow direction is a normalized vector, so
+# queries whose raw flow is near zero can turn by a lot: only its 99th percentile is bounded.
+MEDIAN_TOL = 5e-3
+MAX_TOL = 5e-2
+DIRECTION_KEYS = ("flow", "flow_dir")
+P99_TOL = 5e-2
+
+
+def test_resolve_precision_names_and_auto(monkeypatch):
+    assert P.resolve_precision("fp32", "cpu") == torch.float32
+    assert P.resolve_precision("BF16", "cpu") == torch.bfloat16
+    monkeypatch.setattr(P, "cpu_has_fast_bf16", lambda: True)
+    assert P.resolve_precision("auto", "cpu") == torch.bfloat16
+    monkeypatch.setattr(P, "cpu_has_fast_bf16", lambda: False)
+    assert P.resolve_precision("auto", "cpu") == torch.float32
+    with pytest.raises(ValueError, match="unknown precision 'fp8'.*auto, fp32, bf16"):
+        P.resolve_precision("fp8", "cpu")
+    assert P.precision_name(torch.bfloat16) == "bf16"
+    with pytest.raises(ValueError, match="no precision name"):
+        P.precision_name(torch.float16)
+
+
+def test_cpu_flags_read_from_cpuinfo(tmp_path):
+    P.cpu_has_fast_bf16.cache_clear()
+    f = tmp_path / "cpuinfo"
+    f.write_text("processor: 0\nflags\t\t: fpu sse avx512f amx_bf16 amx_tile\n")
+    assert P.cpu_has_fast_bf16(str(f)) is True
+    g = tmp_path / "cpuinfo_avx2"
+    g.write_text("processor: 0\nflags\t\t: fpu sse avx2\n")
+    assert P.cpu_has_fast_bf16(str(g)) is False
+    P.cpu_has_fast_bf16.cache_clear()
+
+
+def test_precision_argument():
+    p = P.add_precision_argument(argparse.ArgumentParser())
+    assert p.parse_args([]).precision == "auto"
+    assert p.parse_args(["--precision", "fp32"]).precision == "fp32"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--precision", "fp16"])
+
+
+def test_region_runs_matmuls_in_bf16_and_restores_modules():
+    model = create_model("uq4r_tiny").eval()
+    a = torch.randn(8, 8)
+    with P.inference_precision(torch.bfloat16, "cpu", model):
+        assert (a @ a).dtype == torch.bfloat16
+        with P.fp32_region("cpu"):
+            assert (a @ a).dtype == torch.float32  # alignment / metrics inside a region
+        assert "forward" in model.camera_head.__dict__
+    assert "forward" not in model.camera_head.__dict__ and "forward" not in model.fusion.__dict__
+    with P.inference_precision(torch.float32, "cpu", model):
+        assert (a @ a).dtype == torch.float32
+    with pytest.raises(ValueError, match="float32 and bfloat16"):
+        with P.inference_precision(torch.float16, "cpu"):
+            pass
+
+
+def _outputs(model, precision: torch.dtype):
+    torch.manual_seed(1)
+    T, S, Q = 3, 56, 512
+    x = torch.rand(1, T, 3, S, S)
+    uv = torch.rand(1, Q, 2) * 2 - 1
+    s, t = torch.randint(0, T, (1, Q)), torch.randint(0, T, (1, Q))
+    with torch.inference_mode(), P.inference_precision(precision, "cpu", model):
+        enc = model.encode(x)
+        out = dict(model.query(enc, uv, s, t).items())
+    out["cameras"] = enc.cameras[-1]
+    out.update({f"dense_{k}": v for k, v in enc.dense.items()})
+    return out
+
+
+@pytest.mark.parametrize("overrides", [[], ["model.dim=256", "model.decoder.num_heads=8"]], ids=["tiny", "paper_width"])
+def test_bf16_outputs_close_to_fp32(overrides):
+    torch.manual_seed(0)
+    model = create_model(load_config("uq4r_tiny", overrides)).eval()
+    ref, low = _outputs(model, torch.float32), _outputs(model, torch.bfloat16)
+    assert set(ref) == set(low) and set(QUERY_FIELDS) <= set(ref)
+    for k, v in ref.items():
+        assert low[k].dtype == torch.float32, f"{k} left the bf16 region as {low[k].dtype}"
+        d = (low[k] - v).abs().flatten()
+        assert torch.isfinite(d).all(), k
+        assert d.median() <= MEDIAN_TOL, (k, float(d.median()))
+        if k in DIRECTION_KEYS:
+            assert torch.quantile(d, 0.99) <= P99_TOL, (k, float(torch.quantile(d, 0.99)))
+        else:
+            assert d.max() <= MAX_TOL, (k, float(d.max()))
+        assert not torch.equal(low[k], v) or k == "cameras", f"{k} identical: the bf16 path did not run"

@@ -1,0 +1,187 @@
+"""Inference precision: pick fp32 or bf16 for a device and run a model in it with the sensitive parts kept fp32.
+
+``resolve_precision("auto", device)`` is bf16 where the hardware has fast bf16 matmuls (a CPU
+reporting AMX or AVX-512 BF16, a CUDA GPU with bf16 support) and fp32 elsewhere: without those
+instructions bf16 on a CPU is emulated and slower than fp32.
+
+``inference_precision(dtype, device, model)`` applies bf16 by autocast: matmuls, linears,
+convolutions and attention run in bf16 while weights stay fp32 (autocast caches each weight's bf16
+copy within the region), so a checkpoint never needs converting. Measured on this Xeon
+(benchmarks/limit.py, docs/precision.md) autocast is as fast as casting the whole model once at the
+paper width and avoids bf16 accumulation in layer norms and residual sums.
+
+Kept fp32 (autocast switched off, inputs cast back to float32) inside the region: the camera head
+(quaternion / field-of-view encodings feed geometry), every query head (confidences are
+``1 + exp(logit)``; points, flow, depth are geometry) and the dense heads. Alignment and metrics
+run outside the region; code that must call them inside one wraps them in ``fp32_region(device)``.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "PRECISIONS",
+    "cpu_has_fast_bf16",
+    "resolve_precision",
+    "precision_name",
+    "inference_precision",
+    "fp32_region",
+    "fp32_modules",
+    "sensitive_modules",
+    "add_precision_argument",
+]
+
+PRECISIONS = ("auto", "fp32", "bf16")
+_NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16"}
+# /proc/cpuinfo flags of the instructions that make bf16 matmuls faster than fp32 ones
+_FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_fast_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """True when the CPU reports AMX-BF16 or AVX-512 BF16 (Linux /proc/cpuinfo flags; False where unreadable)."""
+    try:
+        text = Path(cpuinfo).read_text(errors="replace")
+    except OSError:
+        # no /proc (macOS, Windows): torch's dispatch level names AVX-512 but not its BF16 subset, so
+        # only a capability string that spells out AMX counts; 'auto' stays fp32 otherwise
+        return "AMX" in torch.backends.cpu.get_cpu_capability().upper()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            return any(f in flags for f in _FAST_BF16_FLAGS)
+    return False
+
+
+def resolve_precision(choice: str, device: str | torch.device) -> torch.dtype:
+    """'auto' | 'fp32' | 'bf16' on ``device`` -> torch.float32 or torch.bfloat16 (ValueError for any other name)."""
+    name = str(choice).lower()
+    if name not in PRECISIONS:
+        raise ValueError(f"unknown precision '{choice}'; choose one of {', '.join(PRECISIONS)}")
+    if name == "fp32":
+        return torch.float32
+    dev = torch.device(device)
+    if name == "bf16":
+        if dev.type not in ("cpu", "cuda"):
+            raise ValueError(f"precision bf16 is supported on cpu and cuda devices, not '{dev.type}'")
+        return torch.bfloat16
+    if dev.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else torch.float32
+    if dev.type == "cpu":
+        return torch.bfloat16 if cpu_has_fast_bf16() else torch.float32
+    return torch.float32
+
+
+def precision_name(dtype: torch.dtype) -> str:
+    """torch.float32 / torch.bfloat16 -> 'fp32' / 'bf16' (ValueError for other dtypes)."""
+    if dtype not in _NAMES:
+        raise ValueError(f"no precision name for dtype {dtype}; supported: {list(_NAMES.values())}")
+    return _NAMES[dtype]
+
+
+def _cast(x: Any, dtype: torch.dtype) -> Any:
+    """Floating tensors (also inside lists / tuples / dicts) -> ``dtype``; everything else unchanged."""
+    if isinstance(x, Tensor):
+        return x.to(dtype) if x.is_floating_point() and x.dtype != dtype else x
+    if isinstance(x, (list, tuple)):
+        return type(x)(_cast(v, dtype) for v in x)
+    if isinstance(x, dict):
+        return {k: _cast(v, dtype) for k, v in x.items()}
+    return x
+
+
+def fp32_region(device: str | torch.device) -> contextlib.AbstractContextManager:
+    """A region where autocast is off on ``device``'s type: ops run in their inputs' dtype (float32 for fp32 inputs)."""
+    return torch.autocast(torch.device(device).type, enabled=False)
+
+
+def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
+    """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "fp32_out": [...]}.
+
+    "fp32" (autocast off, float32 inputs): camera head, query heads, dense heads, position
+    embedding. "fp32_out" (bf16 inside, float32 results): the pyramid and the source fusion, so
+    that the model's ``uv.to(q_s.dtype)`` / ``token_centres(..., targets.dtype)`` stay float32
+    (bf16 coordinates are off by up to 1/256, which the 2^7 pi Fourier frequency turns into
+    ~1.6 rad) and sampling reads float32 maps.
+    """
+    full: list[nn.Module] = []
+    if getattr(model, "camera_head", None) is not None:
+        full.append(model.camera_head)
+    for name in ("heads", "dense_heads"):
+        group = getattr(model, name, None)
+        if isinstance(group, nn.ModuleDict):
+            full.extend(group.values())
+    if isinstance(getattr(model, "position", None), nn.Module):
+        full.append(model.position)
+    out = [getattr(model, n) for n in ("pyramid", "fusion") if isinstance(getattr(model, n, None), nn.Module)]
+    return {"fp32": full, "fp32_out": out}
+
+
+@contextlib.contextmanager
+def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: bool = False) -> Iterator[None]:
+    """While open, each module's forward returns float32 tensors; restored on exit.
+
+    ``inside=False``: the forward itself runs with autocast off on float32 inputs.
+    ``inside=True``: the forward runs in bf16 (floating inputs cast to it, so that ops autocast
+    leaves alone, such as ``lerp``, see one dtype) and only its results are cast.
+    """
+    dev_type = torch.device(device).type
+    patched: list[tuple[nn.Module, Any]] = []
+    try:
+        for m in modules:
+            own = m.__dict__.get("forward")  # an instance-level forward (already patched) is kept and restored
+            inner = m.forward
+
+            def forward(*args: Any, __inner=inner, **kwargs: Any) -> Any:
+                if inside:
+                    return _cast(__inner(*_cast(args, torch.bfloat16), **_cast(kwargs, torch.bfloat16)), torch.float32)
+                with torch.autocast(dev_type, enabled=False):
+                    return _cast(__inner(*_cast(args, torch.float32), **_cast(kwargs, torch.float32)), torch.float32)
+
+            m.forward = forward
+            patched.append((m, own))
+        yield
+    finally:
+        for m, own in reversed(patched):
+            if own is None:
+                del m.forward
+            else:
+                m.forward = own
+
+
+@contextlib.contextmanager
+def inference_precision(dtype: torch.dtype, device: str | torch.device, model: nn.Module | None = None) -> Iterator[None]:
+    """Run the enclosed model calls in ``dtype`` on ``device``: bf16 by autocast, fp32 as is.
+
+    With ``model`` given, its ``sensitive_modules`` keep float32 inside the region (see there).
+    Without it only autocast applies (any model; nothing kept fp32 beyond autocast's own list).
+    """
+    if dtype == torch.float32:
+        yield
+        return
+    if dtype != torch.bfloat16:
+        raise ValueError(f"inference_precision supports float32 and bfloat16, got {dtype}")
+    dev_type = torch.device(device).type
+    if dev_type not in ("cpu", "cuda"):
+        raise ValueError(f"bf16 autocast is supported on cpu and cuda devices, not '{dev_type}'")
+    keep = sensitive_modules(model) if model is not None else {"fp32": [], "fp32_out": []}
+    with fp32_modules(keep["fp32"], device), fp32_modules(keep["fp32_out"], device, inside=True), \
+            torch.autocast(dev_type, dtype=torch.bfloat16):
+        yield
+
+
+def add_precision_argument(parser: argparse.ArgumentParser, default: str = "auto") -> argparse.ArgumentParser:
+    """Add ``--precision {auto,fp32,bf16}`` to a CLI parser -> the parser."""
+    parser.add_argument(
+        "--precision", choices=PRECISIONS, default=default,
+        help="inference precision: auto = bf16 where the CPU has AMX / AVX-512 BF16 or the GPU supports bf16, "
+             f"else fp32; sensitive parts (cameras, confidences, geometry) stay fp32 (default {default})",
+    )
+    return parser
