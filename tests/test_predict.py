@@ -104,7 +104,7 @@ def test_predictor_products_match_direct_queries(room):
     frames, _, _ = read_input_frames(room, max_side=42, frames=slice(0, 3))
     H, W = frames.shape[-2:]
     assert (H, W) == (28, 42)
-    p = Predictor("uq4r_tiny", device="cpu", track_grid=2, flow_stride=3)
+    p = Predictor("uq4r_tiny", device="cpu", track_grid=2, flow_stride=3, precision="fp32")  # exact: fp32
     pred = p.predict(frames)
     model = p.model
     with torch.no_grad():
@@ -146,9 +146,9 @@ def test_chunking_respects_memory_budget(room):
     sizes = []
     orig = small.model.query
 
-    def spy(enc, uv, s, t, chunk_size=None):
+    def spy(enc, uv, s, t, chunk_size=None, heads=None):
         sizes.append(uv.shape[1])
-        return orig(enc, uv, s, t, chunk_size=chunk_size)
+        return orig(enc, uv, s, t, chunk_size=chunk_size, heads=heads)
 
     small.model.query = spy
     small.predict(frames)
@@ -157,6 +157,7 @@ def test_chunking_respects_memory_budget(room):
     limit = small.chunk_size(tuple(frames.shape[-2:]), eb)
     assert max(sizes) <= limit < 2 * frames.shape[-2] * frames.shape[-1], (max(sizes), limit)
     assert len(sizes) > 3  # depth and flow really were split
+    assert 0 in sizes  # the one probe per head that learns which head gives which output
 
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
@@ -230,7 +231,7 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(tmp_path, capsys, room):
 
 
 def test_interrupted_write_leaves_no_complete_looking_output(tmp_path, room, monkeypatch, capsys):
-    import uq4r.predict as mod
+    import uq4r.predict.cli as mod  # the CLI's own reference: where a patch must go
 
     real = mod.write_outputs
 

@@ -106,10 +106,11 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
     """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "fp32_out": [...]}.
 
     "fp32" (autocast off, float32 inputs): camera head, query heads, dense heads, position
-    embedding. "fp32_out" (bf16 inside, float32 results): the pyramid and the source fusion, so
-    that the model's ``uv.to(q_s.dtype)`` / ``token_centres(..., targets.dtype)`` stay float32
-    (bf16 coordinates are off by up to 1/256, which the 2^7 pi Fourier frequency turns into
-    ~1.6 rad) and sampling reads float32 maps.
+    embedding. "fp32_out" (bf16 inside, float32 results): the pyramid, the source fusion, the
+    decoder and the refiner, so that the model's ``uv.to(q_s.dtype)`` /
+    ``token_centres(..., targets.dtype)`` stay float32 (bf16 coordinates are off by up to 1/256,
+    which the 2^7 pi Fourier frequency turns into ~1.6 rad), sampling reads float32 maps, and
+    each stage sees one dtype inside (the decoder's tiles write into a buffer of its input's dtype).
     """
     full: list[nn.Module] = []
     if getattr(model, "camera_head", None) is not None:
@@ -120,7 +121,7 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
             full.extend(group.values())
     if isinstance(getattr(model, "position", None), nn.Module):
         full.append(model.position)
-    out = [getattr(model, n) for n in ("pyramid", "fusion") if isinstance(getattr(model, n, None), nn.Module)]
+    out = [getattr(model, n) for n in ("pyramid", "fusion", "decoder", "refiner") if isinstance(getattr(model, n, None), nn.Module)]
     return {"fp32": full, "fp32_out": out}
 
 

@@ -1,0 +1,314 @@
+"""``Predictor``: encode a clip once, answer every product (cameras, depth, tracks, flow, motion masks) from it.
+
+Products (all in the frame of camera 0, OpenCV axes, model units; see docs/predict.md):
+
+- cameras: ``extrinsics_w2c`` (T, 4, 4) world-to-camera and ``intrinsics`` (T, 3, 3) OpenCV K;
+- dense depth per view: self-pair queries ``(s = t = v)`` on every pixel centre, decoded by
+  the heads that give depth only (a depth head on ``q_s`` skips the cross-attention decoder);
+- tracks: a grid (or given pixels) of the source frame queried against every frame
+  (``point`` -> 3D, ``corr`` -> 2D, visibility logit -> visibility);
+- scene flow and motion masks: queries on a grid of stride ``options.stride_for(H, W)`` on the
+  pairs (0,1), ..., (T-2,T-1) and the reverse (T-1,T-2) (``uq4r.eval.motion``), thresholded
+  at ``motion_threshold_m`` after multiplying by ``metres_per_unit``.
+
+Memory: queries are decoded in chunks whose size follows from ``memory_budget_mb``: the
+budget minus the kept encoding, divided by an upper estimate of the working bytes per
+query (``bytes_per_query``), capped by the model's ``chunk_size``. Chunk results move to the
+CPU at once, so device memory after encoding is bounded by the budget. The backbone's own
+peak during ``encode`` is not covered (use windows, ``uq4r.windows``, for long clips).
+
+Precision: ``options.precision`` (``uq4r.precision``); encode and query run inside
+``inference_precision``, everything else (cameras to matrices, thresholds) in float32.
+
+Options come from ``PredictOptions`` defaults, then the config's ``predict:`` section
+(if any), then keyword arguments / command-line flags.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from uq4r import geometry
+from uq4r.eval.motion import motion_mask_pairs, motion_masks_from_flow
+from uq4r.inputs import to_unit_range
+from uq4r.precision import inference_precision, precision_name, resolve_precision
+from uq4r.predict.loading import load_predict_model
+from uq4r.predict.options import PredictOptions
+
+__all__ = ["Predictor", "ProgressFn"]
+
+ProgressFn = Callable[[str, int, int], None]
+
+# the output fields each product needs: decoding only the heads that give them skips the rest
+_DEPTH_FIELDS = ("depth", "depth_conf")
+_TRACK_FIELDS = ("point", "corr", "corr_conf", "point_conf")
+_FLOW_FIELDS = ("flow",)
+
+
+class Predictor:
+    """Encode a clip once, answer cameras, depth, tracks, flow and motion masks from that encoding.
+
+    ``Predictor("uq4r_tiny")`` builds randomly initialized weights from a config (smoke runs);
+    ``Predictor("run/last.pt")`` / ``Predictor.from_checkpoint(path)`` loads a checkpoint;
+    ``Predictor(model)`` wraps an existing ``UniQuery4R``. Keyword options: ``PredictOptions``.
+    """
+
+    def __init__(self, config_or_checkpoint: Any = "uq4r_tiny", device: str | torch.device | None = None, **options: Any) -> None:
+        model = load_predict_model(config_or_checkpoint)
+        cfg = getattr(model, "config", None)
+        section = cfg.get("predict") if cfg is not None and hasattr(cfg, "get") else None
+        if section is not None and not isinstance(section, Mapping):
+            from omegaconf import OmegaConf
+
+            section = OmegaConf.to_container(section, resolve=True)
+        self.options = PredictOptions.merged(section, options)
+        self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        self.model = model.to(self.device).eval()
+        self.patch_size = int(getattr(model.backbone, "patch_size", 14))
+        self.dtype = resolve_precision(self.options.precision, self.device)
+        self._head_fields: dict[str, set[str]] | None = None
+
+    @property
+    def precision(self) -> str:
+        """'fp32' or 'bf16': the precision ``options.precision`` resolved to on this device."""
+        return precision_name(self.dtype)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, config: Any = None, device: str | torch.device | None = None, **options: Any) -> "Predictor":
+        """Rebuild the model from a checkpoint's config (or ``config`` when given) and load its weights strictly."""
+        return cls(load_predict_model(path, config), device=device, **options)
+
+    # -- memory -----------------------------------------------------------------------------
+    def bytes_per_query(self, image_size: tuple[int, int]) -> int:
+        """Upper estimate of the decoding working bytes of one query for frames of ``image_size`` (H, W)."""
+        m = self.model
+        D = int(m.dim)
+        blocks = list(getattr(m.decoder, "blocks", []))
+        heads = max([int(getattr(b, "num_heads", 8)) for b in blocks] or [8])
+        mlp = max([b.ffn.fc1.out_features / D for b in blocks if hasattr(b, "ffn")] or [4.0])
+        levels = len(getattr(m.pyramid, "out_dims", (D,) * 4))
+        H, W = image_size
+        n_tokens = math.ceil(H / self.patch_size) * math.ceil(W / self.patch_size)
+        # live per query at the worst moment: sampled levels and fusion (3 per level), residual
+        # stream + norms + q/kv/proj (~12), the FFN hidden (x2: pre/post activation), heads (~8),
+        # and the attention logits + softmax over the target tokens when SDPA takes the math path.
+        floats = D * (3 * levels + 12 + 2 * mlp + 8) + 2 * heads * n_tokens + 64
+        return int(4 * floats * 1.25)  # 25 % slack for allocator rounding
+
+    def chunk_size(self, image_size: tuple[int, int], encoded_bytes: int = 0) -> int:
+        """Queries per decoding chunk so that encoded_bytes + chunk * bytes_per_query <= memory budget."""
+        budget = int(self.options.memory_budget_mb * 2**20) - int(encoded_bytes)
+        per = self.bytes_per_query(image_size)
+        if budget < per:
+            raise ValueError(
+                f"memory budget of {self.options.memory_budget_mb:.0f} MB is too small: the encoded clip takes "
+                f"{encoded_bytes / 2**20:.1f} MB and one query needs {per} bytes; raise predict.memory_budget_mb "
+                "or use shorter windows"
+            )
+        return int(max(1, min(budget // per, self.model.chunk_size)))
+
+    # -- prediction -------------------------------------------------------------------------
+    def _as_frames(self, frames: Any) -> Tensor:
+        x = torch.as_tensor(frames) if not isinstance(frames, Tensor) else frames
+        if x.ndim == 5:
+            if x.shape[0] != 1:
+                raise ValueError(f"predict takes one clip; got a batch of {x.shape[0]}")
+            x = x[0]
+        if x.ndim == 4 and x.shape[-1] == 3 and x.shape[1] != 3:
+            x = x.permute(0, 3, 1, 2)  # (T, H, W, 3) arrays as read by OpenCV / PIL
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"frames must be (T, 3, H, W) or (T, H, W, 3), got shape {tuple(x.shape)}")
+        x = to_unit_range(x, torch.float32, "frames")  # the API's one rule (uq4r/inputs.py)
+        H, W = x.shape[-2:]
+        if H % self.patch_size or W % self.patch_size:
+            raise ValueError(
+                f"frame size {H}x{W} is not a multiple of the patch size {self.patch_size}; "
+                "resize first (uq4r.data.video.resize_frames or read_input_frames)"
+            )
+        return x.clamp(0, 1)  # only the tolerated resampling overshoot is left to clip
+
+    def heads_for(self, enc: Any, fields_needed: Sequence[str]) -> list[str] | None:
+        """The model's heads whose outputs include any of ``fields_needed`` (None = all heads, when none match)."""
+        if self._head_fields is None:
+            none = enc.targets.new_zeros(1, 0, 2)
+            idx = torch.zeros(1, 0, dtype=torch.long, device=none.device)
+            with inference_precision(self.dtype, self.device, self.model):
+                self._head_fields = {h: {k for k, _ in self.model.query(enc, none, idx, idx, heads=[h]).items()}
+                                     for h in self.model.heads}
+        names = [h for h, keys in self._head_fields.items() if keys & set(fields_needed)]
+        return names or None
+
+    def _decode(self, enc, uv: Tensor, s: Tensor, t: Tensor, keep: Callable[[Any], dict[str, Tensor]], chunk: int,
+                stage: str, progress: ProgressFn | None, heads: list[str] | None = None) -> dict[str, Tensor]:
+        """Decode flat queries uv (Q, 2), s, t (Q,) in chunks with ``heads``; ``keep`` picks the fields to move to the CPU."""
+        Q = uv.shape[0]
+        parts: dict[str, list[Tensor]] = {}
+        n = max(1, math.ceil(Q / chunk))
+        for k, i in enumerate(range(0, Q, chunk)):
+            with inference_precision(self.dtype, self.device, self.model):
+                out = self.model.query(enc, uv[None, i : i + chunk], s[None, i : i + chunk], t[None, i : i + chunk],
+                                       chunk_size=chunk, heads=heads)
+            for name, v in keep(out).items():
+                parts.setdefault(name, []).append(v[0].float().cpu())
+            if progress is not None:
+                progress(stage, k + 1, n)
+        return {k: torch.cat(v, dim=0) for k, v in parts.items()}
+
+    @torch.no_grad()
+    def predict(
+        self,
+        frames: Any,
+        track_points: Any | None = None,
+        track_source: int | None = None,
+        progress: ProgressFn | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Frames (T, 3, H, W) float in [0, 1] (or uint8 (T, H, W, 3)) -> predictions dict (docs/predict.md keys).
+
+        ``track_points`` (Q, 2) pixel (x, y) in the source frame replace the N x N grid;
+        ``track_source`` overrides the option. One encoding serves every product.
+        """
+        x = self._as_frames(frames)
+        T, _, H, W = x.shape
+        opt = self.options
+        src = opt.track_source if track_source is None else int(track_source)
+        if not 0 <= src < T:
+            raise ValueError(f"track_source must lie in [0, {T}) for a clip of {T} frames, got {src}")
+        dev = self.device
+        with inference_precision(self.dtype, dev, self.model):
+            enc = self.model.encode(x[None].to(dev))
+        if progress is not None:
+            progress("encode", 1, 1)
+        enc_bytes = sum(p.numel() * p.element_size() for p in enc.pyramid) + enc.targets.numel() * enc.targets.element_size()
+        chunk = self.chunk_size((H, W), enc_bytes)
+        out: dict[str, np.ndarray] = {}
+
+        w2c, K = enc.camera_matrices()
+        out["extrinsics_w2c"] = w2c[0].float().cpu().numpy()
+        out["intrinsics"] = K[0].float().cpu().numpy()
+
+        # dense depth: one self-pair query per pixel centre of every view, view-major
+        grid = geometry.pixel_grid(H, W, 1, device=dev)
+        views = torch.arange(T, device=dev).repeat_interleave(grid.shape[0])
+        d = self._decode(enc, grid.repeat(T, 1), views, views, lambda o: {"depth": o.depth, "depth_conf": o.depth_conf},
+                         chunk, "depth", progress, self.heads_for(enc, _DEPTH_FIELDS))
+        out["depth"] = d["depth"].reshape(T, H, W).numpy()
+        out["depth_conf"] = d["depth_conf"].reshape(T, H, W).numpy()
+
+        # tracks: the source points queried against every frame, target-frame major
+        if track_points is None:
+            n = opt.track_grid
+            # cell centres of an n x n partition of the image, in pixel coordinates
+            xs = (torch.arange(n, dtype=torch.float32) + 0.5) * W / n - 0.5
+            ys = (torch.arange(n, dtype=torch.float32) + 0.5) * H / n - 0.5
+            gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+            pts = torch.stack([gx, gy], dim=-1).reshape(-1, 2)
+        else:
+            pts = torch.as_tensor(np.asarray(track_points, dtype=np.float32))
+            if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
+                raise ValueError(f"track_points must be (Q, 2) pixel coordinates with Q >= 1, got shape {tuple(pts.shape)}")
+            if not bool(torch.isfinite(pts).all()):
+                raise ValueError("track_points contain NaN or inf")
+        Q = pts.shape[0]
+        uv = geometry.pixel_to_normalized(pts, H, W).to(dev)
+        tgt = torch.arange(T, device=dev).repeat_interleave(Q)
+        tr = self._decode(
+            enc, uv.repeat(T, 1), torch.full_like(tgt, src), tgt,
+            lambda o: {"point": o.point, "corr": o.corr, "vis": o.corr_conf[..., 0], "conf": o.point_conf},
+            chunk, "tracks", progress, self.heads_for(enc, _TRACK_FIELDS),
+        )
+        vis_prob = torch.sigmoid(tr["vis"]).reshape(T, Q)
+        out["tracks_3d"] = tr["point"].reshape(T, Q, 3).numpy()
+        out["tracks_2d"] = geometry.normalized_to_pixel(tr["corr"], H, W).reshape(T, Q, 2).numpy()
+        out["track_vis_prob"] = vis_prob.numpy()
+        out["track_visibility"] = (vis_prob > opt.visibility_threshold).numpy()
+        out["track_conf"] = tr["conf"].reshape(T, Q).numpy()
+        out["track_queries"] = pts.numpy().astype(np.float32)
+        out["track_source"] = np.asarray(src, dtype=np.int64)
+
+        # scene flow + motion masks on consecutive pairs (and the closing reverse pair)
+        st = opt.stride_for((H, W))
+        hf, wf = math.ceil(H / st), math.ceil(W / st)
+        if T >= 2:
+            ps, pt = motion_mask_pairs(T, device=dev)
+            fgrid = geometry.pixel_grid(H, W, st, device=dev)
+            G = fgrid.shape[0]
+            fl = self._decode(enc, fgrid.repeat(T, 1), ps.repeat_interleave(G), pt.repeat_interleave(G),
+                              lambda o: {"flow": o.flow}, chunk, "flow", progress, self.heads_for(enc, _FLOW_FIELDS))
+            flow = fl["flow"].reshape(T, hf, wf, 3)
+            pairs = torch.stack([ps, pt], dim=-1).cpu()
+        else:  # a single frame has no pair: no motion
+            flow = torch.zeros(T, hf, wf, 3)
+            pairs = torch.zeros(T, 2, dtype=torch.long)
+        out["flow"] = flow.numpy()
+        out["flow_pairs"] = pairs.numpy().astype(np.int64)
+        out["flow_stride"] = np.asarray(st, dtype=np.int64)
+        out["motion_mask"] = motion_masks_from_flow(flow, scale=opt.metres_per_unit, threshold=opt.motion_threshold_m).numpy()
+        out["metres_per_unit"] = np.asarray(opt.metres_per_unit, dtype=np.float64)
+        out["motion_threshold_m"] = np.asarray(opt.motion_threshold_m, dtype=np.float64)
+
+        out["images"] = (x.permute(0, 2, 3, 1).numpy() * 255.0).round().astype(np.uint8)
+        out["image_size"] = np.asarray([H, W], dtype=np.int64)
+        out["original_size"] = np.asarray([H, W], dtype=np.int64)
+        out["frame_indices"] = np.arange(T, dtype=np.int64)
+        return out
+
+    def plan(self, num_frames: int, image_size: tuple[int, int]) -> dict[str, Any]:
+        """Queries per product for a clip of ``num_frames`` frames of ``image_size`` (H, W) -> {stage: count, ...}.
+
+        Windows (``options.window``) repeat the encode and the products of their overlap frames.
+        """
+        from uq4r.windows import window_ranges
+
+        H, W = image_size
+        st = self.options.stride_for((H, W))
+        ranges = window_ranges(num_frames, self.options.window, self.options.window_overlap)
+        frames = sum(b - a for a, b in ranges)
+        grid = math.ceil(H / st) * math.ceil(W / st)
+        return {"windows": len(ranges), "frames_encoded": frames, "flow_stride": st, "depth": frames * H * W,
+                "tracks": frames * self.options.track_grid**2, "flow": frames * grid if num_frames >= 2 else 0}
+
+    @torch.no_grad()
+    def estimate_seconds(self, frames: Any, probe_frames: int = 2, probe_queries: int = 2048) -> dict[str, float]:
+        """Seconds ``predict_video(frames)`` will take, from a probe: encode ``probe_frames`` frames, decode
+        ``probe_queries`` queries per product, scale by ``plan`` -> {encode, depth, tracks, flow, total}.
+
+        Encoding is taken as linear in the frame count (the per-frame backbone work dominates at
+        these clip lengths); the probe itself costs about ``probe_frames / T`` of the encode.
+        """
+        x = self._as_frames(frames)
+        T, _, H, W = x.shape
+        n = min(T, max(2, probe_frames))
+        plan = self.plan(T, (H, W))
+        dev = self.device
+        t0 = time.perf_counter()
+        with inference_precision(self.dtype, dev, self.model):
+            enc = self.model.encode(x[:n][None].to(dev))
+        per_frame = (time.perf_counter() - t0) / n
+        uv = torch.rand(1, probe_queries, 2, device=dev) * 2 - 1
+        s = torch.zeros(1, probe_queries, dtype=torch.long, device=dev)
+        t = torch.full_like(s, n - 1)
+        est = {"encode": per_frame * plan["frames_encoded"]}
+        for stage, names in (("depth", _DEPTH_FIELDS), ("tracks", _TRACK_FIELDS), ("flow", _FLOW_FIELDS)):
+            if not plan[stage]:
+                est[stage] = 0.0
+                continue
+            heads = self.heads_for(enc, names)
+            t0 = time.perf_counter()
+            with inference_precision(self.dtype, dev, self.model):
+                self.model.query(enc, uv, s if stage == "depth" else t, s if stage == "depth" else t, heads=heads)
+            est[stage] = (time.perf_counter() - t0) * plan[stage] / probe_queries
+        est["total"] = sum(est.values())
+        return est
+
+    def predict_video(self, frames: Any, progress: ProgressFn | None = None) -> dict[str, np.ndarray]:
+        """Like ``predict`` but splits clips longer than ``options.window`` into aligned overlapping windows."""
+        from uq4r.windows import predict_windows
+
+        x = self._as_frames(frames)
+        return predict_windows(self, x, self.options.window, self.options.window_overlap, progress=progress)
