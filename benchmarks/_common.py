@@ -37,6 +37,8 @@ __all__ = [
     "random_queries",
     "markdown_table",
     "write_json",
+    "precision_list",
+    "precision_region",
 ]
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -238,10 +240,35 @@ def add_common_args(ap: Any) -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dtype", default="fp32", choices=sorted(DTYPES))
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    ap.add_argument("--precision", default="fp32,bf16",
+                    help="comma-separated inference precisions compared in one run (fp32, bf16, auto: uq4r.precision's "
+                         "autocast region with the sensitive parts fp32; default fp32,bf16)")
     ap.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
                     help="CPU only: keep freed memory for reuse (uq4r.malloc.tune_cpu_malloc) or glibc's defaults")
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--markdown", metavar="PATH")
+
+
+def precision_list(spec: str, device: torch.device) -> list[str]:
+    """'fp32,bf16' / 'auto' ... -> resolved precision names in order, duplicates dropped (ValueError for unknown names)."""
+    from uq4r.precision import precision_name, resolve_precision
+
+    names: list[str] = []
+    for part in str(spec).split(","):
+        if part.strip():
+            name = precision_name(resolve_precision(part.strip(), device))
+            if name not in names:
+                names.append(name)
+    if not names:
+        raise ValueError(f"--precision names no precision: '{spec}'")
+    return names
+
+
+def precision_region(name: str, device: torch.device, model: torch.nn.Module | None = None) -> Any:
+    """The region that runs ``model`` calls in precision ``name`` ('fp32' | 'bf16')."""
+    from uq4r.precision import inference_precision, resolve_precision
+
+    return inference_precision(resolve_precision(name, device), device, model)
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:

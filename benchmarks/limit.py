@@ -13,8 +13,13 @@ decoder runs, run for run, so that both see the same load on a shared machine
 ``--no-profile``, the ops that dominate the decoder's time at the largest Q are listed
 from ``torch.profiler`` (self time, calls, share).
 
+The machine's best limit is the best square matmul over fp32 and bf16 (``best_matmul_dtype``,
+``best_matmul_gflops``; bf16 is ~8x fp32 on CPUs with AMX); every ``--precision`` (default
+fp32 and bf16, ``uq4r.precision``'s region) times the decoder against it, and
+``decoder_flops_ratio_best[Q]`` is the decoder in its fastest precision over that limit.
+
     python benchmarks/limit.py [--quick | --smoke] [--q-list 4096,30000] [--dtype fp32]
-                               [--json PATH] [--markdown PATH]
+                               [--precision fp32,bf16] [--json PATH] [--markdown PATH]
 """
 from __future__ import annotations
 
@@ -108,62 +113,121 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     return s
 
 
+def _decoder_rows(model, enc, precision: str, st: dict[str, Any], device: torch.device, dtype: torch.dtype,
+                  ref_mm: dict[str, tuple[torch.dtype, int]]) -> list[dict[str, Any]]:
+    """Decoder FLOP/s per Q in ``precision``, each run interleaved with the matmuls of ``ref_mm`` {label: (dtype, n)}."""
+    T = st["views"]
+    rows = []
+    for Q in st["q_list"]:
+        uv, s, t = C.random_queries(Q, T, device)
+        uv = uv.to(dtype)
+
+        def fn() -> Any:
+            with C.precision_region(precision, device, model):
+                return model.query(enc, uv, s, t, chunk_size=Q)  # one chunk: the decoder's own cost
+
+        flops, per_op = count_flops(fn)
+        mats = {k: torch.randn(n, n, device=device).to(dt) for k, (dt, n) in ref_mm.items()}
+        for _ in range(st["warmup"]):
+            fn()
+            for a in mats.values():
+                torch.mm(a, a)
+        dec_ms: list[float] = []
+        mm_ms: dict[str, list[float]] = {k: [] for k in mats}
+        for _ in range(st["repeats"]):  # interleave decoder and matmul runs so both see the same machine load
+            dec_ms.append(C.timed(fn, device)[1])
+            for k, a in mats.items():
+                mm_ms[k].append(C.timed(lambda: torch.mm(a, a), device)[1])
+        ms = statistics.median(dec_ms)
+        gf = flops / (ms * 1e-3) / 1e9
+        row = {"Q": Q, "precision": precision, "gflop": flops / 1e9, "ms": ms, "decoder_gflops": gf,
+               "flops_per_query": flops / Q,
+               "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])}}
+        for k, (dt, n) in ref_mm.items():
+            mm_gf = 2 * n**3 / (statistics.median(mm_ms[k]) * 1e-3) / 1e9
+            best = flops / (min(dec_ms) * 1e-3) / 1e9 / (2 * n**3 / (min(mm_ms[k]) * 1e-3) / 1e9)
+            row[f"matmul_gflops_{k}"] = mm_gf
+            row[f"ratio_{k}"] = gf / mm_gf
+            row[f"ratio_min_times_{k}"] = best
+        rows.append(row)
+    return rows
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Measure matmul and decoder FLOP/s -> result dict."""
+    """Measure matmul (fp32 and bf16) and decoder FLOP/s per precision -> result dict."""
     device, dtype, config = C.setup(args)
     st = _settings(args, device)
+    precisions = C.precision_list(args.precision, device)
     torch.manual_seed(0)
     model = C.build_model(config, device, dtype, args.override)
     T, S = st["views"], st["size"]
     with torch.inference_mode():
         mm = matmul_gflops(device, dtype, st["mm_sizes"], st["warmup"], st["repeats"])
         n_best = max(mm["per_size"], key=mm["per_size"].get)
-        enc = model.encode(C.random_clip(T, S, S, device, dtype))
-        rows = []
-        for Q in st["q_list"]:
-            uv, s, t = C.random_queries(Q, T, device)
-            uv = uv.to(dtype)
-
-            def fn() -> Any:
-                return model.query(enc, uv, s, t, chunk_size=Q)  # one chunk: the decoder's own cost
-
-            flops, per_op = count_flops(fn)
-            # interleave decoder and matmul runs so both see the same machine load
-            a = torch.randn(n_best, n_best, device=device).to(dtype)
-            for _ in range(st["warmup"]):
-                fn(), torch.mm(a, a)
-            dec_ms, mm_ms = [], []
-            for _ in range(st["repeats"]):
-                dec_ms.append(C.timed(fn, device)[1])
-                mm_ms.append(C.timed(lambda: torch.mm(a, a), device)[1])
-            ms = statistics.median(dec_ms)
-            gf = flops / (ms * 1e-3) / 1e9
-            mm_gf = 2 * n_best**3 / (statistics.median(mm_ms) * 1e-3) / 1e9
-            best = flops / (min(dec_ms) * 1e-3) / 1e9 / (2 * n_best**3 / (min(mm_ms) * 1e-3) / 1e9)
-            rows.append({"Q": Q, "gflop": flops / 1e9, "ms": ms, "decoder_gflops": gf, "matmul_gflops": mm_gf,
-                         "ratio": gf / mm_gf, "ratio_min_times": best, "flops_per_query": flops / Q,
-                         "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])}})
+        # the machine's limit: the best square matmul over fp32 and bf16 (bf16 on AMX / AVX-512 BF16 CPUs)
+        mm_all = {"fp32": mm if dtype == torch.float32 else matmul_gflops(device, torch.float32, st["mm_sizes"], st["warmup"], st["repeats"])}
+        mm_all["bf16"] = matmul_gflops(device, torch.bfloat16, st["mm_sizes"], st["warmup"], st["repeats"])
+        best_dtype = max(mm_all, key=lambda k: mm_all[k]["best_gflops"])
+        n_limit = max(mm_all[best_dtype]["per_size"], key=mm_all[best_dtype]["per_size"].get)
+        ref_mm = {"same": (dtype, n_best), "best": (C.DTYPES[best_dtype], n_limit)}
+        by_prec: dict[str, list[dict[str, Any]]] = {}
+        encs = {}
+        for p in precisions:
+            with C.precision_region(p, device, model):
+                encs[p] = model.encode(C.random_clip(T, S, S, device, dtype))
+            # the run at the script's --dtype in fp32 regions keeps today's figures (decoder vs same-dtype matmul)
+            by_prec[p] = _decoder_rows(model, encs[p], p, st, device, dtype, ref_mm if p == precisions[0] else {"best": ref_mm["best"]})
         top = None
         if args.profile:
             Q = st["q_list"][-1]
             uv, s, t = C.random_queries(Q, T, device)
-            top = profile_top(lambda: model.query(enc, uv.to(dtype), s, t, chunk_size=Q))
+            fastest = min(by_prec, key=lambda p: by_prec[p][-1]["ms"])
+
+            def prof() -> Any:
+                with C.precision_region(fastest, device, model):
+                    return model.query(encs[fastest], uv.to(dtype), s, t, chunk_size=Q)
+
+            top = profile_top(prof)
+    rows = [dict(r, matmul_gflops=r["matmul_gflops_same"], ratio=r["ratio_same"], ratio_min_times=r["ratio_min_times_same"])
+            for r in by_prec[precisions[0]]]
     ratios = {str(r["Q"]): r["ratio"] for r in rows}
+    best_matmul = max([mm_all[best_dtype]["best_gflops"]] + [r["matmul_gflops_best"] for rs in by_prec.values() for r in rs])
+    best_ratio = {}
+    fastest_prec = {}
+    for i, Q in enumerate(st["q_list"]):
+        p = max(by_prec, key=lambda k: by_prec[k][i]["decoder_gflops"])
+        fastest_prec[str(Q)] = p
+        best_ratio[str(Q)] = by_prec[p][i]["ratio_best"]
     last = rows[-1]
-    return {
+    lastQ = str(st["q_list"][-1])
+    res = {
         "config": config,
         "dtype": args.dtype,
+        "precisions": precisions,
         "settings": st,
         "machine": C.machine_info(device),
         "matmul_gflops": max([mm["best_gflops"]] + [r["matmul_gflops"] for r in rows]),
         "matmul_size": n_best,
         "matmul_gflops_per_size": mm["per_size"],
+        "matmul_gflops_per_dtype": {k: v["per_size"] for k, v in mm_all.items()},
+        "best_matmul_dtype": best_dtype,
+        "best_matmul_gflops": best_matmul,
+        "best_matmul_size": n_limit,
         "decoder_gflops": {str(r["Q"]): r["decoder_gflops"] for r in rows},
+        "decoder_gflops_per_precision": {p: {str(r["Q"]): r["decoder_gflops"] for r in rs} for p, rs in by_prec.items()},
+        "decoder_ms_per_precision": {p: {str(r["Q"]): r["ms"] for r in rs} for p, rs in by_prec.items()},
+        "decoder_fastest_precision": fastest_prec,
         "decoder_flops_ratio": ratios,
+        "decoder_flops_ratio_best": best_ratio,
         "rows": rows,
+        "rows_per_precision": by_prec,
         "profile_top": top,
-        "targets": {f"decoder_flops_ratio at Q={last['Q']} >= {TARGET_RATIO:g}": last["ratio"] >= TARGET_RATIO},
+        "targets": {f"decoder_flops_ratio at Q={last['Q']} >= {TARGET_RATIO:g}": last["ratio"] >= TARGET_RATIO,
+                    f"decoder_flops_ratio_best at Q={lastQ} >= {TARGET_RATIO:g}": best_ratio[lastQ] >= TARGET_RATIO},
     }
+    if "fp32" in by_prec and "bf16" in by_prec:
+        res["bf16_speedup_decoder"] = {str(a["Q"]): a["ms"] / b["ms"] for a, b in zip(by_prec["fp32"], by_prec["bf16"])}
+    return res
 
 
 def to_markdown(res: dict[str, Any]) -> str:
@@ -179,7 +243,16 @@ def to_markdown(res: dict[str, Any]) -> str:
     )
     share = res["rows"][-1]["flop_share_per_op"]
     t2 = C.markdown_table(["aten op", f"share of counted FLOPs (Q={res['rows'][-1]['Q']})"], [[k, f"{100 * v:.1f} %"] for k, v in share.items()])
-    parts = [head, t1, t2]
+    t3 = C.markdown_table(
+        ["precision", "Q", "decode ms", "decoder GFLOP/s", f"best matmul GFLOP/s ({res['best_matmul_dtype']}, interleaved)",
+         "ratio to best", "ratio (fastest runs)"],
+        [[p, r["Q"], r["ms"], r["decoder_gflops"], r["matmul_gflops_best"], f"{100 * r['ratio_best']:.1f} %",
+          f"{100 * r['ratio_min_times_best']:.1f} %"] for p, rs in res["rows_per_precision"].items() for r in rs],
+    )
+    mmt = C.markdown_table(["matmul dtype", *[f"n = {n}" for n in st["mm_sizes"]]],
+                           [[k, *[v[n] for n in st["mm_sizes"]]] for k, v in res["matmul_gflops_per_dtype"].items()])
+    parts = [head, t1, t2, "Square matmul GFLOP/s per dtype\n\n" + mmt,
+             "Decoder per precision against the best matmul (`decoder_flops_ratio_best` takes the fastest precision per Q)\n\n" + t3]
     if res["profile_top"]:
         parts.append(C.markdown_table(["op (torch.profiler)", "self ms", "calls", "share of self time"],
                                       [[r["op"], r["self_ms"], r["calls"], f"{100 * r['share']:.1f} %"] for r in res["profile_top"]]))

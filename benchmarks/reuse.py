@@ -76,14 +76,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     s_pair = torch.zeros(1, qpp, dtype=torch.long, device=device)
     t_pair = torch.ones(1, qpp, dtype=torch.long, device=device)
     K = st["pair_batch"]
+    precisions = C.precision_list(args.precision, device)
 
-    def once() -> dict[str, float]:
-        enc, e = C.timed(lambda: model.encode(clip), device)
-        _, d = C.timed(lambda: model.query(enc, uv_all, s_all, t_all), device)
+    def once(p: str) -> dict[str, float]:
+        with C.precision_region(p, device, model):
+            enc, e = C.timed(lambda: model.encode(clip), device)
+            _, d = C.timed(lambda: model.query(enc, uv_all, s_all, t_all), device)
         del enc
         return {"encode": e, "decode": d}
 
-    def pairwise() -> dict[str, float]:
+    def pairwise(p: str) -> dict[str, float]:
+        with C.precision_region(p, device, model):
+            return _pairwise()
+
+    def _pairwise() -> dict[str, float]:
         e_tot = d_tot = 0.0
         for i in range(0, P, K):
             idx = pairs[i : i + K].to(device)  # (k, 2)
@@ -96,23 +102,33 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             del enc
         return {"encode": e_tot, "decode": d_tot}
 
-    runs: dict[str, list[dict[str, float]]] = {"once": [], "pairwise": []}
+    all_runs: dict[str, dict[str, list[dict[str, float]]]] = {p: {"once": [], "pairwise": []} for p in precisions}
     with torch.inference_mode():
         for i in range(st["warmup"] + st["repeats"]):
-            # alternate the two jobs so drifting machine load hits both alike
-            a, b = once(), pairwise()
-            if i >= st["warmup"]:
-                runs["once"].append(a)
-                runs["pairwise"].append(b)
+            # alternate the jobs (and precisions) so drifting machine load hits all alike
+            for p in precisions:
+                a, b = once(p), pairwise(p)
+                if i >= st["warmup"]:
+                    all_runs[p]["once"].append(a)
+                    all_runs[p]["pairwise"].append(b)
 
-    def med(job: str, key: str) -> float:
+    def med(runs: dict[str, list[dict[str, float]]], job: str, key: str) -> float:
         if key == "total":
             return statistics.median(r["encode"] + r["decode"] for r in runs[job])
         return statistics.median(r[key] for r in runs[job])
 
-    fig = {job: {k: med(job, k) for k in ("encode", "decode", "total")} for job in runs}
-    enc_speedup = fig["pairwise"]["encode"] / fig["once"]["encode"]
-    return {
+    per: dict[str, Any] = {}
+    for p, runs_p in all_runs.items():
+        f = {job: {k: med(runs_p, job, k) for k in ("encode", "decode", "total")} for job in runs_p}
+        per[p] = {"median_ms": f, "encode_speedup": f["pairwise"]["encode"] / f["once"]["encode"],
+                  "end_to_end_speedup": f["pairwise"]["total"] / f["once"]["total"]}
+    # today's keys come from the first precision (fp32 by default), so earlier runs compare
+    runs = all_runs[precisions[0]]
+    fig = per[precisions[0]]["median_ms"]
+    enc_speedup = per[precisions[0]]["encode_speedup"]
+    out = {
+        "precisions": precisions,
+        "per_precision": per,
         "config": config,
         "dtype": args.dtype,
         "settings": st,
@@ -127,6 +143,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "runs_ms": runs,
         "targets": {f"encode_speedup >= {TARGET_ENCODE_SPEEDUP:g}": enc_speedup >= TARGET_ENCODE_SPEEDUP},
     }
+    if "fp32" in per and "bf16" in per:
+        out["bf16_speedup_once_total"] = per["fp32"]["median_ms"]["once"]["total"] / per["bf16"]["median_ms"]["once"]["total"]
+    return out
 
 
 def to_markdown(res: dict[str, Any]) -> str:
@@ -148,7 +167,12 @@ def to_markdown(res: dict[str, Any]) -> str:
             f"ratio {res['ideal_view_encode_ratio']:.1f}); end-to-end speed-up **{res['end_to_end_speedup']:.2f}x**; "
             f"decode time ratio {res['decode_ratio']:.2f}. Targets: "
             + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items()))
-    return "\n\n".join([head, table, tail])
+    per = C.markdown_table(
+        ["precision", "once: encode ms", "once: decode ms", "pairwise: total ms", "encode speed-up", "end-to-end speed-up"],
+        [[p, r["median_ms"]["once"]["encode"], r["median_ms"]["once"]["decode"], r["median_ms"]["pairwise"]["total"],
+          f"{r['encode_speedup']:.2f}x", f"{r['end_to_end_speedup']:.2f}x"] for p, r in res.get("per_precision", {}).items()],
+    )
+    return "\n\n".join([head, table, tail, "Per precision (uq4r.precision regions)", per])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -186,6 +186,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         }
         del out_c, out_u, enc
 
+    res.update(_precision_sweep(model, st, device, dtype, C.precision_list(args.precision, device)))
     chunk_ratio = mem_c["working_bytes"] / mem_one["working_bytes"]
     res.update({
         "decode_ms_per_1k": fit_q["slope"],
@@ -214,6 +215,50 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "paper_a800_fp16": PAPER_A800_FP16,
     })
     return res
+
+
+def _precision_sweep(model, st: dict[str, Any], device: torch.device, dtype: torch.dtype, precisions: list[str]) -> dict[str, Any]:
+    """Encode (T, S x S) and decode (one chunk, the largest Q <= chunk) in every precision, interleaved run by run."""
+    T0, S = st["views"], st["size"]
+    Q = max([q for q in st["q_list"] if q <= st["chunk_size"]] or [min(st["q_list"])])
+    x = C.random_clip(T0, S, S, device, dtype)
+    uv, s, t = C.random_queries(Q, T0, device)
+    t = torch.full_like(t, T0 // 2)
+    encs: dict[str, Any] = {}
+
+    def enc_fn(p: str):
+        def fn() -> Any:
+            with C.precision_region(p, device, model):
+                encs[p] = model.encode(x)
+        return fn
+
+    def dec_fn(p: str):
+        def fn() -> Any:
+            with C.precision_region(p, device, model):
+                return model.query(encs[p], uv.to(dtype), s, t, chunk_size=Q)
+        return fn
+
+    ms: dict[str, dict[str, list[float]]] = {p: {"encode": [], "decode": []} for p in precisions}
+    with torch.inference_mode():
+        for _ in range(max(1, st["warmup"])):
+            for p in precisions:
+                enc_fn(p)(), dec_fn(p)()
+        for _ in range(st["repeats"]):
+            for p in precisions:
+                ms[p]["encode"].append(C.timed(enc_fn(p), device)[1])
+                ms[p]["decode"].append(C.timed(dec_fn(p), device)[1])
+        ref = dec_fn(precisions[0])()
+        diffs = {p: {k: float((v.float() - dict(ref.items())[k].float()).abs().max()) for k, v in dec_fn(p)().items()}
+                 for p in precisions}
+    rows = [{"precision": p, "T": T0, "H": S, "W": S, "Q": Q, **{f"encode_{k}": v for k, v in C.summarize(ms[p]["encode"]).items()},
+             **{f"decode_{k}": v for k, v in C.summarize(ms[p]["decode"]).items()},
+             "max_abs_diff_vs_first": max(diffs[p].values())} for p in precisions]
+    out: dict[str, Any] = {"precision_sweep": rows, "precision_max_abs_diff_per_output": diffs}
+    med = {r["precision"]: r for r in rows}
+    if "fp32" in med and "bf16" in med:
+        out["bf16_speedup_encode"] = med["fp32"]["encode_median"] / med["bf16"]["encode_median"]
+        out["bf16_speedup_decode"] = med["fp32"]["decode_median"] / med["bf16"]["decode_median"]
+    return out
 
 
 def _pm(r: dict[str, Any], key: str) -> str:
@@ -260,8 +305,17 @@ def to_markdown(res: dict[str, Any]) -> str:
             f"{res['unchunked_peak_ratio']:.2f}; whole peaks incl. the returned outputs: "
             f"{'n/a' if with_out is None else f'{with_out:.3f}'}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
             f"Peak method: {mem['method']}.\n\nTargets: {ok}")
+    t5 = C.markdown_table(
+        ["precision", "T", "H x W", "Q", "encode ms", "decode ms", "max |diff| vs first"],
+        [[r["precision"], r["T"], f"{r['H']}x{r['W']}", f"{r['Q']:,}", _pm(r, "encode"), _pm(r, "decode"),
+          f"{r['max_abs_diff_vs_first']:.3g}"] for r in res.get("precision_sweep", [])],
+    )
+    if "bf16_speedup_decode" in res:
+        t5 += (f"\n\nbf16 speed-up (interleaved): encode {res['bf16_speedup_encode']:.2f}x, "
+               f"decode {res['bf16_speedup_decode']:.2f}x")
     return "\n\n".join([head, "Encode vs clip length", t1, "Encode vs resolution", t2,
-                        "Encode / decode vs query count", t3, "Fits (medians)", fits, "Peak memory of decoding", t4, tail])
+                        "Encode / decode vs query count", t3, "Fits (medians)", fits, "Peak memory of decoding", t4, tail,
+                        "Precisions (uq4r.precision regions, interleaved)", t5])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -112,8 +112,12 @@ def test_runtime_smoke(tmp_path, keep_threads, capsys):
     assert modes.count("S") == len(res["settings"]["q_list"]) and "D-28^2" in modes
     assert all(r["decode_n"] == res["settings"]["repeats"] for r in res["query_sweep"])
     assert res["machine"]["torch"] == torch.__version__ and res["machine"]["logical_cores"] >= 1
+    # both precisions timed in the same run, and bf16 outputs stay near fp32 (tests/test_precision.py bounds them)
+    assert [r["precision"] for r in res["precision_sweep"]] == ["fp32", "bf16"]
+    assert res["bf16_speedup_decode"] > 0 and res["bf16_speedup_encode"] > 0
+    assert res["precision_sweep"][0]["max_abs_diff_vs_first"] == 0 and res["precision_sweep"][1]["max_abs_diff_vs_first"] < 0.5
     out = capsys.readouterr().out
-    assert "Encode vs clip length" in out and "| one chunk |" in out
+    assert "Encode vs clip length" in out and "| one chunk |" in out and "Precisions" in out
     assert (tmp_path / "r.md").read_text().strip() == out.strip()
 
 
@@ -128,6 +132,8 @@ def test_reuse_smoke(tmp_path, keep_threads):
     once, pair = res["median_ms"]["once"], res["median_ms"]["pairwise"]
     assert res["encode_speedup"] == pytest.approx(pair["encode"] / once["encode"])
     assert once["total"] == pytest.approx(once["encode"] + once["decode"])
+    assert res["precisions"] == ["fp32", "bf16"] and res["per_precision"]["fp32"]["median_ms"] == res["median_ms"]
+    assert res["per_precision"]["bf16"]["encode_speedup"] > 0 and res["bf16_speedup_once_total"] > 0
 
 
 def test_limit_smoke(tmp_path, keep_threads):
@@ -145,6 +151,15 @@ def test_limit_smoke(tmp_path, keep_threads):
     assert max(fpq) / min(fpq) < 1.1
     assert res["rows"][0]["flop_share_per_op"]  # per-op split is reported
     assert res["profile_top"] and res["profile_top"][0]["self_ms"] > 0
+    # the machine's limit is the best matmul over fp32 and bf16; the decoder in its fastest precision against it
+    assert res["best_matmul_dtype"] in ("fp32", "bf16")
+    per = res["matmul_gflops_per_dtype"]
+    assert res["best_matmul_gflops"] >= max(max(v.values()) for v in per.values())
+    assert set(res["decoder_flops_ratio_best"]) == set(qs) and set(res["decoder_gflops_per_precision"]) == {"fp32", "bf16"}
+    for q in qs:
+        p = res["decoder_fastest_precision"][q]
+        assert res["decoder_gflops_per_precision"][p][q] == max(v[q] for v in res["decoder_gflops_per_precision"].values())
+        assert 0 < res["decoder_flops_ratio_best"][q] < 5
 
 
 def test_flop_count_matches_hand_count_for_a_linear():
@@ -164,6 +179,29 @@ def test_flop_count_includes_attention():
     assert total == 2 * (2 * 2 * 4 * 100 * 50 * 16)  # QK^T and AV
 
 
+def test_attention_smoke(tmp_path, keep_threads):
+    A = _load("attention")
+    path = tmp_path / "attention.json"
+    assert A.main(["--smoke", "--threads", "1", "--json", str(path)]) == 0
+    res = json.loads(path.read_text())
+    assert {r["role"] for r in res["rows"]} == {"decoder", "backbone"}
+    for r in res["rows"]:
+        assert set(r["ms"]) == set(A.PATHS) and r["fastest"] == min(r["ms"], key=r["ms"].get)
+        assert r["max_abs_diff"]["sdpa_fp32"] == 0
+        assert max(r["max_abs_diff"].values()) < 0.05  # every bf16 path computes the same attention
+
+
+def test_backbones_without_reference_times_ours(tmp_path, keep_threads, monkeypatch):
+    B = _load("backbones")
+    monkeypatch.setattr(B, "_reference_small", lambda: (None, "not installed (test)"))
+    path = tmp_path / "bb.json"
+    assert B.main(["--quick", "--threads", "1", "--reps", "1", "--json", str(path)]) == 0
+    res = json.loads(path.read_text())
+    assert res["ratio_bf16_vs_reference_fp32"] is None and "not installed" in res["reference_missing"]
+    assert set(res["median_s"]) == {"ours_fp32", "ours_bf16"} and res["bf16_speedup"] > 0
+    assert res["max_abs_diff_vs_fp32"]["fp32"] == 0 and 0 < res["max_abs_diff_vs_fp32"]["bf16"] < 1
+
+
 def test_train_throughput_smoke(tmp_path, keep_threads):
     from test_lit_train import TINY_QUICKSTART
 
@@ -177,3 +215,6 @@ def test_train_throughput_smoke(tmp_path, keep_threads):
     assert res["steps_per_s"] > 0 and 0 < res["data_share"] < 1
     assert res["step_ms"]["n"] == 5
     assert res["clip"]["height"] == 56
+    # both training precisions ran the same steps; today's top-level keys are the fp32 run's
+    assert set(res["precisions"]) == {"fp32", "bf16-mixed"} and res["bf16_speedup_train"] > 0
+    assert res["steps_per_s"] == res["precisions"]["fp32"]["steps_per_s"]
