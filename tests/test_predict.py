@@ -278,3 +278,59 @@ def test_read_input_frames_video_and_selection(tmp_path, room):
     assert idx.tolist() == [6, 7] and tuple(x.shape[-2:]) == (84, 112)
     with pytest.raises(ValueError, match="selects none"):
         read_input_frames(room, frames=slice(20, 30))
+
+
+def test_flow_stride_follows_the_points_budget_and_full_density(tmp_path, room):
+    o = PredictOptions()
+    assert o.flow_stride is None and o.stride_for((350, 434)) == 4  # 88 x 109 = 9,592 <= 10,000 points
+    for size, budget in (((350, 434), 1000), ((28, 42), 10_000), ((504, 504), 5000)):
+        st = PredictOptions(flow_points=budget).stride_for(size)
+        n = lambda s: -(-size[0] // s) * -(-size[1] // s)  # noqa: E731
+        assert n(st) <= budget and (st == 1 or n(st - 1) > budget), (size, budget, st)
+    assert PredictOptions(flow_stride=3).stride_for((350, 434)) == 3
+    with pytest.raises(ValueError, match="flow_points"):
+        PredictOptions(flow_points=0)
+    with pytest.raises(ValueError, match="unknown precision"):
+        PredictOptions(precision="fp16")
+    p = Predictor("uq4r_tiny", device="cpu", track_grid=2, flow_points=54)
+    plan = p.plan(3, (28, 42))
+    assert plan["flow_stride"] == 5 and plan["flow"] == 3 * 6 * 9 and plan["depth"] == 3 * 28 * 42 and plan["tracks"] == 12
+    frames, _, _ = read_input_frames(room, max_side=42, frames=slice(0, 3))
+    assert p.predict(frames)["flow"].shape == (3, 6, 9, 3)
+    est = p.estimate_seconds(frames)
+    assert est["total"] == pytest.approx(sum(v for k, v in est.items() if k != "total")) and est["total"] > 0
+    # --full-density is flow stride 1; it refuses a contradicting --flow-stride
+    out = tmp_path / "full"
+    assert main([str(room), "--out", str(out), *SMALL[:SMALL.index("--flow-stride")], *SMALL[SMALL.index("--flow-stride") + 2 :], "--full-density",
+                 "--precision", "fp32", "--threads", "1"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["options"]["flow_stride"] == 1 and meta["precision"] == "fp32" and meta["threads"] == 1
+    full = load_predictions(out)
+    assert full["flow"].shape[1:3] == tuple(full["image_size"]) and int(full["flow_stride"]) == 1
+
+
+def test_full_density_with_a_stride_is_refused(tmp_path, room, capsys):
+    err = _run_fail([str(room), "--out", str(tmp_path / "x"), *SMALL, "--full-density"], capsys)
+    assert "--full-density means --flow-stride 1" in err
+
+
+def test_default_precision_and_threads(room):
+    from uq4r.predict import free_cpu_threads
+    from uq4r.precision import cpu_has_fast_bf16
+
+    p = Predictor("uq4r_tiny", device="cpu")
+    assert p.precision == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    n = free_cpu_threads(sample_s=0.05)
+    import os
+
+    assert 1 <= n <= len(os.sched_getaffinity(0))
+    # bf16 products stay near fp32 (tolerances of tests/test_precision.py) and come back as float32
+    frames, _, _ = read_input_frames(room, max_side=42, frames=slice(0, 3))
+    a = Predictor(p.model, device="cpu", track_grid=2, flow_stride=3, precision="fp32").predict(frames)
+    b = Predictor(p.model, device="cpu", track_grid=2, flow_stride=3, precision="bf16").predict(frames)
+    for k in ("depth", "tracks_3d", "tracks_2d", "flow", "intrinsics"):
+        assert b[k].dtype == np.float32, k
+        with np.errstate(invalid="ignore"):  # a random model's focal length can be inf in both: equal, no difference
+            d = np.where(a[k] == b[k], 0.0, np.abs(a[k] - b[k]))
+        assert np.isfinite(d).all(), k
+        assert np.median(d) <= 5e-3 * max(1.0, float(np.median(np.abs(a[k])))), (k, float(np.median(d)))
