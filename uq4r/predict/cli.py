@@ -104,7 +104,7 @@ def _announce(predictor: Predictor, frames: torch.Tensor, threads: int | None, s
     if not show:
         return None
     est = predictor.estimate_seconds(frames)["total"]
-    print(f"{msg}; about {est:.0f} s", file=sys.stderr, flush=True)
+    print(f"{msg}; prediction about {est:.0f} s", file=sys.stderr, flush=True)
     return round(est, 2)
 
 

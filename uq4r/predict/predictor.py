@@ -299,9 +299,12 @@ class Predictor:
                 est[stage] = 0.0
                 continue
             heads = self.heads_for(enc, names)
-            t0 = time.perf_counter()
+            tgt = s if stage == "depth" else t
             with inference_precision(self.dtype, dev, self.model):
-                self.model.query(enc, uv, s if stage == "depth" else t, s if stage == "depth" else t, heads=heads)
+                # an untimed first call: kernel selection for new shapes (oneDNN bf16) is not per-query cost
+                self.model.query(enc, uv[:, :64], tgt[:, :64], tgt[:, :64], heads=heads)
+                t0 = time.perf_counter()
+                self.model.query(enc, uv, tgt, tgt, heads=heads)
             est[stage] = (time.perf_counter() - t0) * plan[stage] / probe_queries
         est["total"] = sum(est.values())
         return est
