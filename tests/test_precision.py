@@ -99,3 +99,18 @@ def test_bf16_outputs_close_to_fp32(overrides):
         else:
             assert d.max() <= MAX_TOL, (k, float(d.max()))
         assert not torch.equal(low[k], v) or k == "cameras", f"{k} identical: the bf16 path did not run"
+
+
+def test_narrow_backbones_stay_fp32_wide_ones_do_not():
+    tiny = create_model("uq4r_tiny")
+    assert tiny.backbone.embed_dim < P.BF16_MIN_BACKBONE_WIDTH
+    assert any(m is tiny.backbone for m in P.sensitive_modules(tiny)["fp32"])
+    wide = create_model(load_config("uq4r_tiny", ["model.backbone.embed_dim=256"]))
+    assert not any(m is wide.backbone for m in P.sensitive_modules(wide)["fp32"])
+    x = torch.rand(1, 2, 3, 28, 28)
+    with torch.inference_mode():
+        ref = tiny.encode(x)
+        with P.inference_precision(torch.bfloat16, "cpu", tiny):
+            low = tiny.encode(x)
+    assert torch.equal(ref.camera_tokens, low.camera_tokens)  # the backbone ran in fp32
+    assert not torch.equal(ref.targets, low.targets)  # the pyramid after it did not

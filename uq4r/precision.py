@@ -42,6 +42,10 @@ PRECISIONS = ("auto", "fp32", "bf16")
 _NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16"}
 # /proc/cpuinfo flags of the instructions that make bf16 matmuls faster than fp32 ones
 _FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+# Backbones narrower than this encode in fp32 inside a bf16 region: at width 64 (tiny_vit,
+# hybrid_vit) bf16 encoding was 0.70x of fp32 (casts and skinny GEMMs), at 384 (DA3-Small)
+# 2.7x faster (benchmarks/results/runtime_precision_cpu.*, backbones_precision_cpu.*).
+BF16_MIN_BACKBONE_WIDTH = 256
 
 
 @functools.lru_cache(maxsize=1)
@@ -106,13 +110,17 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
     """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "fp32_out": [...]}.
 
     "fp32" (autocast off, float32 inputs): camera head, query heads, dense heads, position
-    embedding. "fp32_out" (bf16 inside, float32 results): the pyramid, the source fusion, the
+    embedding, and a backbone narrower than ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). "fp32_out" (bf16 inside, float32 results): the pyramid, the source fusion, the
     decoder and the refiner, so that the model's ``uv.to(q_s.dtype)`` /
     ``token_centres(..., targets.dtype)`` stay float32 (bf16 coordinates are off by up to 1/256,
     which the 2^7 pi Fourier frequency turns into ~1.6 rad), sampling reads float32 maps, and
     each stage sees one dtype inside (the decoder's tiles write into a buffer of its input's dtype).
     """
     full: list[nn.Module] = []
+    backbone = getattr(model, "backbone", None)
+    width = getattr(backbone, "embed_dim", None)
+    if isinstance(backbone, nn.Module) and isinstance(width, int) and width < BF16_MIN_BACKBONE_WIDTH:
+        full.append(backbone)
     if getattr(model, "camera_head", None) is not None:
         full.append(model.camera_head)
     for name in ("heads", "dense_heads"):
