@@ -7,13 +7,14 @@ instructions bf16 on a CPU is emulated and slower than fp32.
 ``inference_precision(dtype, device, model)`` applies bf16 by autocast: matmuls, linears,
 convolutions and attention run in bf16 while weights stay fp32 (autocast caches each weight's bf16
 copy within the region), so a checkpoint never needs converting. Measured on this Xeon
-(benchmarks/limit.py, docs/precision.md) autocast is as fast as casting the whole model once at the
-paper width and avoids bf16 accumulation in layer norms and residual sums.
+(docs/precision.md) autocast is within ~10 % of casting the whole model once and keeps layer
+norms, residual sums and coordinates in fp32.
 
-Kept fp32 (autocast switched off, inputs cast back to float32) inside the region: the camera head
-(quaternion / field-of-view encodings feed geometry), every query head (confidences are
-``1 + exp(logit)``; points, flow, depth are geometry) and the dense heads. Alignment and metrics
-run outside the region; code that must call them inside one wraps them in ``fp32_region(device)``.
+Kept fp32 inside the region (``sensitive_modules``): the camera head (quaternion / field-of-view
+encodings feed geometry), every query head (confidences are ``1 + exp(logit)``; points, flow,
+depth are geometry), the dense heads, the position embedding and backbones too narrow to gain;
+the pyramid, fusion and decoder compute in bf16 and hand float32 on. Alignment and metrics run
+outside the region; code that must call them inside one wraps them in ``fp32_region(device)``.
 """
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ _FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 BF16_MIN_BACKBONE_WIDTH = 256
 
 
-@functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=4)
 def cpu_has_fast_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """True when the CPU reports AMX-BF16 or AVX-512 BF16 (Linux /proc/cpuinfo flags; False where unreadable)."""
     try:
