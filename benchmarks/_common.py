@@ -3,6 +3,7 @@
 The scripts in this folder are run as files (``python benchmarks/runtime.py``), so they
 import this module by its bare name; nothing here is part of the ``uq4r`` package.
 """
+
 from __future__ import annotations
 
 import json
@@ -11,8 +12,9 @@ import os
 import platform
 import statistics
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 # The CPU profiler (used for tensor peak memory) logs start/stop lines through kineto; keep them out of tables.
 os.environ.setdefault("KINETO_LOG_LEVEL", "5")
@@ -142,9 +144,7 @@ def _cpu_tensor_peak(fn: Callable[[], Any]) -> tuple[Any, int]:
 
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         result = fn()
-    events = sorted(
-        (e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events() if e.name() == "[memory]"
-    )
+    events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events() if e.name() == "[memory]")
     live = peak = 0
     for _, nbytes in events:
         live += nbytes
@@ -240,11 +240,18 @@ def add_common_args(ap: Any) -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dtype", default="fp32", choices=sorted(DTYPES))
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
-    ap.add_argument("--precision", default="fp32,bf16",
-                    help="comma-separated inference precisions compared in one run (fp32, bf16, auto: uq4r.precision's "
-                         "autocast region with the sensitive parts fp32; default fp32,bf16)")
-    ap.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
-                    help="CPU only: keep freed memory for reuse (uq4r.malloc.tune_cpu_malloc) or glibc's defaults")
+    ap.add_argument(
+        "--precision",
+        default="fp32,bf16",
+        help="comma-separated inference precisions compared in one run (fp32, bf16, auto: uq4r.precision's "
+        "autocast region with the sensitive parts fp32; default fp32,bf16)",
+    )
+    ap.add_argument(
+        "--malloc",
+        choices=("tuned", "default"),
+        default="tuned",
+        help="CPU only: keep freed memory for reuse (uq4r.malloc.tune_cpu_malloc) or glibc's defaults",
+    )
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--markdown", metavar="PATH")
 
@@ -297,18 +304,23 @@ def machine_info(device: torch.device) -> dict[str, Any]:
 def result_heading(script: str, res: dict[str, Any]) -> str:
     """Markdown heading naming the script, config, dtype and the machine a result came from."""
     m = res["machine"]
-    return (f"### {script}: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
-            f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, "
-            f"malloc {m.get('malloc', 'default')}; load avg {m['load_average_1_5_15']})")
+    return (
+        f"### {script}: `{res['config']}` {res['dtype']} on {m['device']} ({m.get('gpu', m['cpu'])}, "
+        f"{m['logical_cores']} logical cores, {m['torch_threads']} torch threads, torch {m['torch']}, "
+        f"malloc {m.get('malloc', 'default')}; load avg {m['load_average_1_5_15']})"
+    )
 
 
-def build_model(config: str, device: torch.device, dtype: torch.dtype, overrides: Sequence[str] = ()) -> torch.nn.Module:
+def build_model(
+    config: str, device: torch.device, dtype: torch.dtype, overrides: Sequence[str] = ()
+) -> torch.nn.Module:
     """Build ``config`` (name or YAML path, dotlist ``overrides``) in eval mode on ``device`` in ``dtype``.
 
     The whole model is cast (weights and activations in ``dtype``), so the figures are the
     cost of low-precision inference rather than of autocast's per-op casting.
     """
-    from uq4r.config import create_model, load_config
+    from uq4r.config import load_config
+    from uq4r.factory import create_model
 
     model = create_model(load_config(config, list(overrides)))
     return model.eval().to(device=device, dtype=dtype)

@@ -15,20 +15,21 @@ median; ``max_abs_diff`` is against ``sdpa_fp32``.
 
     python benchmarks/attention.py [--quick | --smoke] [--threads N] [--json PATH] [--markdown PATH]
 """
+
 from __future__ import annotations
 
 import argparse
 import os
 import statistics
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+import _common as C  # noqa: E402
 import torch  # noqa: E402
 from torch.nn import functional as F  # noqa: E402
-
-import _common as C  # noqa: E402
 
 PATHS = ("sdpa_fp32", "sdpa_bf16", "sdpa_autocast", "explicit_bf16")
 
@@ -57,10 +58,16 @@ def _paths(q, k, v) -> dict[str, Callable[[], torch.Tensor]]:
 def shapes(mode: str) -> list[dict[str, Any]]:
     """The (name, B, heads, Q, N, width) cases of a sweep ``mode`` ('full' | 'quick' | 'smoke')."""
     if mode == "smoke":
-        return [dict(role="decoder", B=2, heads=2, Q=64, N=64, d=16), dict(role="backbone", B=1, heads=2, Q=64, N=64, d=32)]
+        return [
+            dict(role="decoder", B=2, heads=2, Q=64, N=64, d=16),
+            dict(role="backbone", B=1, heads=2, Q=64, N=64, d=32),
+        ]
     keys = [64, 256, 775, 1000] if mode == "full" else [256, 775]
     out = [dict(role="decoder", B=8, heads=h, Q=256, N=n, d=d) for d, h in ((16, 4), (32, 8)) for n in keys]
-    out += [dict(role="backbone frame", B=4, heads=6, Q=256, N=256, d=64), dict(role="backbone global", B=1, heads=6, Q=1024, N=1024, d=64)]
+    out += [
+        dict(role="backbone frame", B=4, heads=6, Q=256, N=256, d=64),
+        dict(role="backbone global", B=1, heads=6, Q=1024, N=1024, d=64),
+    ]
     return out
 
 
@@ -90,22 +97,64 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             med = {p: statistics.median(v) for p, v in ms.items()}
             diff = {p: float((fns[p]().float() - ref).abs().max()) for p in fns}
             fastest = min(med, key=med.get)
-            rows.append({**sh, "ms": med, "max_abs_diff": diff, "fastest": fastest,
-                         "speedup_vs_fp32": {p: med["sdpa_fp32"] / m for p, m in med.items()}})
-    return {"mode": mode, "machine": C.machine_info(device), "rows": rows,
-            "fastest_per_shape": {f"{r['role']} B{r['B']} h{r['heads']} Q{r['Q']} N{r['N']} d{r['d']}": r["fastest"] for r in rows}}
+            rows.append(
+                {
+                    **sh,
+                    "ms": med,
+                    "max_abs_diff": diff,
+                    "fastest": fastest,
+                    "speedup_vs_fp32": {p: med["sdpa_fp32"] / m for p, m in med.items()},
+                }
+            )
+    return {
+        "mode": mode,
+        "machine": C.machine_info(device),
+        "rows": rows,
+        "fastest_per_shape": {
+            f"{r['role']} B{r['B']} h{r['heads']} Q{r['Q']} N{r['N']} d{r['d']}": r["fastest"] for r in rows
+        },
+    }
 
 
 def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> one markdown table (ms per path, speed-up of the fastest, its max difference)."""
     m = res["machine"]
-    head = (f"### attention.py on {m['cpu']} ({m['torch_threads']} torch threads, torch {m['torch']}; "
-            f"load avg {m['load_average_1_5_15']})")
-    rows = [[r["role"], f"{r['B']}x{r['heads']}", r["Q"], r["N"], r["d"], *[r["ms"][p] for p in PATHS], r["fastest"],
-             f"{r['speedup_vs_fp32'][r['fastest']]:.2f}x", f"{r['max_abs_diff'][r['fastest']]:.2g}"] for r in res["rows"]]
-    return head + "\n\n" + C.markdown_table(
-        ["shape", "batch x heads", "queries", "keys", "width", *[f"{p} ms" for p in PATHS], "fastest", "vs sdpa_fp32",
-         "max diff"], rows)
+    head = (
+        f"### attention.py on {m['cpu']} ({m['torch_threads']} torch threads, torch {m['torch']}; "
+        f"load avg {m['load_average_1_5_15']})"
+    )
+    rows = [
+        [
+            r["role"],
+            f"{r['B']}x{r['heads']}",
+            r["Q"],
+            r["N"],
+            r["d"],
+            *[r["ms"][p] for p in PATHS],
+            r["fastest"],
+            f"{r['speedup_vs_fp32'][r['fastest']]:.2f}x",
+            f"{r['max_abs_diff'][r['fastest']]:.2g}",
+        ]
+        for r in res["rows"]
+    ]
+    return (
+        head
+        + "\n\n"
+        + C.markdown_table(
+            [
+                "shape",
+                "batch x heads",
+                "queries",
+                "keys",
+                "width",
+                *[f"{p} ms" for p in PATHS],
+                "fastest",
+                "vs sdpa_fp32",
+                "max diff",
+            ],
+            rows,
+        )
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,6 +19,7 @@ the reference).
     python benchmarks/backbones.py [--quick] [--json PATH] [--threads N] [--reps N] [--clock wall|cpu]
                                    [--precision fp32,bf16]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -76,11 +77,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON to PATH")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     ap.add_argument("--reps", type=int, default=0, help="timed runs per model (default 5, --quick 3)")
-    ap.add_argument("--precision", default="fp32,bf16",
-                    help="precisions of our encoder timed in the same run (bf16: torch.autocast; the reference runs fp32)")
-    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                    help="wall: elapsed time (default); cpu: process CPU time, steadier on a shared machine "
-                    "(use with --threads 1, since idle-spinning threads count as CPU time)")
+    ap.add_argument(
+        "--precision",
+        default="fp32,bf16",
+        help="precisions of our encoder timed in the same run (bf16: torch.autocast; the reference runs fp32)",
+    )
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall: elapsed time (default); cpu: process CPU time, steadier on a shared machine "
+        "(use with --threads 1, since idle-spinning threads count as CPU time)",
+    )
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -110,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         def fn():
             with C.precision_region(p, device):
                 return ours.forward_tokens(x, "first")
+
         return fn
 
     def run_ref():
@@ -137,23 +146,36 @@ def main(argv: list[str] | None = None) -> int:
         for r in range(reps):
             # Rotate who goes first so drift (thermal, caches) hits every run equally.
             order = list(runs)
-            order = order[r % len(order):] + order[: r % len(order)]
+            order = order[r % len(order) :] + order[: r % len(order)]
             for k in order:
                 times[k].extend(_time(runs[k], 1, clock))
 
     med = {k: statistics.median(v) for k, v in times.items()}
     res = {
         "benchmark": "da3_vit forward, CPU",
-        "config": {"variant": "da3_small", "embed_dim": 384, "depth": 12, "batch": 1, "views": views,
-                   "height": size, "width": size, "dtype": "float32", "precisions": precisions, "reps": reps,
-                   "quick": args.quick, "clock": args.clock},
+        "config": {
+            "variant": "da3_small",
+            "embed_dim": 384,
+            "depth": 12,
+            "batch": 1,
+            "views": views,
+            "height": size,
+            "width": size,
+            "dtype": "float32",
+            "precisions": precisions,
+            "reps": reps,
+            "quick": args.quick,
+            "clock": args.clock,
+        },
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(),
         "times_s": times,
         "median_s": med,
         "max_abs_diff_vs_fp32": diffs,
-        "reference": "depth-anything-3 0.1.1 DinoVisionTransformer.get_intermediate_layers" if ref is not None else None,
+        "reference": "depth-anything-3 0.1.1 DinoVisionTransformer.get_intermediate_layers"
+        if ref is not None
+        else None,
         "reference_missing": why or None,
         "ratio_bf16_vs_reference_fp32": None,
     }
@@ -161,23 +183,32 @@ def main(argv: list[str] | None = None) -> int:
         res["bf16_speedup"] = med["ours_fp32"] / med["ours_bf16"]
     if ref is not None:
         t_ours, t_ref = times["ours_fp32"], times["reference_fp32"]
-        res.update({
-            "ours_s": t_ours, "reference_s": t_ref, "ours_median_s": med["ours_fp32"], "reference_median_s": med["reference_fp32"],
-            "ratio_ours_over_reference": med["ours_fp32"] / med["reference_fp32"],
-            "ratio_ours_over_reference_min": min(t_ours) / min(t_ref),  # least disturbed by other processes
-            "max_abs_diff": max_diff,
-        })
+        res.update(
+            {
+                "ours_s": t_ours,
+                "reference_s": t_ref,
+                "ours_median_s": med["ours_fp32"],
+                "reference_median_s": med["reference_fp32"],
+                "ratio_ours_over_reference": med["ours_fp32"] / med["reference_fp32"],
+                "ratio_ours_over_reference_min": min(t_ours) / min(t_ref),  # least disturbed by other processes
+                "max_abs_diff": max_diff,
+            }
+        )
         if "ours_bf16" in med:
             res["ratio_bf16_vs_reference_fp32"] = med["ours_bf16"] / med["reference_fp32"]
-    print(f"DA3-Small encoder, 1 x {views} views at {size} x {size}, {torch.get_num_threads()} threads, "
-          f"median of {reps} interleaved runs, {args.clock} clock")
+    print(
+        f"DA3-Small encoder, 1 x {views} views at {size} x {size}, {torch.get_num_threads()} threads, "
+        f"median of {reps} interleaved runs, {args.clock} clock"
+    )
     print()
     print("| model | median forward (ms) | min forward (ms) | ratio to our fp32 (median) | max diff vs our fp32 |")
     print("|---|---:|---:|---:|---:|")
     for k, v in times.items():
-        d = diffs.get(k[len("ours_"):]) if k.startswith("ours_") else max_diff
-        print(f"| {k} | {med[k] * 1e3:.1f} | {min(v) * 1e3:.1f} | {med[k] / med['ours_fp32']:.3f} | "
-              f"{'n/a' if d is None else f'{d:.2e}'} |")
+        d = diffs.get(k[len("ours_") :]) if k.startswith("ours_") else max_diff
+        print(
+            f"| {k} | {med[k] * 1e3:.1f} | {min(v) * 1e3:.1f} | {med[k] / med['ours_fp32']:.3f} | "
+            f"{'n/a' if d is None else f'{d:.2e}'} |"
+        )
     print()
     if res["ratio_bf16_vs_reference_fp32"] is not None:
         print(f"ours bf16 / reference fp32: {res['ratio_bf16_vs_reference_fp32']:.3f}")

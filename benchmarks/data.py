@@ -9,6 +9,7 @@ imports -- the time of one training step of ``uq4r_tiny`` (T=8, 126x126 = neares
 default, as in a DataLoader worker; the ratio is step time / clip time and must be >= 10.
 Best-of-``repeats`` timings (the figures are noisy on a shared machine).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,10 +46,14 @@ def main() -> None:
     counter = iter(range(10**9))
     t_gen = _best(lambda: gen[next(counter)], args.repeats)
     t_aug = _best(lambda: aug[next(counter)], args.repeats)
-    report.update(generator_ms=round(t_gen * 1e3, 1), generator_clips_per_s=round(1 / t_gen, 2),
-                  sampler_aug_ms=round(t_aug * 1e3, 1), sampler_aug_clips_per_s=round(1 / t_aug, 2))
+    report.update(
+        generator_ms=round(t_gen * 1e3, 1),
+        generator_clips_per_s=round(1 / t_gen, 2),
+        sampler_aug_ms=round(t_aug * 1e3, 1),
+        sampler_aug_clips_per_s=round(1 / t_aug, 2),
+    )
     try:
-        from uq4r import create_model
+        from uq4r.factory import create_model
     except ImportError as e:
         report["train_step"] = f"skipped: uq4r.create_model does not import yet ({e})"
     else:
@@ -62,15 +67,21 @@ def main() -> None:
         def step() -> None:
             opt.zero_grad(set_to_none=True)
             out = model.query(model.encode(images), uv, qs, qt)
-            loss = (out.point - s["target_point"][None]).abs().mean() + (out.flow - s["flow"][None]).abs().mean() \
+            loss = (
+                (out.point - s["target_point"][None]).abs().mean()
+                + (out.flow - s["flow"][None]).abs().mean()
                 + (out.corr - s["target_uv"][None]).abs().mean()
+            )
             loss.backward()
             opt.step()
 
         t_step = _best(step, max(2, args.repeats // 2))
-        report.update(train_step_ms=round(t_step * 1e3, 1), step_threads=torch.get_num_threads(),
-                      ratio_step_over_generator=round(t_step / t_gen, 1),
-                      ratio_step_over_sampler_aug=round(t_step / t_aug, 1))
+        report.update(
+            train_step_ms=round(t_step * 1e3, 1),
+            step_threads=torch.get_num_threads(),
+            ratio_step_over_generator=round(t_step / t_gen, 1),
+            ratio_step_over_sampler_aug=round(t_step / t_aug, 1),
+        )
         report["data_fast_enough"] = bool(t_step / t_aug >= 10)
     print(json.dumps(report, indent=2))
 

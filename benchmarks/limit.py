@@ -21,6 +21,7 @@ fp32 and bf16, ``uq4r.precision``'s region) times the decoder against it, and
     python benchmarks/limit.py [--quick | --smoke] [--q-list 4096,30000] [--dtype fp32]
                                [--precision fp32,bf16] [--json PATH] [--markdown PATH]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,15 +32,16 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+import _common as C  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count  # noqa: E402
-
-import _common as C  # noqa: E402
 
 TARGET_RATIO = 0.40
 
 
-def matmul_gflops(device: torch.device, dtype: torch.dtype, sizes: list[int], warmup: int, repeats: int) -> dict[str, Any]:
+def matmul_gflops(
+    device: torch.device, dtype: torch.dtype, sizes: list[int], warmup: int, repeats: int
+) -> dict[str, Any]:
     """Dense square matmul throughput -> {best_gflops, per_size: {n: gflops}} (median time per size)."""
     per = {}
     for n in sizes:
@@ -99,10 +101,18 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     if args.smoke:
         s = dict(views=2, size=28, q_list=[256, 1024], mm_sizes=[128, 256], warmup=0, repeats=2)
     elif args.quick:
-        s = dict(views=8, size=224 if not gpu else 504, q_list=[4096, 30000], mm_sizes=[1024, 2048], warmup=1, repeats=3)
+        s = dict(
+            views=8, size=224 if not gpu else 504, q_list=[4096, 30000], mm_sizes=[1024, 2048], warmup=1, repeats=3
+        )
     else:
-        s = dict(views=8, size=224 if not gpu else 504, q_list=[4096, 30000],
-                 mm_sizes=[1024, 2048, 3072] if not gpu else [4096, 8192], warmup=3, repeats=10)
+        s = dict(
+            views=8,
+            size=224 if not gpu else 504,
+            q_list=[4096, 30000],
+            mm_sizes=[1024, 2048, 3072] if not gpu else [4096, 8192],
+            warmup=3,
+            repeats=10,
+        )
     for key in ("views", "size", "warmup", "repeats"):
         if getattr(args, key) is not None:
             s[key] = getattr(args, key)
@@ -113,8 +123,15 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     return s
 
 
-def _decoder_rows(model, enc, precision: str, st: dict[str, Any], device: torch.device, dtype: torch.dtype,
-                  ref_mm: dict[str, tuple[torch.dtype, int]]) -> list[dict[str, Any]]:
+def _decoder_rows(
+    model,
+    enc,
+    precision: str,
+    st: dict[str, Any],
+    device: torch.device,
+    dtype: torch.dtype,
+    ref_mm: dict[str, tuple[torch.dtype, int]],
+) -> list[dict[str, Any]]:
     """Decoder FLOP/s per Q in ``precision``, each run interleaved with the matmuls of ``ref_mm`` {label: (dtype, n)}."""
     T = st["views"]
     rows = []
@@ -140,10 +157,16 @@ def _decoder_rows(model, enc, precision: str, st: dict[str, Any], device: torch.
                 mm_ms[k].append(C.timed(lambda: torch.mm(a, a), device)[1])
         ms = statistics.median(dec_ms)
         gf = flops / (ms * 1e-3) / 1e9
-        row = {"Q": Q, "precision": precision, "gflop": flops / 1e9, "ms": ms, "decoder_gflops": gf,
-               "flops_per_query": flops / Q,
-               "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])}}
-        for k, (dt, n) in ref_mm.items():
+        row = {
+            "Q": Q,
+            "precision": precision,
+            "gflop": flops / 1e9,
+            "ms": ms,
+            "decoder_gflops": gf,
+            "flops_per_query": flops / Q,
+            "flop_share_per_op": {k: v / flops for k, v in sorted(per_op.items(), key=lambda kv: -kv[1])},
+        }
+        for k, (_dt, n) in ref_mm.items():
             mm_gf = 2 * n**3 / (statistics.median(mm_ms[k]) * 1e-3) / 1e9
             best = flops / (min(dec_ms) * 1e-3) / 1e9 / (2 * n**3 / (min(mm_ms[k]) * 1e-3) / 1e9)
             row[f"matmul_gflops_{k}"] = mm_gf
@@ -165,7 +188,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         mm = matmul_gflops(device, dtype, st["mm_sizes"], st["warmup"], st["repeats"])
         n_best = max(mm["per_size"], key=mm["per_size"].get)
         # the machine's limit: the best square matmul over fp32 and bf16 (bf16 on AMX / AVX-512 BF16 CPUs)
-        mm_all = {"fp32": mm if dtype == torch.float32 else matmul_gflops(device, torch.float32, st["mm_sizes"], st["warmup"], st["repeats"])}
+        mm_all = {
+            "fp32": mm
+            if dtype == torch.float32
+            else matmul_gflops(device, torch.float32, st["mm_sizes"], st["warmup"], st["repeats"])
+        }
         mm_all["bf16"] = matmul_gflops(device, torch.bfloat16, st["mm_sizes"], st["warmup"], st["repeats"])
         best_dtype = max(mm_all, key=lambda k: mm_all[k]["best_gflops"])
         n_limit = max(mm_all[best_dtype]["per_size"], key=mm_all[best_dtype]["per_size"].get)
@@ -176,7 +203,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             with C.precision_region(p, device, model):
                 encs[p] = model.encode(C.random_clip(T, S, S, device, dtype))
             # the run at the script's --dtype in fp32 regions keeps today's figures (decoder vs same-dtype matmul)
-            by_prec[p] = _decoder_rows(model, encs[p], p, st, device, dtype, ref_mm if p == precisions[0] else {"best": ref_mm["best"]})
+            by_prec[p] = _decoder_rows(
+                model, encs[p], p, st, device, dtype, ref_mm if p == precisions[0] else {"best": ref_mm["best"]}
+            )
         top = None
         if args.profile:
             Q = st["q_list"][-1]
@@ -188,10 +217,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     return model.query(encs[fastest], uv.to(dtype), s, t, chunk_size=Q)
 
             top = profile_top(prof)
-    rows = [dict(r, matmul_gflops=r["matmul_gflops_same"], ratio=r["ratio_same"], ratio_min_times=r["ratio_min_times_same"])
-            for r in by_prec[precisions[0]]]
+    rows = [
+        dict(r, matmul_gflops=r["matmul_gflops_same"], ratio=r["ratio_same"], ratio_min_times=r["ratio_min_times_same"])
+        for r in by_prec[precisions[0]]
+    ]
     ratios = {str(r["Q"]): r["ratio"] for r in rows}
-    best_matmul = max([mm_all[best_dtype]["best_gflops"]] + [r["matmul_gflops_best"] for rs in by_prec.values() for r in rs])
+    best_matmul = max(
+        [mm_all[best_dtype]["best_gflops"]] + [r["matmul_gflops_best"] for rs in by_prec.values() for r in rs]
+    )
     best_ratio = {}
     fastest_prec = {}
     for i, Q in enumerate(st["q_list"]):
@@ -214,7 +247,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "best_matmul_gflops": best_matmul,
         "best_matmul_size": n_limit,
         "decoder_gflops": {str(r["Q"]): r["decoder_gflops"] for r in rows},
-        "decoder_gflops_per_precision": {p: {str(r["Q"]): r["decoder_gflops"] for r in rs} for p, rs in by_prec.items()},
+        "decoder_gflops_per_precision": {
+            p: {str(r["Q"]): r["decoder_gflops"] for r in rs} for p, rs in by_prec.items()
+        },
         "decoder_ms_per_precision": {p: {str(r["Q"]): r["ms"] for r in rs} for p, rs in by_prec.items()},
         "decoder_fastest_precision": fastest_prec,
         "decoder_flops_ratio": ratios,
@@ -222,8 +257,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "rows": rows,
         "rows_per_precision": by_prec,
         "profile_top": top,
-        "targets": {f"decoder_flops_ratio at Q={last['Q']} >= {TARGET_RATIO:g}": last["ratio"] >= TARGET_RATIO,
-                    f"decoder_flops_ratio_best at Q={lastQ} >= {TARGET_RATIO:g}": best_ratio[lastQ] >= TARGET_RATIO},
+        "targets": {
+            f"decoder_flops_ratio at Q={last['Q']} >= {TARGET_RATIO:g}": last["ratio"] >= TARGET_RATIO,
+            f"decoder_flops_ratio_best at Q={lastQ} >= {TARGET_RATIO:g}": best_ratio[lastQ] >= TARGET_RATIO,
+        },
     }
     if "fp32" in by_prec and "bf16" in by_prec:
         res["bf16_speedup_decoder"] = {str(a["Q"]): a["ms"] / b["ms"] for a, b in zip(by_prec["fp32"], by_prec["bf16"])}
@@ -233,29 +270,83 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> markdown tables (FLOP/s per Q; dominant ops)."""
     st = res["settings"]
-    head = (C.result_heading("limit.py", res) + f"; T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
-            f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (square n = {res['matmul_size']}, best of {st['mm_sizes']})")
+    head = (
+        C.result_heading("limit.py", res) + f"; T = {st['views']}, {st['size']}x{st['size']}, one chunk per call; "
+        f"matmul limit {res['matmul_gflops']:.1f} GFLOP/s (square n = {res['matmul_size']}, best of {st['mm_sizes']})"
+    )
     t1 = C.markdown_table(
-        ["Q", "GFLOP (counted)", "FLOP/query", "decode ms", "decoder GFLOP/s", "matmul GFLOP/s (interleaved)",
-         "ratio", "ratio (fastest runs)"],
-        [[r["Q"], r["gflop"], f"{r['flops_per_query']:,.0f}", r["ms"], r["decoder_gflops"], r["matmul_gflops"],
-          f"{100 * r['ratio']:.1f} %", f"{100 * r['ratio_min_times']:.1f} %"] for r in res["rows"]],
+        [
+            "Q",
+            "GFLOP (counted)",
+            "FLOP/query",
+            "decode ms",
+            "decoder GFLOP/s",
+            "matmul GFLOP/s (interleaved)",
+            "ratio",
+            "ratio (fastest runs)",
+        ],
+        [
+            [
+                r["Q"],
+                r["gflop"],
+                f"{r['flops_per_query']:,.0f}",
+                r["ms"],
+                r["decoder_gflops"],
+                r["matmul_gflops"],
+                f"{100 * r['ratio']:.1f} %",
+                f"{100 * r['ratio_min_times']:.1f} %",
+            ]
+            for r in res["rows"]
+        ],
     )
     share = res["rows"][-1]["flop_share_per_op"]
-    t2 = C.markdown_table(["aten op", f"share of counted FLOPs (Q={res['rows'][-1]['Q']})"], [[k, f"{100 * v:.1f} %"] for k, v in share.items()])
-    t3 = C.markdown_table(
-        ["precision", "Q", "decode ms", "decoder GFLOP/s", f"best matmul GFLOP/s ({res['best_matmul_dtype']}, interleaved)",
-         "ratio to best", "ratio (fastest runs)"],
-        [[p, r["Q"], r["ms"], r["decoder_gflops"], r["matmul_gflops_best"], f"{100 * r['ratio_best']:.1f} %",
-          f"{100 * r['ratio_min_times_best']:.1f} %"] for p, rs in res["rows_per_precision"].items() for r in rs],
+    t2 = C.markdown_table(
+        ["aten op", f"share of counted FLOPs (Q={res['rows'][-1]['Q']})"],
+        [[k, f"{100 * v:.1f} %"] for k, v in share.items()],
     )
-    mmt = C.markdown_table(["matmul dtype", *[f"n = {n}" for n in st["mm_sizes"]]],
-                           [[k, *[v[n] for n in st["mm_sizes"]]] for k, v in res["matmul_gflops_per_dtype"].items()])
-    parts = [head, t1, t2, "Square matmul GFLOP/s per dtype\n\n" + mmt,
-             "Decoder per precision against the best matmul (`decoder_flops_ratio_best` takes the fastest precision per Q)\n\n" + t3]
+    t3 = C.markdown_table(
+        [
+            "precision",
+            "Q",
+            "decode ms",
+            "decoder GFLOP/s",
+            f"best matmul GFLOP/s ({res['best_matmul_dtype']}, interleaved)",
+            "ratio to best",
+            "ratio (fastest runs)",
+        ],
+        [
+            [
+                p,
+                r["Q"],
+                r["ms"],
+                r["decoder_gflops"],
+                r["matmul_gflops_best"],
+                f"{100 * r['ratio_best']:.1f} %",
+                f"{100 * r['ratio_min_times_best']:.1f} %",
+            ]
+            for p, rs in res["rows_per_precision"].items()
+            for r in rs
+        ],
+    )
+    mmt = C.markdown_table(
+        ["matmul dtype", *[f"n = {n}" for n in st["mm_sizes"]]],
+        [[k, *[v[n] for n in st["mm_sizes"]]] for k, v in res["matmul_gflops_per_dtype"].items()],
+    )
+    parts = [
+        head,
+        t1,
+        t2,
+        "Square matmul GFLOP/s per dtype\n\n" + mmt,
+        "Decoder per precision against the best matmul (`decoder_flops_ratio_best` takes the fastest precision per Q)\n\n"
+        + t3,
+    ]
     if res["profile_top"]:
-        parts.append(C.markdown_table(["op (torch.profiler)", "self ms", "calls", "share of self time"],
-                                      [[r["op"], r["self_ms"], r["calls"], f"{100 * r['share']:.1f} %"] for r in res["profile_top"]]))
+        parts.append(
+            C.markdown_table(
+                ["op (torch.profiler)", "self ms", "calls", "share of self time"],
+                [[r["op"], r["self_ms"], r["calls"], f"{100 * r['share']:.1f} %"] for r in res["profile_top"]],
+            )
+        )
     parts.append("Targets: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items()))
     return "\n\n".join(parts)
 

@@ -14,6 +14,7 @@ throughput baseline on a GPU); the default 1 re-encodes pair by pair.
     python benchmarks/reuse.py [--quick | --smoke] [--views 8] [--queries-per-pair 1024]
                                [--json PATH] [--markdown PATH]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,9 +25,8 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import torch  # noqa: E402
-
 import _common as C  # noqa: E402
+import torch  # noqa: E402
 
 TARGET_ENCODE_SPEEDUP = 10.0
 
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         with C.precision_region(p, device, model):
             enc, e = C.timed(lambda: model.encode(clip), device)
             _, d = C.timed(lambda: model.query(enc, uv_all, s_all, t_all), device)
-        del enc
+        enc = None  # free before the next size (a `del` would confuse closures that read enc)
         return {"encode": e, "decode": d}
 
     def pairwise(p: str) -> dict[str, float]:
@@ -96,10 +96,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             k = idx.shape[0]
             two = clip[0][idx]  # (k, 2, 3, H, W): [source, target] per pair
             enc, e = C.timed(lambda: model.encode(two), device)
-            _, d = C.timed(lambda: model.query(enc, uv_pair.expand(k, -1, -1), s_pair.expand(k, -1), t_pair.expand(k, -1)), device)
+            _, d = C.timed(
+                lambda: model.query(enc, uv_pair.expand(k, -1, -1), s_pair.expand(k, -1), t_pair.expand(k, -1)), device
+            )
             e_tot += e
             d_tot += d
-            del enc
+            enc = None  # free before the next size (a `del` would confuse closures that read enc)
         return {"encode": e_tot, "decode": d_tot}
 
     all_runs: dict[str, dict[str, list[dict[str, float]]]] = {p: {"once": [], "pairwise": []} for p in precisions}
@@ -120,8 +122,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     per: dict[str, Any] = {}
     for p, runs_p in all_runs.items():
         f = {job: {k: med(runs_p, job, k) for k in ("encode", "decode", "total")} for job in runs_p}
-        per[p] = {"median_ms": f, "encode_speedup": f["pairwise"]["encode"] / f["once"]["encode"],
-                  "end_to_end_speedup": f["pairwise"]["total"] / f["once"]["total"]}
+        per[p] = {
+            "median_ms": f,
+            "encode_speedup": f["pairwise"]["encode"] / f["once"]["encode"],
+            "end_to_end_speedup": f["pairwise"]["total"] / f["once"]["total"],
+        }
     # today's keys come from the first precision (fp32 by default), so earlier runs compare
     runs = all_runs[precisions[0]]
     fig = per[precisions[0]]["median_ms"]
@@ -144,7 +149,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "targets": {f"encode_speedup >= {TARGET_ENCODE_SPEEDUP:g}": enc_speedup >= TARGET_ENCODE_SPEEDUP},
     }
     if "fp32" in per and "bf16" in per:
-        out["bf16_speedup_once_total"] = per["fp32"]["median_ms"]["once"]["total"] / per["bf16"]["median_ms"]["once"]["total"]
+        out["bf16_speedup_once_total"] = (
+            per["fp32"]["median_ms"]["once"]["total"] / per["bf16"]["median_ms"]["once"]["total"]
+        )
     return out
 
 
@@ -152,25 +159,56 @@ def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> markdown table of both jobs and the speed-ups."""
     st, f = res["settings"], res["median_ms"]
     N, P = st["views"], res["num_pairs"]
-    head = (C.result_heading("reuse.py", res) + "; "
-            f"N = {N} views at {st['size']}x{st['size']}, {P} ordered pairs x {st['queries_per_pair']} queries; "
-            f"median of {st['repeats']} jobs after {st['warmup']} warm-up")
+    head = (
+        C.result_heading("reuse.py", res) + "; "
+        f"N = {N} views at {st['size']}x{st['size']}, {P} ordered pairs x {st['queries_per_pair']} queries; "
+        f"median of {st['repeats']} jobs after {st['warmup']} warm-up"
+    )
     table = C.markdown_table(
         ["job", "encodes", "encode ms", "decode ms", "total ms"],
         [
-            [f"encode once ({N} views), one mixed-pair query call", 1, f["once"]["encode"], f["once"]["decode"], f["once"]["total"]],
-            [f"re-encode 2 views per pair (batch {st['pair_batch']})", -(-P // st["pair_batch"]), f["pairwise"]["encode"],
-             f["pairwise"]["decode"], f["pairwise"]["total"]],
+            [
+                f"encode once ({N} views), one mixed-pair query call",
+                1,
+                f["once"]["encode"],
+                f["once"]["decode"],
+                f["once"]["total"],
+            ],
+            [
+                f"re-encode 2 views per pair (batch {st['pair_batch']})",
+                -(-P // st["pair_batch"]),
+                f["pairwise"]["encode"],
+                f["pairwise"]["decode"],
+                f["pairwise"]["total"],
+            ],
         ],
     )
-    tail = (f"encoding speed-up **{res['encode_speedup']:.2f}x** (views encoded: {2 * P} vs {N}, "
-            f"ratio {res['ideal_view_encode_ratio']:.1f}); end-to-end speed-up **{res['end_to_end_speedup']:.2f}x**; "
-            f"decode time ratio {res['decode_ratio']:.2f}. Targets: "
-            + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items()))
+    tail = (
+        f"encoding speed-up **{res['encode_speedup']:.2f}x** (views encoded: {2 * P} vs {N}, "
+        f"ratio {res['ideal_view_encode_ratio']:.1f}); end-to-end speed-up **{res['end_to_end_speedup']:.2f}x**; "
+        f"decode time ratio {res['decode_ratio']:.2f}. Targets: "
+        + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items())
+    )
     per = C.markdown_table(
-        ["precision", "once: encode ms", "once: decode ms", "pairwise: total ms", "encode speed-up", "end-to-end speed-up"],
-        [[p, r["median_ms"]["once"]["encode"], r["median_ms"]["once"]["decode"], r["median_ms"]["pairwise"]["total"],
-          f"{r['encode_speedup']:.2f}x", f"{r['end_to_end_speedup']:.2f}x"] for p, r in res.get("per_precision", {}).items()],
+        [
+            "precision",
+            "once: encode ms",
+            "once: decode ms",
+            "pairwise: total ms",
+            "encode speed-up",
+            "end-to-end speed-up",
+        ],
+        [
+            [
+                p,
+                r["median_ms"]["once"]["encode"],
+                r["median_ms"]["once"]["decode"],
+                r["median_ms"]["pairwise"]["total"],
+                f"{r['encode_speedup']:.2f}x",
+                f"{r['end_to_end_speedup']:.2f}x",
+            ]
+            for p, r in res.get("per_precision", {}).items()
+        ],
     )
     return "\n\n".join([head, table, tail, "Per precision (uq4r.precision regions)", per])
 

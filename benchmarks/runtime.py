@@ -26,6 +26,7 @@ GPU; ``--dtype`` casts the whole model.
     python benchmarks/runtime.py [--quick | --smoke] [--config NAME] [--dtype fp32|bf16|fp16]
                                  [--json PATH] [--markdown PATH]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,9 +36,8 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import torch  # noqa: E402
-
 import _common as C  # noqa: E402
+import torch  # noqa: E402
 
 PAPER_A800_FP16 = {
     "encode_ms_T8_504": 359.76,
@@ -59,19 +59,44 @@ def _settings(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     """Sweep settings from the mode (full / quick / smoke) and device, then explicit flags."""
     gpu = device.type == "cuda"
     if args.smoke:
-        s = dict(size=28, views=2, t_list=[1, 2], res_list=[28, 42], q_list=[16, 64, 256],
-                 dense_list=[28, 42], memory_q=600, chunk_size=200, warmup=0, repeats=2)
+        s = dict(
+            size=28,
+            views=2,
+            t_list=[1, 2],
+            res_list=[28, 42],
+            q_list=[16, 64, 256],
+            dense_list=[28, 42],
+            memory_q=600,
+            chunk_size=200,
+            warmup=0,
+            repeats=2,
+        )
     elif args.quick:
-        s = dict(size=112 if not gpu else 504, views=4 if not gpu else 8, t_list=[2, 4, 8],
-                 res_list=[56, 112, 168] if not gpu else [252, 364, 504],
-                 q_list=[256, 1024, 4096, 16384, 30000], dense_list=[56, 112] if not gpu else [252, 364],
-                 memory_q=60000, chunk_size=30000, warmup=1, repeats=3)
+        s = dict(
+            size=112 if not gpu else 504,
+            views=4 if not gpu else 8,
+            t_list=[2, 4, 8],
+            res_list=[56, 112, 168] if not gpu else [252, 364, 504],
+            q_list=[256, 1024, 4096, 16384, 30000],
+            dense_list=[56, 112] if not gpu else [252, 364],
+            memory_q=60000,
+            chunk_size=30000,
+            warmup=1,
+            repeats=3,
+        )
     else:
-        s = dict(size=224 if not gpu else 504, views=8, t_list=[2, 4, 8, 12, 16],
-                 res_list=[112, 168, 224, 280] if not gpu else [252, 364, 504, 518],
-                 q_list=[256, 1024, 4096, 8192, 16384, 30000, 60000, 120000],
-                 dense_list=[112, 168, 224] if not gpu else [252, 364, 504],
-                 memory_q=120000, chunk_size=30000, warmup=5, repeats=20)
+        s = dict(
+            size=224 if not gpu else 504,
+            views=8,
+            t_list=[2, 4, 8, 12, 16],
+            res_list=[112, 168, 224, 280] if not gpu else [252, 364, 504, 518],
+            q_list=[256, 1024, 4096, 8192, 16384, 30000, 60000, 120000],
+            dense_list=[112, 168, 224] if not gpu else [252, 364, 504],
+            memory_q=120000,
+            chunk_size=30000,
+            warmup=5,
+            repeats=20,
+        )
     for key in ("size", "views", "memory_q", "chunk_size", "warmup", "repeats"):
         if getattr(args, key) is not None:
             s[key] = getattr(args, key)
@@ -104,17 +129,29 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             x = C.random_clip(T, S, S, device, dtype)
             ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
             rows_t.append({"T": T, "H": S, "W": S, **{f"encode_{k}": v for k, v in C.summarize(ms).items()}})
-        fit_t = C.linear_fit([r["T"] for r in rows_t], [r["encode_median"] for r in rows_t]) if len(rows_t) > 1 else None
+        fit_t = (
+            C.linear_fit([r["T"] for r in rows_t], [r["encode_median"] for r in rows_t]) if len(rows_t) > 1 else None
+        )
 
         # 2. encode vs resolution
         rows_r = []
         for H in st["res_list"]:
             x = C.random_clip(T0, H, H, device, dtype)
             ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
-            rows_r.append({"T": T0, "H": H, "W": H, "megapixels": H * H / 1e6,
-                           **{f"encode_{k}": v for k, v in C.summarize(ms).items()}})
-        fit_r = (C.linear_fit([r["megapixels"] for r in rows_r], [r["encode_median"] for r in rows_r])
-                 if len(rows_r) > 1 else None)
+            rows_r.append(
+                {
+                    "T": T0,
+                    "H": H,
+                    "W": H,
+                    "megapixels": H * H / 1e6,
+                    **{f"encode_{k}": v for k, v in C.summarize(ms).items()},
+                }
+            )
+        fit_r = (
+            C.linear_fit([r["megapixels"] for r in rows_r], [r["encode_median"] for r in rows_r])
+            if len(rows_r) > 1
+            else None
+        )
 
         # 3. sparse query sweep: encode and decode timed separately in every repeat. The Q
         # values are interleaved round-robin (the order rotated every round), so slow drift
@@ -129,17 +166,26 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         enc_ms: dict[int, list[float]] = {Q: [] for Q in qs}
         dec_ms: dict[int, list[float]] = {Q: [] for Q in qs}
         for i in range(warmup + repeats):
-            for Q in qs[i % len(qs):] + qs[: i % len(qs)]:
+            for Q in qs[i % len(qs) :] + qs[: i % len(qs)]:
                 uv, s, t = batches[Q]
                 enc, e = C.timed(lambda: model.encode(x), device)
                 out, d = C.timed(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
                 if i >= warmup:
                     enc_ms[Q].append(e)
                     dec_ms[Q].append(d)
-                del enc, out
-        rows_q = [{"mode": "S", "Q": Q, "chunks": -(-Q // chunk), "H": S, "W": S,
-                   **{f"encode_{k}": v for k, v in C.summarize(enc_ms[Q]).items()},
-                   **{f"decode_{k}": v for k, v in C.summarize(dec_ms[Q]).items()}} for Q in qs]
+                enc = out = None  # free before the next size (a `del` would confuse closures that read enc)
+        rows_q = [
+            {
+                "mode": "S",
+                "Q": Q,
+                "chunks": -(-Q // chunk),
+                "H": S,
+                "W": S,
+                **{f"encode_{k}": v for k, v in C.summarize(enc_ms[Q]).items()},
+                **{f"decode_{k}": v for k, v in C.summarize(dec_ms[Q]).items()},
+            }
+            for Q in qs
+        ]
         fit_q = C.linear_fit([r["Q"] / 1e3 for r in rows_q], [r["decode_median"] for r in rows_q])
         enc_cv = C.coefficient_of_variation([r["encode_median"] for r in rows_q])
 
@@ -149,20 +195,35 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             xd = C.random_clip(T0, H, H, device, dtype)
             enc_ms = C.time_ms(lambda: model.encode(xd), device, warmup, repeats)
             enc = model.encode(xd)
-            dec_ms = C.time_ms(lambda: model.query_dense(enc, 0, target, stride=1, chunk_size=chunk), device, warmup, repeats)
-            rows_d.append({"mode": f"D-{H}^2", "Q": H * H, "chunks": -(-H * H // chunk), "H": H, "W": H,
-                           **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
-                           **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()}})
-            del enc
-        fit_d = (C.linear_fit([r["Q"] / 1e3 for r in rows_d], [r["decode_median"] for r in rows_d])
-                 if len(rows_d) > 1 else None)
+            dec_ms = C.time_ms(
+                lambda: model.query_dense(enc, 0, target, stride=1, chunk_size=chunk), device, warmup, repeats
+            )
+            rows_d.append(
+                {
+                    "mode": f"D-{H}^2",
+                    "Q": H * H,
+                    "chunks": -(-H * H // chunk),
+                    "H": H,
+                    "W": H,
+                    **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
+                    **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()},
+                }
+            )
+            enc = None  # free before the next size (a `del` would confuse closures that read enc)
+        fit_d = (
+            C.linear_fit([r["Q"] / 1e3 for r in rows_d], [r["decode_median"] for r in rows_d])
+            if len(rows_d) > 1
+            else None
+        )
 
         # 5. peak memory with and without chunking at a large Q (encoding held, not counted)
         enc = model.encode(x)
         Qm = st["memory_q"]
         uv, s, t = C.random_queries(Qm, T0, device, seed=1)
         uv, t = uv.to(dtype), torch.full_like(t, target)
-        out_one, mem_one = C.peak_memory(lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device)
+        out_one, mem_one = C.peak_memory(
+            lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device
+        )
         out_c, mem_c = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
         out_u, mem_u = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=Qm), device)
         diffs = {k: (a.float() - b.float()).abs().max().item() for (k, a), (_, b) in zip(out_c.items(), out_u.items())}
@@ -173,51 +234,61 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             mem["working_bytes"] = mem["peak_bytes"] - mem["output_bytes"]
         del out_one
         memory = {
-            "Q": Qm, "chunk_size": chunk, "method": mem_c["method"],
-            "one_chunk_peak_mb": _peak_mb(mem_one), "chunked_peak_mb": _peak_mb(mem_c), "unchunked_peak_mb": _peak_mb(mem_u),
-            "one_chunk_output_mb": _peak_mb(mem_one, "output_bytes"), "chunked_output_mb": _peak_mb(mem_c, "output_bytes"),
+            "Q": Qm,
+            "chunk_size": chunk,
+            "method": mem_c["method"],
+            "one_chunk_peak_mb": _peak_mb(mem_one),
+            "chunked_peak_mb": _peak_mb(mem_c),
+            "unchunked_peak_mb": _peak_mb(mem_u),
+            "one_chunk_output_mb": _peak_mb(mem_one, "output_bytes"),
+            "chunked_output_mb": _peak_mb(mem_c, "output_bytes"),
             "unchunked_output_mb": _peak_mb(mem_u, "output_bytes"),
-            "one_chunk_working_mb": _peak_mb(mem_one, "working_bytes"), "chunked_working_mb": _peak_mb(mem_c, "working_bytes"),
+            "one_chunk_working_mb": _peak_mb(mem_one, "working_bytes"),
+            "chunked_working_mb": _peak_mb(mem_c, "working_bytes"),
             "unchunked_working_mb": _peak_mb(mem_u, "working_bytes"),
             "one_chunk_rss_peak_mb": _peak_mb(mem_one, "rss_peak_bytes"),
             "chunked_rss_peak_mb": _peak_mb(mem_c, "rss_peak_bytes"),
             "unchunked_rss_peak_mb": _peak_mb(mem_u, "rss_peak_bytes"),
             "max_abs_diff_per_output": diffs,
         }
-        del out_c, out_u, enc
+        out_c = out_u = enc = None  # free (a `del` would confuse closures that read enc)
 
     res.update(_precision_sweep(model, st, device, dtype, C.precision_list(args.precision, device)))
     chunk_ratio = mem_c["working_bytes"] / mem_one["working_bytes"]
-    res.update({
-        "decode_ms_per_1k": fit_q["slope"],
-        "decode_intercept_ms": fit_q["intercept"],
-        "decode_r2": fit_q["r2"],
-        "encode_cv_across_q": enc_cv,
-        "chunk_peak_ratio": chunk_ratio,
-        "unchunked_peak_ratio": mem_u["working_bytes"] / mem_one["working_bytes"],
-        "chunk_peak_ratio_with_outputs": mem_c["peak_bytes"] / mem_one["peak_bytes"],
-        "chunk_max_abs_diff": max(diffs.values()),
-        "encode_ms_per_view": fit_t["slope"] if fit_t else None,
-        "encode_views_r2": fit_t["r2"] if fit_t else None,
-        "encode_ms_per_mp": fit_r["slope"] if fit_r else None,
-        "encode_resolution_r2": fit_r["r2"] if fit_r else None,
-        "dense_ms_per_1k": fit_d["slope"] if fit_d else None,
-        "dense_r2": fit_d["r2"] if fit_d else None,
-        "memory": memory,
-        "encode_vs_views": rows_t,
-        "encode_vs_resolution": rows_r,
-        "query_sweep": rows_q + rows_d,
-        "targets": {
-            "decode_r2 >= 0.99": fit_q["r2"] >= TARGETS["decode_r2"],
-            "encode_cv_across_q <= 0.03": enc_cv <= TARGETS["encode_cv_across_q"],
-            "chunk_peak_ratio <= 1.25": chunk_ratio <= TARGETS["chunk_peak_ratio"],
-        },
-        "paper_a800_fp16": PAPER_A800_FP16,
-    })
+    res.update(
+        {
+            "decode_ms_per_1k": fit_q["slope"],
+            "decode_intercept_ms": fit_q["intercept"],
+            "decode_r2": fit_q["r2"],
+            "encode_cv_across_q": enc_cv,
+            "chunk_peak_ratio": chunk_ratio,
+            "unchunked_peak_ratio": mem_u["working_bytes"] / mem_one["working_bytes"],
+            "chunk_peak_ratio_with_outputs": mem_c["peak_bytes"] / mem_one["peak_bytes"],
+            "chunk_max_abs_diff": max(diffs.values()),
+            "encode_ms_per_view": fit_t["slope"] if fit_t else None,
+            "encode_views_r2": fit_t["r2"] if fit_t else None,
+            "encode_ms_per_mp": fit_r["slope"] if fit_r else None,
+            "encode_resolution_r2": fit_r["r2"] if fit_r else None,
+            "dense_ms_per_1k": fit_d["slope"] if fit_d else None,
+            "dense_r2": fit_d["r2"] if fit_d else None,
+            "memory": memory,
+            "encode_vs_views": rows_t,
+            "encode_vs_resolution": rows_r,
+            "query_sweep": rows_q + rows_d,
+            "targets": {
+                "decode_r2 >= 0.99": fit_q["r2"] >= TARGETS["decode_r2"],
+                "encode_cv_across_q <= 0.03": enc_cv <= TARGETS["encode_cv_across_q"],
+                "chunk_peak_ratio <= 1.25": chunk_ratio <= TARGETS["chunk_peak_ratio"],
+            },
+            "paper_a800_fp16": PAPER_A800_FP16,
+        }
+    )
     return res
 
 
-def _precision_sweep(model, st: dict[str, Any], device: torch.device, dtype: torch.dtype, precisions: list[str]) -> dict[str, Any]:
+def _precision_sweep(
+    model, st: dict[str, Any], device: torch.device, dtype: torch.dtype, precisions: list[str]
+) -> dict[str, Any]:
     """Encode (T, S x S) and decode (one chunk, the largest Q <= chunk) in every precision, interleaved run by run."""
     T0, S = st["views"], st["size"]
     Q = max([q for q in st["q_list"] if q <= st["chunk_size"]] or [min(st["q_list"])])
@@ -230,12 +301,14 @@ def _precision_sweep(model, st: dict[str, Any], device: torch.device, dtype: tor
         def fn() -> Any:
             with C.precision_region(p, device, model):
                 encs[p] = model.encode(x)
+
         return fn
 
     def dec_fn(p: str):
         def fn() -> Any:
             with C.precision_region(p, device, model):
                 return model.query(encs[p], uv.to(dtype), s, t, chunk_size=Q)
+
         return fn
 
     ms: dict[str, dict[str, list[float]]] = {p: {"encode": [], "decode": []} for p in precisions}
@@ -248,11 +321,23 @@ def _precision_sweep(model, st: dict[str, Any], device: torch.device, dtype: tor
                 ms[p]["encode"].append(C.timed(enc_fn(p), device)[1])
                 ms[p]["decode"].append(C.timed(dec_fn(p), device)[1])
         ref = dec_fn(precisions[0])()
-        diffs = {p: {k: float((v.float() - dict(ref.items())[k].float()).abs().max()) for k, v in dec_fn(p)().items()}
-                 for p in precisions}
-    rows = [{"precision": p, "T": T0, "H": S, "W": S, "Q": Q, **{f"encode_{k}": v for k, v in C.summarize(ms[p]["encode"]).items()},
-             **{f"decode_{k}": v for k, v in C.summarize(ms[p]["decode"]).items()},
-             "max_abs_diff_vs_first": max(diffs[p].values())} for p in precisions]
+        diffs = {
+            p: {k: float((v.float() - dict(ref.items())[k].float()).abs().max()) for k, v in dec_fn(p)().items()}
+            for p in precisions
+        }
+    rows = [
+        {
+            "precision": p,
+            "T": T0,
+            "H": S,
+            "W": S,
+            "Q": Q,
+            **{f"encode_{k}": v for k, v in C.summarize(ms[p]["encode"]).items()},
+            **{f"decode_{k}": v for k, v in C.summarize(ms[p]["decode"]).items()},
+            "max_abs_diff_vs_first": max(diffs[p].values()),
+        }
+        for p in precisions
+    ]
     out: dict[str, Any] = {"precision_sweep": rows, "precision_max_abs_diff_per_output": diffs}
     med = {r["precision"]: r for r in rows}
     if "fp32" in med and "bf16" in med:
@@ -268,12 +353,23 @@ def _pm(r: dict[str, Any], key: str) -> str:
 def to_markdown(res: dict[str, Any]) -> str:
     """The result dict -> markdown: the three sweeps, the fits and the memory table."""
     st = res["settings"]
-    head = (C.result_heading("runtime.py", res) + f"; warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}")
-    t1 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_views"]])
-    t2 = C.markdown_table(["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_resolution"]])
+    head = (
+        C.result_heading("runtime.py", res)
+        + f"; warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}"
+    )
+    t1 = C.markdown_table(
+        ["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_views"]]
+    )
+    t2 = C.markdown_table(
+        ["T", "H x W", "encode ms"],
+        [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_resolution"]],
+    )
     t3 = C.markdown_table(
         ["mode", "Q (chunks)", "H x W", "encode ms", "query decode ms"],
-        [[r["mode"], f"{r['Q']:,} ({r['chunks']})", f"{r['H']}x{r['W']}", _pm(r, "encode"), _pm(r, "decode")] for r in res["query_sweep"]],
+        [
+            [r["mode"], f"{r['Q']:,} ({r['chunks']})", f"{r['H']}x{r['W']}", _pm(r, "encode"), _pm(r, "decode")]
+            for r in res["query_sweep"]
+        ],
     )
 
     def f(v: Any, spec: str = ".3f") -> str:
@@ -282,40 +378,103 @@ def to_markdown(res: dict[str, Any]) -> str:
     fits = C.markdown_table(
         ["figure", "measured", "paper (A800 FP16, DA3-Giant)"],
         [
-            ["encode ms per view", f"{f(res['encode_ms_per_view'], '.2f')} (R^2 {f(res['encode_views_r2'])})", "45.70 (R^2 0.995)"],
-            ["encode ms per image MP", f"{f(res['encode_ms_per_mp'], '.1f')} (R^2 {f(res['encode_resolution_r2'])})", "1260 (R^2 0.995)"],
-            ["decode ms per 1k queries", f"{res['decode_ms_per_1k']:.2f} (R^2 {res['decode_r2']:.4f})", "4.18 (R^2 1.000)"],
-            ["dense decode ms per 1k queries", f"{f(res['dense_ms_per_1k'], '.2f')} (R^2 {f(res['dense_r2'], '.4f')})", "R^2 0.999"],
+            [
+                "encode ms per view",
+                f"{f(res['encode_ms_per_view'], '.2f')} (R^2 {f(res['encode_views_r2'])})",
+                "45.70 (R^2 0.995)",
+            ],
+            [
+                "encode ms per image MP",
+                f"{f(res['encode_ms_per_mp'], '.1f')} (R^2 {f(res['encode_resolution_r2'])})",
+                "1260 (R^2 0.995)",
+            ],
+            [
+                "decode ms per 1k queries",
+                f"{res['decode_ms_per_1k']:.2f} (R^2 {res['decode_r2']:.4f})",
+                "4.18 (R^2 1.000)",
+            ],
+            [
+                "dense decode ms per 1k queries",
+                f"{f(res['dense_ms_per_1k'], '.2f')} (R^2 {f(res['dense_r2'], '.4f')})",
+                "R^2 0.999",
+            ],
             ["encode CV across Q", f"{100 * res['encode_cv_across_q']:.2f} %", "1.20 %"],
         ],
     )
     mem = res["memory"]
     t4 = C.markdown_table(
-        ["decoding", "Q", "chunk", "tensor peak MB", "returned outputs MB", "working MB (peak - outputs)", "RSS peak MB"],
         [
-            [name, q, c, mem[f"{key}_peak_mb"], mem.get(f"{key}_output_mb"), mem.get(f"{key}_working_mb"), mem[f"{key}_rss_peak_mb"]]
-            for name, key, q, c in (("one chunk", "one_chunk", min(mem["chunk_size"], mem["Q"]), mem["chunk_size"]),
-                                    ("chunked", "chunked", mem["Q"], mem["chunk_size"]),
-                                    ("unchunked", "unchunked", mem["Q"], mem["Q"]))
+            "decoding",
+            "Q",
+            "chunk",
+            "tensor peak MB",
+            "returned outputs MB",
+            "working MB (peak - outputs)",
+            "RSS peak MB",
+        ],
+        [
+            [
+                name,
+                q,
+                c,
+                mem[f"{key}_peak_mb"],
+                mem.get(f"{key}_output_mb"),
+                mem.get(f"{key}_working_mb"),
+                mem[f"{key}_rss_peak_mb"],
+            ]
+            for name, key, q, c in (
+                ("one chunk", "one_chunk", min(mem["chunk_size"], mem["Q"]), mem["chunk_size"]),
+                ("chunked", "chunked", mem["Q"], mem["chunk_size"]),
+                ("unchunked", "unchunked", mem["Q"], mem["Q"]),
+            )
         ],
     )
     ok = ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in res["targets"].items())
     with_out = res.get("chunk_peak_ratio_with_outputs")
-    tail = (f"chunked / one-chunk working memory = **{res['chunk_peak_ratio']:.3f}** (unchunked / one-chunk "
-            f"{res['unchunked_peak_ratio']:.2f}; whole peaks incl. the returned outputs: "
-            f"{'n/a' if with_out is None else f'{with_out:.3f}'}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
-            f"Peak method: {mem['method']}.\n\nTargets: {ok}")
+    tail = (
+        f"chunked / one-chunk working memory = **{res['chunk_peak_ratio']:.3f}** (unchunked / one-chunk "
+        f"{res['unchunked_peak_ratio']:.2f}; whole peaks incl. the returned outputs: "
+        f"{'n/a' if with_out is None else f'{with_out:.3f}'}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
+        f"Peak method: {mem['method']}.\n\nTargets: {ok}"
+    )
     t5 = C.markdown_table(
         ["precision", "T", "H x W", "Q", "encode ms", "decode ms", "max |diff| vs first"],
-        [[r["precision"], r["T"], f"{r['H']}x{r['W']}", f"{r['Q']:,}", _pm(r, "encode"), _pm(r, "decode"),
-          f"{r['max_abs_diff_vs_first']:.3g}"] for r in res.get("precision_sweep", [])],
+        [
+            [
+                r["precision"],
+                r["T"],
+                f"{r['H']}x{r['W']}",
+                f"{r['Q']:,}",
+                _pm(r, "encode"),
+                _pm(r, "decode"),
+                f"{r['max_abs_diff_vs_first']:.3g}",
+            ]
+            for r in res.get("precision_sweep", [])
+        ],
     )
     if "bf16_speedup_decode" in res:
-        t5 += (f"\n\nbf16 speed-up (interleaved): encode {res['bf16_speedup_encode']:.2f}x, "
-               f"decode {res['bf16_speedup_decode']:.2f}x")
-    return "\n\n".join([head, "Encode vs clip length", t1, "Encode vs resolution", t2,
-                        "Encode / decode vs query count", t3, "Fits (medians)", fits, "Peak memory of decoding", t4, tail,
-                        "Precisions (uq4r.precision regions, interleaved)", t5])
+        t5 += (
+            f"\n\nbf16 speed-up (interleaved): encode {res['bf16_speedup_encode']:.2f}x, "
+            f"decode {res['bf16_speedup_decode']:.2f}x"
+        )
+    return "\n\n".join(
+        [
+            head,
+            "Encode vs clip length",
+            t1,
+            "Encode vs resolution",
+            t2,
+            "Encode / decode vs query count",
+            t3,
+            "Fits (medians)",
+            fits,
+            "Peak memory of decoding",
+            t4,
+            tail,
+            "Precisions (uq4r.precision regions, interleaved)",
+            t5,
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ interleaved one by one so both see the same machine load. With ``--eval-clips N`
 models are evaluated at the end on N held-out clips of the training generator's regime
 (``uq4r.eval.protocols.evaluate``, fp32): the metrics at equal steps.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,9 +27,8 @@ from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import torch  # noqa: E402
-
 import _common as C  # noqa: E402
+import torch  # noqa: E402
 
 TRAIN_PRECISIONS = ("fp32", "bf16-mixed")
 
@@ -87,13 +87,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         from uq4r.lit.quickstart import held_out_regime
 
         d = cfg.data.train.datasets[next(k for k in cfg.data.train.datasets if cfg.data.train.datasets[k] is not None)]
-        clips = synthetic_eval_clips(num_clips=args.eval_clips, num_views=int(d.num_views), height=int(d.height),
-                                     width=int(d.width), **held_out_regime(d))
+        clips = synthetic_eval_clips(
+            num_clips=args.eval_clips,
+            num_views=int(d.num_views),
+            height=int(d.height),
+            width=int(d.width),
+            **held_out_regime(d),
+        )
     d = cfg.data.train.datasets
     first = d[next(k for k in d if d[k] is not None)]
-    out: dict[str, Any] = {"config": args.config, "overrides": list(args.override), "steps": args.steps,
-                           "clip": {k: first.get(k) for k in ("num_views", "height", "width", "num_queries")},
-                           "machine": C.machine_info(torch.device("cpu")), "precisions": {}}
+    out: dict[str, Any] = {
+        "config": args.config,
+        "overrides": list(args.override),
+        "steps": args.steps,
+        "clip": {k: first.get(k) for k in ("num_views", "height", "width", "num_queries")},
+        "machine": C.machine_info(torch.device("cpu")),
+        "precisions": {},
+    }
     for p, r in runs.items():
         total = [a + b for a, b in zip(r["data_s"], r["step_s"])]
         med = sorted(total)[len(total) // 2]
@@ -123,20 +133,46 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def to_markdown(res: dict[str, Any]) -> str:
     """Result dict -> markdown tables (throughput per precision; held-out metrics at equal steps)."""
-    rows = [[
-        res["config"], p, str(res["clip"]), f"{r['steps_per_s']:.2f}", r["step_ms"]["median"],
-        r["compute_ms"]["median"], r["data_ms"]["median"], f"{100 * r['data_share']:.1f} %", f"{r['final_loss_mean_last10']:.3f}",
-    ] for p, r in res["precisions"].items()]
-    parts = [f"Training throughput (CPU, real losses, batch 1, {res['steps']} interleaved steps per precision)\n\n" + C.markdown_table(
-        ["config", "precision", "clip", "steps/s", "step ms (median)", "model+loss+optimizer ms", "data ms", "data share",
-         "loss (last 10 steps)"], rows)]
+    rows = [
+        [
+            res["config"],
+            p,
+            str(res["clip"]),
+            f"{r['steps_per_s']:.2f}",
+            r["step_ms"]["median"],
+            r["compute_ms"]["median"],
+            r["data_ms"]["median"],
+            f"{100 * r['data_share']:.1f} %",
+            f"{r['final_loss_mean_last10']:.3f}",
+        ]
+        for p, r in res["precisions"].items()
+    ]
+    parts = [
+        f"Training throughput (CPU, real losses, batch 1, {res['steps']} interleaved steps per precision)\n\n"
+        + C.markdown_table(
+            [
+                "config",
+                "precision",
+                "clip",
+                "steps/s",
+                "step ms (median)",
+                "model+loss+optimizer ms",
+                "data ms",
+                "data share",
+                "loss (last 10 steps)",
+            ],
+            rows,
+        )
+    ]
     if "bf16_speedup_train" in res:
         parts.append(f"bf16-mixed speed-up per step: {res['bf16_speedup_train']:.2f}x")
     evals = {p: r["held_out"] for p, r in res["precisions"].items() if "held_out" in r}
     if evals:
         keys = sorted(set.intersection(*(set(v) for v in evals.values())))
-        parts.append("Held-out metrics at equal steps\n\n" + C.markdown_table(
-            ["metric", *evals], [[k, *[f"{evals[p][k]:.4g}" for p in evals]] for k in keys]))
+        parts.append(
+            "Held-out metrics at equal steps\n\n"
+            + C.markdown_table(["metric", *evals], [[k, *[f"{evals[p][k]:.4g}" for p in evals]] for k in keys])
+        )
     return "\n\n".join(parts)
 
 
@@ -147,8 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--precision", default=",".join(TRAIN_PRECISIONS),
-                    help=f"comma-separated training precisions, timed interleaved (of {', '.join(TRAIN_PRECISIONS)})")
+    ap.add_argument(
+        "--precision",
+        default=",".join(TRAIN_PRECISIONS),
+        help=f"comma-separated training precisions, timed interleaved (of {', '.join(TRAIN_PRECISIONS)})",
+    )
     ap.add_argument("--eval-clips", type=int, default=0, help="held-out clips to evaluate both models on at the end")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     ap.add_argument("--quick", action="store_true", help="5 timed steps")

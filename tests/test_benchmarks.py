@@ -3,6 +3,7 @@
 Benchmarks measure; these tests only prove the scripts run end to end, write the JSON
 keys other runs are compared on, and that the helpers compute what they claim.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -115,7 +116,10 @@ def test_runtime_smoke(tmp_path, keep_threads, capsys):
     # both precisions timed in the same run, and bf16 outputs stay near fp32 (tests/test_precision.py bounds them)
     assert [r["precision"] for r in res["precision_sweep"]] == ["fp32", "bf16"]
     assert res["bf16_speedup_decode"] > 0 and res["bf16_speedup_encode"] > 0
-    assert res["precision_sweep"][0]["max_abs_diff_vs_first"] == 0 and res["precision_sweep"][1]["max_abs_diff_vs_first"] < 0.5
+    assert (
+        res["precision_sweep"][0]["max_abs_diff_vs_first"] == 0
+        and res["precision_sweep"][1]["max_abs_diff_vs_first"] < 0.5
+    )
     out = capsys.readouterr().out
     assert "Encode vs clip length" in out and "| one chunk |" in out and "Precisions" in out
     assert (tmp_path / "r.md").read_text().strip() == out.strip()
@@ -155,10 +159,15 @@ def test_limit_smoke(tmp_path, keep_threads):
     assert res["best_matmul_dtype"] in ("fp32", "bf16")
     per = res["matmul_gflops_per_dtype"]
     assert res["best_matmul_gflops"] >= max(max(v.values()) for v in per.values())
-    assert set(res["decoder_flops_ratio_best"]) == set(qs) and set(res["decoder_gflops_per_precision"]) == {"fp32", "bf16"}
+    assert set(res["decoder_flops_ratio_best"]) == set(qs) and set(res["decoder_gflops_per_precision"]) == {
+        "fp32",
+        "bf16",
+    }
     for q in qs:
         p = res["decoder_fastest_precision"][q]
-        assert res["decoder_gflops_per_precision"][p][q] == max(v[q] for v in res["decoder_gflops_per_precision"].values())
+        assert res["decoder_gflops_per_precision"][p][q] == max(
+            v[q] for v in res["decoder_gflops_per_precision"].values()
+        )
         assert 0 < res["decoder_flops_ratio_best"][q] < 5
 
 

@@ -1,4 +1,5 @@
 """uq4r.precision: choosing bf16 / fp32, the bf16 region, and how far bf16 outputs stray from fp32."""
+
 from __future__ import annotations
 
 import argparse
@@ -7,7 +8,8 @@ import pytest
 import torch
 
 from uq4r import precision as P
-from uq4r.config import create_model, load_config
+from uq4r.config import load_config
+from uq4r.factory import create_model
 from uq4r.model import QUERY_FIELDS
 
 # Bounds on |bf16 - fp32| per output (tiny and paper-width models, docs/precision.md): measured medians

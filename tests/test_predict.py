@@ -1,4 +1,5 @@
 """`uq4r predict` end to end on the shared room frames, the Predictor API, checkpoints and bad inputs."""
+
 from __future__ import annotations
 
 import json
@@ -13,10 +14,32 @@ from uq4r import geometry
 from uq4r.export import NPZ_KEYS, load_predictions, read_ply
 from uq4r.predict import PredictOptions, Predictor, main, parse_frame_slice, read_input_frames
 
-ARGS = ["--config", "uq4r_tiny", "--max-side", "56", "--frames", "0:4", "--track-grid", "4", "--flow-stride", "2",
-        "--no-progress"]
-SMALL = ["--config", "uq4r_tiny", "--max-side", "28", "--frames", "0:2", "--track-grid", "2", "--flow-stride", "2",
-         "--no-progress"]
+ARGS = [
+    "--config",
+    "uq4r_tiny",
+    "--max-side",
+    "56",
+    "--frames",
+    "0:4",
+    "--track-grid",
+    "4",
+    "--flow-stride",
+    "2",
+    "--no-progress",
+]
+SMALL = [
+    "--config",
+    "uq4r_tiny",
+    "--max-side",
+    "28",
+    "--frames",
+    "0:2",
+    "--track-grid",
+    "2",
+    "--flow-stride",
+    "2",
+    "--no-progress",
+]
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +60,15 @@ def predicted(room, tmp_path_factory) -> Path:
 def test_cli_writes_every_documented_file(predicted):
     T = 4
     names = {p.relative_to(predicted).as_posix() for p in predicted.rglob("*") if p.is_file()}
-    expected = {"predictions.npz", "meta.json", "tracks.mp4", "trajectory.png", "overview.png", "points/static_fused.ply",
-                ".uq4r-output"}  # the marker that lets a later --overwrite replace the folder
+    expected = {
+        "predictions.npz",
+        "meta.json",
+        "tracks.mp4",
+        "trajectory.png",
+        "overview.png",
+        "points/static_fused.ply",
+        ".uq4r-output",
+    }  # the marker that lets a later --overwrite replace the folder
     expected |= {f"points/dynamic_{t:04d}.ply" for t in range(T)}
     for sub in ("tracks", "depth", "motion"):
         expected |= {f"{sub}/{sub}_{t:04d}.png" for t in range(T)}
@@ -163,7 +193,7 @@ def test_chunking_respects_memory_budget(room):
 def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
     from uq4r.backbones.pretrained import CheckpointError
     from uq4r.checkpoint import save_model_checkpoint
-    from uq4r.config import create_model
+    from uq4r.factory import create_model
 
     torch.manual_seed(1)
     model = create_model("uq4r_tiny")
@@ -285,7 +315,7 @@ def test_flow_stride_follows_the_points_budget_and_full_density(tmp_path, room):
     assert o.flow_stride is None and o.stride_for((350, 434)) == 4  # 88 x 109 = 9,592 <= 10,000 points
     for size, budget in (((350, 434), 1000), ((28, 42), 10_000), ((504, 504), 5000)):
         st = PredictOptions(flow_points=budget).stride_for(size)
-        n = lambda s: -(-size[0] // s) * -(-size[1] // s)  # noqa: E731
+        n = lambda s, size=size: -(-size[0] // s) * -(-size[1] // s)  # noqa: E731
         assert n(st) <= budget and (st == 1 or n(st - 1) > budget), (size, budget, st)
     assert PredictOptions(flow_stride=3).stride_for((350, 434)) == 3
     with pytest.raises(ValueError, match="flow_points"):
@@ -294,15 +324,32 @@ def test_flow_stride_follows_the_points_budget_and_full_density(tmp_path, room):
         PredictOptions(precision="fp16")
     p = Predictor("uq4r_tiny", device="cpu", track_grid=2, flow_points=54)
     plan = p.plan(3, (28, 42))
-    assert plan["flow_stride"] == 5 and plan["flow"] == 3 * 6 * 9 and plan["depth"] == 3 * 28 * 42 and plan["tracks"] == 12
+    assert (
+        plan["flow_stride"] == 5 and plan["flow"] == 3 * 6 * 9 and plan["depth"] == 3 * 28 * 42 and plan["tracks"] == 12
+    )
     frames, _, _ = read_input_frames(room, max_side=42, frames=slice(0, 3))
     assert p.predict(frames)["flow"].shape == (3, 6, 9, 3)
     est = p.estimate_seconds(frames)
     assert est["total"] == pytest.approx(sum(v for k, v in est.items() if k != "total")) and est["total"] > 0
     # --full-density is flow stride 1; it refuses a contradicting --flow-stride
     out = tmp_path / "full"
-    assert main([str(room), "--out", str(out), *SMALL[:SMALL.index("--flow-stride")], *SMALL[SMALL.index("--flow-stride") + 2 :], "--full-density",
-                 "--precision", "fp32", "--threads", "1"]) == 0
+    assert (
+        main(
+            [
+                str(room),
+                "--out",
+                str(out),
+                *SMALL[: SMALL.index("--flow-stride")],
+                *SMALL[SMALL.index("--flow-stride") + 2 :],
+                "--full-density",
+                "--precision",
+                "fp32",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     meta = json.loads((out / "meta.json").read_text())
     assert meta["options"]["flow_stride"] == 1 and meta["precision"] == "fp32" and meta["threads"] == 1
     full = load_predictions(out)
@@ -315,8 +362,8 @@ def test_full_density_with_a_stride_is_refused(tmp_path, room, capsys):
 
 
 def test_default_precision_and_threads(room):
-    from uq4r.predict import free_cpu_threads
     from uq4r.precision import cpu_has_fast_bf16
+    from uq4r.predict import free_cpu_threads
 
     p = Predictor("uq4r_tiny", device="cpu")
     assert p.precision == ("bf16" if cpu_has_fast_bf16() else "fp32")

@@ -16,13 +16,15 @@ depth are geometry), the dense heads, the position embedding and backbones too n
 the pyramid, fusion and decoder compute in bf16 and hand float32 on. Alignment and metrics run
 outside the region; code that must call them inside one wraps them in ``fp32_region(device)``.
 """
+
 from __future__ import annotations
 
 import argparse
 import contextlib
 import functools
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -130,7 +132,11 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
             full.extend(group.values())
     if isinstance(getattr(model, "position", None), nn.Module):
         full.append(model.position)
-    out = [getattr(model, n) for n in ("pyramid", "fusion", "decoder", "refiner") if isinstance(getattr(model, n, None), nn.Module)]
+    out = [
+        getattr(model, n)
+        for n in ("pyramid", "fusion", "decoder", "refiner")
+        if isinstance(getattr(model, n, None), nn.Module)
+    ]
     return {"fp32": full, "fp32_out": out}
 
 
@@ -167,7 +173,9 @@ def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: b
 
 
 @contextlib.contextmanager
-def inference_precision(dtype: torch.dtype, device: str | torch.device, model: nn.Module | None = None) -> Iterator[None]:
+def inference_precision(
+    dtype: torch.dtype, device: str | torch.device, model: nn.Module | None = None
+) -> Iterator[None]:
     """Run the enclosed model calls in ``dtype`` on ``device``: bf16 by autocast, fp32 as is.
 
     With ``model`` given, its ``sensitive_modules`` keep float32 inside the region (see there).
@@ -182,16 +190,21 @@ def inference_precision(dtype: torch.dtype, device: str | torch.device, model: n
     if dev_type not in ("cpu", "cuda"):
         raise ValueError(f"bf16 autocast is supported on cpu and cuda devices, not '{dev_type}'")
     keep = sensitive_modules(model) if model is not None else {"fp32": [], "fp32_out": []}
-    with fp32_modules(keep["fp32"], device), fp32_modules(keep["fp32_out"], device, inside=True), \
-            torch.autocast(dev_type, dtype=torch.bfloat16):
+    with (
+        fp32_modules(keep["fp32"], device),
+        fp32_modules(keep["fp32_out"], device, inside=True),
+        torch.autocast(dev_type, dtype=torch.bfloat16),
+    ):
         yield
 
 
 def add_precision_argument(parser: argparse.ArgumentParser, default: str = "auto") -> argparse.ArgumentParser:
     """Add ``--precision {auto,fp32,bf16}`` to a CLI parser -> the parser."""
     parser.add_argument(
-        "--precision", choices=PRECISIONS, default=default,
+        "--precision",
+        choices=PRECISIONS,
+        default=default,
         help="inference precision: auto = bf16 where the CPU has AMX / AVX-512 BF16 or the GPU supports bf16, "
-             f"else fp32; sensitive parts (cameras, confidences, geometry) stay fp32 (default {default})",
+        f"else fp32; sensitive parts (cameras, confidences, geometry) stay fp32 (default {default})",
     )
     return parser

@@ -13,6 +13,7 @@ One concern per module:
 
 Every name below was importable from the former single-file ``uq4r.predict`` and still is.
 """
+
 from __future__ import annotations
 
 from uq4r.predict.cli import main
@@ -22,5 +23,13 @@ from uq4r.predict.options import PredictOptions
 from uq4r.predict.outputs import write_outputs
 from uq4r.predict.predictor import Predictor
 
-__all__ = ["PredictOptions", "Predictor", "read_input_frames", "parse_frame_slice", "write_outputs", "main",
-           "load_predict_model", "free_cpu_threads"]
+__all__ = [
+    "PredictOptions",
+    "Predictor",
+    "read_input_frames",
+    "parse_frame_slice",
+    "write_outputs",
+    "main",
+    "load_predict_model",
+    "free_cpu_threads",
+]

@@ -1,4 +1,5 @@
 """``python -m uq4r.predict ...``: the same as ``uq4r predict ...``."""
+
 import sys
 
 from uq4r.predict.cli import main

@@ -1,4 +1,5 @@
 """``uq4r predict`` / ``python -m uq4r.predict``: arguments, threads, progress, the atomic output folder."""
+
 from __future__ import annotations
 
 import argparse
@@ -6,9 +7,10 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,8 +39,14 @@ def _tqdm_progress(enabled: bool) -> tuple[ProgressFn, Callable[[], None]]:
         if bar is None or bar.total != total:
             if bar is not None:
                 bar.close()
-            bar = bars[stage] = tqdm(total=total, desc=f"uq4r predict: {stage}", unit="chunk", leave=False,
-                                     disable=not enabled, file=sys.stderr)
+            bar = bars[stage] = tqdm(
+                total=total,
+                desc=f"uq4r predict: {stage}",
+                unit="chunk",
+                leave=False,
+                disable=not enabled,
+                file=sys.stderr,
+            )
         bar.n = done
         bar.refresh()
 
@@ -63,8 +71,11 @@ def _plain_progress(every_s: float = 5.0) -> tuple[ProgressFn, Callable[[], None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uq4r predict", description="Predict cameras, depth, 3D/2D tracks, scene flow and "
-                                "motion masks for a video file or an image folder (see docs/predict.md).")
+    p = argparse.ArgumentParser(
+        prog="uq4r predict",
+        description="Predict cameras, depth, 3D/2D tracks, scene flow and "
+        "motion masks for a video file or an image folder (see docs/predict.md).",
+    )
     p.add_argument("input", help="video file (anything OpenCV decodes) or folder of images")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="uq4r checkpoint (.pt/.ckpt) with state_dict + config_yaml")
@@ -73,21 +84,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder (only one uq4r wrote)")
     p.add_argument("--track-grid", type=int, default=None, help="N: track an N x N grid of the source frame")
     p.add_argument("--track-source", type=int, default=None, help="source frame of the tracks (index after --frames)")
-    p.add_argument("--max-side", type=int, default=504, help="resize so the longer side is at most this (>= 14; multiple of 14)")
+    p.add_argument(
+        "--max-side", type=int, default=504, help="resize so the longer side is at most this (>= 14; multiple of 14)"
+    )
     p.add_argument("--frames", default=None, help="a:b:step selection of input frames (Python slice, default all)")
     p.add_argument("--window", type=int, default=None, help="frames per window for long inputs")
     p.add_argument("--window-overlap", type=int, default=None, help="frames shared by consecutive windows")
-    p.add_argument("--flow-stride", type=int, default=None,
-                   help="pixel stride of the flow / motion-mask grid (default: from --flow-points)")
-    p.add_argument("--flow-points", type=int, default=None,
-                   help="flow grid points per frame that set the stride when --flow-stride is not given (default 10000)")
+    p.add_argument(
+        "--flow-stride",
+        type=int,
+        default=None,
+        help="pixel stride of the flow / motion-mask grid (default: from --flow-points)",
+    )
+    p.add_argument(
+        "--flow-points",
+        type=int,
+        default=None,
+        help="flow grid points per frame that set the stride when --flow-stride is not given (default 10000)",
+    )
     p.add_argument("--full-density", action="store_true", help="flow and motion masks on every pixel (--flow-stride 1)")
     p.add_argument("--memory-budget-mb", type=float, default=None, help="decoding memory budget in MB")
     p.add_argument("--metres-per-unit", type=float, default=None, help="metres per model unit (motion threshold)")
     p.add_argument("--device", default=None, help="torch device (default cuda if available)")
     add_precision_argument(p)
-    p.add_argument("--threads", type=int, default=None,
-                   help="CPU torch threads (default: the cores of this process's affinity that are idle now)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="CPU torch threads (default: the cores of this process's affinity that are idle now)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for --config (random weights)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
@@ -98,9 +123,11 @@ def _announce(predictor: Predictor, frames: torch.Tensor, threads: int | None, s
     T, _, H, W = frames.shape
     plan = predictor.plan(T, (H, W))
     where = f"{threads} thread{'s' if threads != 1 else ''}" if threads else str(predictor.device)
-    msg = (f"uq4r predict: {T} frames {W}x{H} in {plan['windows']} window(s), {predictor.precision}, {where}; queries: "
-           f"depth {plan['depth']:,}, tracks {plan['tracks']:,}, flow {plan['flow']:,} (stride {plan['flow_stride']}"
-           f"{', --full-density for every pixel' if plan['flow_stride'] > 1 else ''})")
+    msg = (
+        f"uq4r predict: {T} frames {W}x{H} in {plan['windows']} window(s), {predictor.precision}, {where}; queries: "
+        f"depth {plan['depth']:,}, tracks {plan['tracks']:,}, flow {plan['flow']:,} (stride {plan['flow_stride']}"
+        f"{', --full-density for every pixel' if plan['flow_stride'] > 1 else ''})"
+    )
     if not show:
         return None
     est = predictor.estimate_seconds(frames)["total"]
@@ -112,9 +139,15 @@ def _check_args(a: argparse.Namespace) -> None:
     """UserError for option values no run could use (before anything is loaded)."""
     if a.max_side is not None and a.max_side < 14:
         raise UserError(f"--max-side must be >= 14 (one 14-pixel patch), got {a.max_side}")
-    for flag, v, lo in (("--track-grid", a.track_grid, 1), ("--track-source", a.track_source, 0), ("--window", a.window, 2),
-                        ("--window-overlap", a.window_overlap, 1), ("--flow-stride", a.flow_stride, 1),
-                        ("--flow-points", a.flow_points, 1), ("--threads", a.threads, 1)):
+    for flag, v, lo in (
+        ("--track-grid", a.track_grid, 1),
+        ("--track-source", a.track_source, 0),
+        ("--window", a.window, 2),
+        ("--window-overlap", a.window_overlap, 1),
+        ("--flow-stride", a.flow_stride, 1),
+        ("--flow-points", a.flow_points, 1),
+        ("--threads", a.threads, 1),
+    ):
         if v is not None and v < lo:
             raise UserError(f"{flag} must be >= {lo}, got {v}")
     if a.full_density and a.flow_stride not in (None, 1):
@@ -135,10 +168,17 @@ def _run(a: argparse.Namespace) -> int:
     frame_sel = parse_frame_slice(a.frames)
     if not Path(a.input).exists():
         raise FileNotFoundError(f"input not found: {a.input} (expected a video file or a folder of images)")
-    opts = {"track_grid": a.track_grid, "track_source": a.track_source, "window": a.window,
-            "window_overlap": a.window_overlap, "flow_stride": 1 if a.full_density else a.flow_stride,
-            "flow_points": a.flow_points, "memory_budget_mb": a.memory_budget_mb, "metres_per_unit": a.metres_per_unit,
-            "precision": a.precision}
+    opts = {
+        "track_grid": a.track_grid,
+        "track_source": a.track_source,
+        "window": a.window,
+        "window_overlap": a.window_overlap,
+        "flow_stride": 1 if a.full_density else a.flow_stride,
+        "flow_points": a.flow_points,
+        "memory_budget_mb": a.memory_budget_mb,
+        "metres_per_unit": a.metres_per_unit,
+        "precision": a.precision,
+    }
     update, close = _tqdm_progress(not a.no_progress)
     output = safety.AtomicOutput(a.out, "predict", a.overwrite, inputs=[a.input, a.checkpoint])
     # SIGTERM unwinds like an error: the temp folder goes, the lock is released, nothing half-written stays
@@ -176,12 +216,16 @@ def _run(a: argparse.Namespace) -> int:
             "precision": predictor.precision,
             "threads": threads,
             "estimated_seconds": estimate,
-            "seconds": {"load": round(t1 - t0, 3), "predict": round(t2 - t1, 3), "write": round(time.perf_counter() - t2, 3)},
+            "seconds": {
+                "load": round(t1 - t0, 3),
+                "predict": round(t2 - t1, 3),
+                "write": round(time.perf_counter() - t2, 3),
+            },
             **summary,
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"uq4r predict: wrote {output.out} ({summary['frames']} frames {summary['image_size'][1]}x{summary['image_size'][0]}, "
-          f"{summary['tracks']} tracks, {summary['static_points']} fused static points) in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"uq4r predict: wrote {output.out} ({summary['frames']} frames {summary['image_size'][1]}x{summary['image_size'][0]}, "
+        f"{summary['tracks']} tracks, {summary['static_points']} fused static points) in {time.perf_counter() - t0:.1f} s"
+    )
     return 0
-
-

@@ -1,4 +1,5 @@
 """Input of ``uq4r predict``: a video file or an image folder -> resized frames, and the ``--frames`` slice."""
+
 from __future__ import annotations
 
 import os
@@ -32,8 +33,9 @@ def parse_frame_slice(spec: str | None) -> slice:
     return slice(*vals)
 
 
-def read_input_frames(path: str | os.PathLike, max_side: int | None = 504, frames: slice = slice(None),
-                      multiple: int = 14) -> tuple[Tensor, np.ndarray, tuple[int, int]]:
+def read_input_frames(
+    path: str | os.PathLike, max_side: int | None = 504, frames: slice = slice(None), multiple: int = 14
+) -> tuple[Tensor, np.ndarray, tuple[int, int]]:
     """A video file or image folder -> (frames (T, 3, h, w) in [0, 1] resized to multiples of ``multiple``,
     original frame indices (T,), original (H, W)). Errors name the offending file."""
     from uq4r.data.video import IMAGE_EXTENSIONS, list_images, read_image, resize_frames

@@ -1,4 +1,5 @@
 """Where a Predictor's model comes from (a model, a config name, a checkpoint) and how many CPU threads it gets."""
+
 from __future__ import annotations
 
 import os
@@ -16,35 +17,26 @@ def is_checkpoint_path(x: Any) -> bool:
     if not isinstance(x, (str, os.PathLike)):
         return False
     p = Path(x)
-    return p.suffix.lower() in (".pt", ".pth", ".ckpt", ".bin") or (p.is_file() and p.suffix.lower() not in (".yaml", ".yml"))
+    return p.suffix.lower() in (".pt", ".pth", ".ckpt", ".bin") or (
+        p.is_file() and p.suffix.lower() not in (".yaml", ".yml")
+    )
 
 
 def load_predict_model(source: Any, config: Any = None) -> torch.nn.Module:
     """A UniQuery4R, a checkpoint path or a config name / YAML -> UniQuery4R (on the CPU).
 
-    Checkpoints go through ``uq4r.checkpoint.load_model`` (strict, weights-only). ``config``
-    loads a checkpoint's weights into another config: ``load_model`` has no such argument, so
-    that case rebuilds from ``config`` and loads with the same strict check.
+    Checkpoints go through ``uq4r.checkpoint.load_model`` (strict, weights-only); ``config``
+    loads a checkpoint's weights into another config with the same strict check.
     """
     from uq4r.model import UniQuery4R
 
     if isinstance(source, UniQuery4R):
         return source
     if is_checkpoint_path(source):
-        if config is None:
-            from uq4r.checkpoint import load_model
+        from uq4r.checkpoint import load_model
 
-            return load_model(source)
-        from uq4r.checkpoint import model_state_dict, read_checkpoint
-        from uq4r.config import create_model, load_config
-        from uq4r.state_dict import check_state_dict
-
-        model = create_model(load_config(config))
-        sd = model_state_dict(read_checkpoint(source))
-        check_state_dict(model, sd, f"checkpoint {source} (loaded into config {config!r})")
-        model.load_state_dict(sd, strict=True)
-        return model
-    from uq4r.config import create_model
+        return load_model(source, config=config)
+    from uq4r.factory import create_model
 
     return create_model(source)
 

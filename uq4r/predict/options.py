@@ -1,9 +1,11 @@
 """``PredictOptions``: every setting of ``Predictor`` / ``uq4r predict``, with checks and the flow-grid rule."""
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Any
 
 from uq4r.eval.motion import MOVING_THRESHOLD_M
 from uq4r.precision import PRECISIONS
@@ -67,7 +69,7 @@ class PredictOptions:
         return st
 
     @classmethod
-    def merged(cls, *sources: Mapping[str, Any] | None) -> "PredictOptions":
+    def merged(cls, *sources: Mapping[str, Any] | None) -> PredictOptions:
         """Defaults updated by each mapping in turn; unknown keys raise KeyError naming the valid ones."""
         valid = {f.name for f in fields(cls)}
         kw: dict[str, Any] = {}

@@ -1,9 +1,11 @@
 """Output of ``uq4r predict``: predictions.npz, PLY point clouds and pictures (docs/predict.md lists them)."""
+
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,8 +33,12 @@ def _letterbox(img: np.ndarray, H: int, W: int) -> np.ndarray:
     return out
 
 
-def write_outputs(pred: Mapping[str, np.ndarray], out_dir: str | os.PathLike, options: PredictOptions,
-                  progress: ProgressFn | None = None) -> dict[str, Any]:
+def write_outputs(
+    pred: Mapping[str, np.ndarray],
+    out_dir: str | os.PathLike,
+    options: PredictOptions,
+    progress: ProgressFn | None = None,
+) -> dict[str, Any]:
     """Write predictions.npz, PLY clouds and pictures into ``out_dir`` (must exist) -> summary of written files."""
     from uq4r import export, viz
 
@@ -52,8 +58,9 @@ def write_outputs(pred: Mapping[str, np.ndarray], out_dir: str | os.PathLike, op
     sel = np.flatnonzero(static.reshape(-1))
     if sel.size > options.max_fused_points:
         sel = np.sort(np.random.default_rng(0).choice(sel, options.max_fused_points, replace=False))
-    export.write_ply(out / "points" / "static_fused.ply", pts.reshape(-1, 3)[sel], images.reshape(-1, 3)[sel],
-                     conf.reshape(-1)[sel])
+    export.write_ply(
+        out / "points" / "static_fused.ply", pts.reshape(-1, 3)[sel], images.reshape(-1, 3)[sel], conf.reshape(-1)[sel]
+    )
     for t in range(T):
         m = good[t] & dyn[t]
         export.write_ply(out / "points" / f"dynamic_{t:04d}.ply", pts[t][m], images[t][m], conf[t][m])
@@ -94,5 +101,10 @@ def write_outputs(pred: Mapping[str, np.ndarray], out_dir: str | os.PathLike, op
     viz.write_png(out / "overview.png", viz.overview(panels, columns=min(5, len(panels))))
     if progress is not None:
         progress("write", 4, 4)
-    return {"frames": T, "image_size": [H, W], "tracks": int(pred["tracks_2d"].shape[1]),
-            "static_points": int(sel.size), "dynamic_points": int((good & dyn).sum())}
+    return {
+        "frames": T,
+        "image_size": [H, W],
+        "tracks": int(pred["tracks_2d"].shape[1]),
+        "static_points": int(sel.size),
+        "dynamic_points": int((good & dyn).sum()),
+    }

@@ -23,12 +23,14 @@ Precision: ``options.precision`` (``uq4r.precision``); encode and query run insi
 Options come from ``PredictOptions`` defaults, then the config's ``predict:`` section
 (if any), then keyword arguments / command-line flags.
 """
+
 from __future__ import annotations
 
 import math
 import os
 import time
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -59,7 +61,9 @@ class Predictor:
     ``Predictor(model)`` wraps an existing ``UniQuery4R``. Keyword options: ``PredictOptions``.
     """
 
-    def __init__(self, config_or_checkpoint: Any = "uq4r_tiny", device: str | torch.device | None = None, **options: Any) -> None:
+    def __init__(
+        self, config_or_checkpoint: Any = "uq4r_tiny", device: str | torch.device | None = None, **options: Any
+    ) -> None:
         model = load_predict_model(config_or_checkpoint)
         cfg = getattr(model, "config", None)
         section = cfg.get("predict") if cfg is not None and hasattr(cfg, "get") else None
@@ -68,7 +72,9 @@ class Predictor:
 
             section = OmegaConf.to_container(section, resolve=True)
         self.options = PredictOptions.merged(section, options)
-        self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        self.device = (
+            torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        )
         self.model = model.to(self.device).eval()
         self.patch_size = int(getattr(model.backbone, "patch_size", 14))
         self.dtype = resolve_precision(self.options.precision, self.device)
@@ -80,7 +86,9 @@ class Predictor:
         return precision_name(self.dtype)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, config: Any = None, device: str | torch.device | None = None, **options: Any) -> "Predictor":
+    def from_checkpoint(
+        cls, path: str | os.PathLike, config: Any = None, device: str | torch.device | None = None, **options: Any
+    ) -> Predictor:
         """Rebuild the model from a checkpoint's config (or ``config`` when given) and load its weights strictly."""
         return cls(load_predict_model(path, config), device=device, **options)
 
@@ -139,21 +147,39 @@ class Predictor:
             none = enc.targets.new_zeros(1, 0, 2)
             idx = torch.zeros(1, 0, dtype=torch.long, device=none.device)
             with inference_precision(self.dtype, self.device, self.model):
-                self._head_fields = {h: {k for k, _ in self.model.query(enc, none, idx, idx, heads=[h]).items()}
-                                     for h in self.model.heads}
+                self._head_fields = {
+                    h: {k for k, _ in self.model.query(enc, none, idx, idx, heads=[h]).items()}
+                    for h in self.model.heads
+                }
         names = [h for h, keys in self._head_fields.items() if keys & set(fields_needed)]
         return names or None
 
-    def _decode(self, enc, uv: Tensor, s: Tensor, t: Tensor, keep: Callable[[Any], dict[str, Tensor]], chunk: int,
-                stage: str, progress: ProgressFn | None, heads: list[str] | None = None) -> dict[str, Tensor]:
+    def _decode(
+        self,
+        enc,
+        uv: Tensor,
+        s: Tensor,
+        t: Tensor,
+        keep: Callable[[Any], dict[str, Tensor]],
+        chunk: int,
+        stage: str,
+        progress: ProgressFn | None,
+        heads: list[str] | None = None,
+    ) -> dict[str, Tensor]:
         """Decode flat queries uv (Q, 2), s, t (Q,) in chunks with ``heads``; ``keep`` picks the fields to move to the CPU."""
         Q = uv.shape[0]
         parts: dict[str, list[Tensor]] = {}
         n = max(1, math.ceil(Q / chunk))
         for k, i in enumerate(range(0, Q, chunk)):
             with inference_precision(self.dtype, self.device, self.model):
-                out = self.model.query(enc, uv[None, i : i + chunk], s[None, i : i + chunk], t[None, i : i + chunk],
-                                       chunk_size=chunk, heads=heads)
+                out = self.model.query(
+                    enc,
+                    uv[None, i : i + chunk],
+                    s[None, i : i + chunk],
+                    t[None, i : i + chunk],
+                    chunk_size=chunk,
+                    heads=heads,
+                )
             for name, v in keep(out).items():
                 parts.setdefault(name, []).append(v[0].float().cpu())
             if progress is not None:
@@ -184,7 +210,9 @@ class Predictor:
             enc = self.model.encode(x[None].to(dev))
         if progress is not None:
             progress("encode", 1, 1)
-        enc_bytes = sum(p.numel() * p.element_size() for p in enc.pyramid) + enc.targets.numel() * enc.targets.element_size()
+        enc_bytes = (
+            sum(p.numel() * p.element_size() for p in enc.pyramid) + enc.targets.numel() * enc.targets.element_size()
+        )
         chunk = self.chunk_size((H, W), enc_bytes)
         out: dict[str, np.ndarray] = {}
 
@@ -195,8 +223,17 @@ class Predictor:
         # dense depth: one self-pair query per pixel centre of every view, view-major
         grid = geometry.pixel_grid(H, W, 1, device=dev)
         views = torch.arange(T, device=dev).repeat_interleave(grid.shape[0])
-        d = self._decode(enc, grid.repeat(T, 1), views, views, lambda o: {"depth": o.depth, "depth_conf": o.depth_conf},
-                         chunk, "depth", progress, self.heads_for(enc, _DEPTH_FIELDS))
+        d = self._decode(
+            enc,
+            grid.repeat(T, 1),
+            views,
+            views,
+            lambda o: {"depth": o.depth, "depth_conf": o.depth_conf},
+            chunk,
+            "depth",
+            progress,
+            self.heads_for(enc, _DEPTH_FIELDS),
+        )
         out["depth"] = d["depth"].reshape(T, H, W).numpy()
         out["depth_conf"] = d["depth_conf"].reshape(T, H, W).numpy()
 
@@ -211,16 +248,24 @@ class Predictor:
         else:
             pts = torch.as_tensor(np.asarray(track_points, dtype=np.float32))
             if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
-                raise ValueError(f"track_points must be (Q, 2) pixel coordinates with Q >= 1, got shape {tuple(pts.shape)}")
+                raise ValueError(
+                    f"track_points must be (Q, 2) pixel coordinates with Q >= 1, got shape {tuple(pts.shape)}"
+                )
             if not bool(torch.isfinite(pts).all()):
                 raise ValueError("track_points contain NaN or inf")
         Q = pts.shape[0]
         uv = geometry.pixel_to_normalized(pts, H, W).to(dev)
         tgt = torch.arange(T, device=dev).repeat_interleave(Q)
         tr = self._decode(
-            enc, uv.repeat(T, 1), torch.full_like(tgt, src), tgt,
+            enc,
+            uv.repeat(T, 1),
+            torch.full_like(tgt, src),
+            tgt,
             lambda o: {"point": o.point, "corr": o.corr, "vis": o.corr_conf[..., 0], "conf": o.point_conf},
-            chunk, "tracks", progress, self.heads_for(enc, _TRACK_FIELDS),
+            chunk,
+            "tracks",
+            progress,
+            self.heads_for(enc, _TRACK_FIELDS),
         )
         vis_prob = torch.sigmoid(tr["vis"]).reshape(T, Q)
         out["tracks_3d"] = tr["point"].reshape(T, Q, 3).numpy()
@@ -238,8 +283,17 @@ class Predictor:
             ps, pt = motion_mask_pairs(T, device=dev)
             fgrid = geometry.pixel_grid(H, W, st, device=dev)
             G = fgrid.shape[0]
-            fl = self._decode(enc, fgrid.repeat(T, 1), ps.repeat_interleave(G), pt.repeat_interleave(G),
-                              lambda o: {"flow": o.flow}, chunk, "flow", progress, self.heads_for(enc, _FLOW_FIELDS))
+            fl = self._decode(
+                enc,
+                fgrid.repeat(T, 1),
+                ps.repeat_interleave(G),
+                pt.repeat_interleave(G),
+                lambda o: {"flow": o.flow},
+                chunk,
+                "flow",
+                progress,
+                self.heads_for(enc, _FLOW_FIELDS),
+            )
             flow = fl["flow"].reshape(T, hf, wf, 3)
             pairs = torch.stack([ps, pt], dim=-1).cpu()
         else:  # a single frame has no pair: no motion
@@ -248,7 +302,9 @@ class Predictor:
         out["flow"] = flow.numpy()
         out["flow_pairs"] = pairs.numpy().astype(np.int64)
         out["flow_stride"] = np.asarray(st, dtype=np.int64)
-        out["motion_mask"] = motion_masks_from_flow(flow, scale=opt.metres_per_unit, threshold=opt.motion_threshold_m).numpy()
+        out["motion_mask"] = motion_masks_from_flow(
+            flow, scale=opt.metres_per_unit, threshold=opt.motion_threshold_m
+        ).numpy()
         out["metres_per_unit"] = np.asarray(opt.metres_per_unit, dtype=np.float64)
         out["motion_threshold_m"] = np.asarray(opt.motion_threshold_m, dtype=np.float64)
 
@@ -270,8 +326,14 @@ class Predictor:
         ranges = window_ranges(num_frames, self.options.window, self.options.window_overlap)
         frames = sum(b - a for a, b in ranges)
         grid = math.ceil(H / st) * math.ceil(W / st)
-        return {"windows": len(ranges), "frames_encoded": frames, "flow_stride": st, "depth": frames * H * W,
-                "tracks": frames * self.options.track_grid**2, "flow": frames * grid if num_frames >= 2 else 0}
+        return {
+            "windows": len(ranges),
+            "frames_encoded": frames,
+            "flow_stride": st,
+            "depth": frames * H * W,
+            "tracks": frames * self.options.track_grid**2,
+            "flow": frames * grid if num_frames >= 2 else 0,
+        }
 
     @torch.no_grad()
     def estimate_seconds(self, frames: Any, probe_frames: int = 2, probe_queries: int = 2048) -> dict[str, float]:
