@@ -115,8 +115,9 @@ def demo_main(argv: list[str]) -> int:
     for name, v in out.items():
         if name in ("point", "flow", "corr", "depth", "point_conf", "depth_conf", "corr_conf"):
             print(f"  {name:<11} {str(tuple(v.shape)):<16} finite={bool(torch.isfinite(v).all())}")
-    print(f"dense: s=0 -> t={a.views - 1} stride 2 grid {tuple(dense.point.shape[1:3])} in {1e3 * (t3 - t2):.1f} ms")
-    if w2c is not None:
+    grid = tuple(dense.point.shape[1:3]) if dense.point is not None else "(no point head)"
+    print(f"dense: s=0 -> t={a.views - 1} stride 2 grid {grid} in {1e3 * (t3 - t2):.1f} ms")
+    if w2c is not None and K is not None:
         print(f"cameras: world-to-camera extrinsics {tuple(w2c.shape)}, intrinsics {tuple(K.shape)}")
     print("(untrained weights: run `uq4r quickstart` to train the tiny model)")
     return 0

@@ -44,8 +44,8 @@ def to_unit_range(x: Tensor, dtype: torch.dtype = torch.float32, what: str = "im
         raise ValueError(f"{what} must be uint8 (0..255) or floating point in [0, 1], got dtype {x.dtype}")
     if x.numel() == 0:
         return x.to(dtype)
-    lo, hi = torch.aminmax(x.detach().float() if x.dtype in (torch.float16, torch.bfloat16) else x.detach())
-    lo, hi = float(lo), float(hi)
+    lo_t, hi_t = torch.aminmax(x.detach().float() if x.dtype in (torch.float16, torch.bfloat16) else x.detach())
+    lo, hi = float(lo_t), float(hi_t)
     if not (torch.isfinite(torch.tensor([lo, hi])).all()):
         raise ValueError(f"{what} contain NaN or inf")
     if lo < -RANGE_TOLERANCE or hi > 1 + RANGE_TOLERANCE:

@@ -124,6 +124,13 @@ class QueryOutput:
         if not isinstance(self.raw, RawOutputs):
             self.raw = RawOutputs(self.raw)
 
+    def require(self, name: str) -> Tensor:
+        """The standard field ``name``; ValueError when the model has no head for it (it is None)."""
+        v = getattr(self, name)
+        if v is None:
+            raise ValueError(f"the model gives no '{name}' output: no head for it is configured")
+        return v
+
     def items(self) -> list[tuple[str, Tensor]]:
         """All non-None tensors, standard fields then raw, as (name, tensor)."""
         out = [(f, getattr(self, f)) for f in QUERY_FIELDS if getattr(self, f) is not None]

@@ -124,8 +124,7 @@ def _run(fixture: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str]]:
         return diffs, notes
     from uq4r.backbones.da3 import run_fixture as da3_run_fixture
 
-    diffs: dict[str, float] = {}
-    notes: dict[str, str] = {}
+    diffs, notes = {}, {}  # typed by the vggt branch's compare_outputs above
     for variant in _da3_variants(fixture):
         ours = da3_run_fixture(fixture, variant)
         d, n = compare_outputs(ours, flatten_outputs(fixture[variant]))

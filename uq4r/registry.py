@@ -16,6 +16,7 @@ explicit match in the target view).
 
 from __future__ import annotations
 
+import builtins
 import difflib
 import fnmatch
 import importlib
@@ -158,7 +159,7 @@ class Registry:
         entry = self.entry(name)
         return {"name": entry.name, **entry.test_config}
 
-    def accepted_kwargs(self, name: str) -> list[str] | None:
+    def accepted_kwargs(self, name: str) -> builtins.list[str] | None:  # `list` here is Registry.list
         """Keyword arguments the constructor accepts; None when it takes ``**kwargs``."""
         fn = self.get(name)
         sig = inspect.signature(fn)

@@ -72,7 +72,7 @@ def load_torch_file(path: str | os.PathLike, what: str = "checkpoint", mmap: boo
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
-    kw = {"map_location": "cpu", "weights_only": True, "mmap": mmap}
+    kw: dict[str, Any] = {"map_location": "cpu", "weights_only": True, "mmap": mmap}
     try:
         return torch.load(str(path), **kw)
     except pickle.UnpicklingError as err:

@@ -183,7 +183,7 @@ def plot_trajectory_topdown(
     forward = R[:, 2, :]  # camera z axis in world = third row of R
     span = max(float(np.ptp(centres[:, [0, 2]], axis=0).max()), 1e-3)
     fig = Figure(figsize=(5, 5), dpi=100)
-    FigureCanvasAgg(fig)
+    canvas = FigureCanvasAgg(fig)  # attaches itself as fig.canvas
     ax = fig.add_subplot(1, 1, 1)
     T = E.shape[0]
     colours = _cmap("viridis")(np.linspace(0, 1, max(T, 2)))[:T]
@@ -208,8 +208,8 @@ def plot_trajectory_topdown(
     ax.legend(loc="best", fontsize=8)
     ax.grid(True, lw=0.3)
     fig.tight_layout()
-    fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    canvas.draw()
+    img = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     if path is not None:
         write_png(path, img)
     return img
@@ -254,7 +254,7 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 
         raise ValueError("write_video needs at least one frame")
     H, W = _check_image(frames[0], "frames[0]").shape[:2]
     path = Path(path)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), float(fps), (W, H))
     if not writer.isOpened():
         raise OSError(f"OpenCV could not open an MP4 writer for {path}")
     try:

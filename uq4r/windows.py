@@ -123,8 +123,8 @@ def fit_overlap_sim3(
     if idx.size < 3:
         raise ValueError(f"window alignment needs >= 3 valid overlapping points, found {idx.size}")
     src, dst = p_win.reshape(-1, 3)[idx], p_ref.reshape(-1, 3)[idx]
-    R, t, s = umeyama(torch.from_numpy(src), torch.from_numpy(dst), with_scale=True)
-    R, t = R.numpy(), t.numpy()
+    R_t, t_t, s = umeyama(torch.from_numpy(src), torch.from_numpy(dst), with_scale=True)
+    R, t = R_t.numpy(), t_t.numpy()
     resid = float(np.sqrt(np.mean(np.sum((s * src @ R.T + t - dst) ** 2, axis=-1))))
     return float(s), R, t, resid
 

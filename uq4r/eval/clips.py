@@ -134,6 +134,7 @@ def load_folder_clips(
             "scene": scene.name,
         }
         if depth is not None:
+            assert valid is not None  # RawClip sets depth_valid whenever depth is set
             clip.update(depth=depth, depth_valid=valid, scale=clip_scale(depth, valid, clip["intrinsics"], w2c))
         else:
             clip["scale"] = torch.tensor(1.0)

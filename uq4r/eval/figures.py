@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from uq4r.model import UniQuery4R
 
 __all__ = ["comparison_figure"]
 
@@ -50,6 +53,7 @@ def comparison_figure(
 
     images = clip["images"]
     T, _, H, W = images.shape
+    model = cast("UniQuery4R", model)  # duck-typed: any module with UniQuery4R's encode/query interface
     device = next(model.parameters()).device
     model.eval()
     enc = model.encode(images[None].to(device))
@@ -61,9 +65,9 @@ def comparison_figure(
     valid = clip["depth_valid"][:, ::stride, ::stride]
     scale = (gt_d[valid].median() / pred_d[valid].median()).item() if bool(valid.any()) else 1.0
     pred_d = pred_d * scale
-    flow = model.query_dense(enc, s=0, t=T - 1, stride=stride, heads=["flow"]).flow[0].norm(dim=-1).cpu() * float(
-        clip["scale"]
-    )
+    flow = model.query_dense(enc, s=0, t=T - 1, stride=stride, heads=["flow"]).require("flow")[0].norm(
+        dim=-1
+    ).cpu() * float(clip["scale"])
     gt_flow = None
     if scene is not None:
         g = scene.query(grid.cpu(), torch.zeros(grid.shape[0], dtype=torch.long), torch.full((grid.shape[0],), T - 1))
@@ -93,7 +97,7 @@ def comparison_figure(
 
     if "trajectories" in clip:
         uv, s, t = frame0_track_queries(clip["query_uv"][None].to(device), T)
-        corr = tracks_from_queries(model.query(enc, uv, s, t, heads=["corr"]).corr, T)[0].cpu()
+        corr = tracks_from_queries(model.query(enc, uv, s, t, heads=["corr"]).require("corr"), T)[0].cpu()
         gt_uv = gt_track_uv(clip["trajectories"], clip["extrinsics"], clip["intrinsics"], H, W)
         dyn = dynamic_track_mask(clip["trajectories"].double(), DYNAMIC_PATH_THRESHOLD_M, clip["track_valid"].bool())
         order = torch.argsort(dyn.float(), descending=True, stable=True)[:max_tracks]

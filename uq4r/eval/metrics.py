@@ -121,6 +121,7 @@ def worldtrack_points(
     out = {"apd": _apd(s * p, g, thresholds), "epe": _epe(s * p, g), "scale": s}
     if dynamic is not None:
         d = _broadcast_mask(dynamic, shape, p_all.device, "dynamic")
+        assert d is not None  # a given mask broadcasts to a tensor
         d = d if v is None else d & v
         if not bool(d.any()):
             raise ValueError("the dynamic subset is empty (all points static or invalid)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor
@@ -30,6 +30,9 @@ from uq4r.eval.metrics import (
 from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
 from uq4r.eval.validation import clip_name, validate_eval_clip
 from uq4r.geometry import invert_extrinsics, pixel_grid
+
+if TYPE_CHECKING:
+    from uq4r.model import UniQuery4R
 
 __all__ = [
     "PREDICTORS",
@@ -296,15 +299,16 @@ def evaluate_clip(
         return _guarded(const_depth, DEPTH_KEYS, who, "depth metrics")
     if model is None:
         raise ValueError("predictor 'model' needs a model")
+    model = cast("UniQuery4R", model)  # duck-typed: any module with UniQuery4R's encode/query interface
     device = next(model.parameters()).device
-    out: dict[str, float] = {}
+    out = {}
     with torch.inference_mode():
         enc = model.encode(clip["images"][None].to(device=device, dtype=torch.float32))
         if has_tracks:
             uv, s, t = frame0_track_queries(clip["query_uv"][None].to(device=device, dtype=torch.float32), T)
             q = model.query(enc, uv, s, t, chunk_size)
-            pts = tracks_from_queries(q.point, T)[0].double().cpu()
-            flw = tracks_from_queries(q.flow, T)[0].double().cpu()
+            pts = tracks_from_queries(q.require("point"), T)[0].double().cpu()
+            flw = tracks_from_queries(q.require("flow"), T)[0].double().cpu()
             out.update(_track_metrics(pts, flw, clip, aligned=True, who=who))
             crr = tracks_from_queries(q.corr, T)[0].double().cpu() if q.corr is not None else None
             out.update(_diagnostics(flw, crr, clip, float(clip.get("scale", 1.0)), who))
@@ -337,7 +341,7 @@ def evaluate_clip(
     return out
 
 
-def dense_source_depth(model: torch.nn.Module, enc: Any, stride: int = 1, chunk_size: int | None = None) -> Tensor:
+def dense_source_depth(model: UniQuery4R, enc: Any, stride: int = 1, chunk_size: int | None = None) -> Tensor:
     """Source depth of every view on a pixel grid every ``stride`` px -> (B, T, ceil(H/s), ceil(W/s)).
 
     One call with mixed (s = t = view) queries: chunked inside, no loop over views; depth
@@ -349,5 +353,5 @@ def dense_source_depth(model: torch.nn.Module, enc: Any, stride: int = 1, chunk_
     grid = pixel_grid(H, W, int(stride), device=device)
     views = torch.arange(T, device=device).repeat_interleave(grid.shape[0])[None].expand(B, -1)
     uv = grid.repeat(T, 1)[None].expand(B, -1, -1)
-    d = model.query(enc, uv, views, views, chunk_size, heads=["depth"]).depth
+    d = model.query(enc, uv, views, views, chunk_size, heads=["depth"]).require("depth")
     return d.reshape(B, T, math.ceil(H / stride), math.ceil(W / stride))

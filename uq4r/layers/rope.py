@@ -70,8 +70,10 @@ class RotaryEmbedding2D(nn.Module):
         """Positions (L, 2) as (row, col) -> (cos, sin), each (L, head_dim)."""
         return rope_2d_tables(positions, head_dim, self.frequency, dtype)
 
+    # Shadows nn.Module.apply (a true override mismatch): the public name is kept because callers use
+    # RotaryEmbedding2D.apply(x, tables); so Module.apply(fn) must not recurse into this module.
     @staticmethod
-    def apply(x: Tensor, tables: RopeTables) -> Tensor:
+    def apply(x: Tensor, tables: RopeTables) -> Tensor:  # type: ignore[override]
         """Rotate x (..., L, head_dim) with ``tables`` (each (L, head_dim))."""
         return apply_rope_2d(x, *tables)
 
