@@ -116,3 +116,45 @@ def test_narrow_backbones_stay_fp32_wide_ones_do_not():
             low = tiny.encode(x)
     assert torch.equal(ref.camera_tokens, low.camera_tokens)  # the backbone ran in fp32
     assert not torch.equal(ref.targets, low.targets)  # the pyramid after it did not
+
+
+def test_eval_metrics_of_a_checkpoint_agree_in_bf16_and_fp32(tmp_path) -> None:
+    """Held-out metrics of a quickstart-architecture checkpoint: bf16 (encode/query only) within 2 % of fp32."""
+    import math
+    from pathlib import Path
+
+    from uq4r.checkpoint import load_model
+    from uq4r.eval.cli import main as eval_main
+    from uq4r.eval.protocols import evaluate, synthetic_eval_clips
+    from uq4r.precision import PrecisionModel
+
+    ckpt = Path(__file__).parent / "data" / "compat_v0_1_0.ckpt"
+    model = load_model(ckpt)
+    clips = synthetic_eval_clips(num_clips=2, num_views=3, height=56, width=56, num_tracks=64)
+    fp32 = evaluate(model, clips, depth_stride=2)
+    bf16 = evaluate(PrecisionModel(model, torch.bfloat16, "cpu"), clips, depth_stride=2)
+    assert fp32.keys() == bf16.keys()
+    for k, v in fp32.items():
+        if math.isfinite(v):
+            assert bf16[k] == pytest.approx(v, rel=0.02, abs=1e-3), k
+    out = tmp_path / "ev"
+    rc = eval_main(
+        [
+            "--checkpoint",
+            str(ckpt),
+            "--num-clips",
+            "1",
+            "--views",
+            "2",
+            "--size",
+            "56",
+            "56",
+            "--num-tracks",
+            "32",
+            "--precision",
+            "bf16",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0 and (out / "eval.json").is_file()

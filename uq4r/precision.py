@@ -33,6 +33,7 @@ __all__ = [
     "PRECISIONS",
     "cpu_has_fast_bf16",
     "resolve_precision",
+    "PrecisionModel",
     "precision_name",
     "inference_precision",
     "fp32_region",
@@ -208,3 +209,38 @@ def add_precision_argument(parser: argparse.ArgumentParser, default: str = "auto
         f"else fp32; sensitive parts (cameras, confidences, geometry) stay fp32 (default {default})",
     )
     return parser
+
+
+class PrecisionModel(nn.Module):
+    """A model whose ``encode`` / ``query`` / ``query_dense`` run in ``dtype`` (the policy of ``inference_precision``).
+
+    For callers that only see a model (``uq4r eval``'s ``evaluate``): what they compute from the
+    outputs -- alignment, metrics -- stays outside the bf16 region, because only the three model
+    calls enter it. Every output is float32 (see ``sensitive_modules``).
+    """
+
+    def __init__(self, model: nn.Module, dtype: torch.dtype, device: str | torch.device) -> None:
+        super().__init__()
+        self.model = model
+        self.dtype = dtype
+        self.device_type = torch.device(device).type
+
+    @property
+    def backbone(self) -> nn.Module:
+        """The wrapped model's backbone (callers read its ``patch_size``)."""
+        return self.model.backbone  # type: ignore[return-value]  # UniQuery4R's attribute, typed nn.Module|Tensor
+
+    def encode(self, images: torch.Tensor) -> Any:
+        """images (B, T, 3, H, W) -> EncodedClip, computed in ``dtype``."""
+        with inference_precision(self.dtype, self.device_type, self.model):
+            return self.model.encode(images)  # type: ignore[operator]  # duck-typed UniQuery4R
+
+    def query(self, *args: Any, **kwargs: Any) -> Any:
+        """UniQuery4R.query in ``dtype`` -> QueryOutput (float32 tensors)."""
+        with inference_precision(self.dtype, self.device_type, self.model):
+            return self.model.query(*args, **kwargs)  # type: ignore[operator]  # duck-typed UniQuery4R
+
+    def query_dense(self, *args: Any, **kwargs: Any) -> Any:
+        """UniQuery4R.query_dense in ``dtype`` -> QueryOutput of (B, Hs, Ws, ...) float32 tensors."""
+        with inference_precision(self.dtype, self.device_type, self.model):
+            return self.model.query_dense(*args, **kwargs)  # type: ignore[operator]  # duck-typed UniQuery4R

@@ -12,6 +12,7 @@ import torch
 
 from uq4r.eval.clips import EVAL_SEED, load_folder_clips, synthetic_eval_clips
 from uq4r.eval.evaluation import evaluate, write_report
+from uq4r.precision import PrecisionModel, add_precision_argument, precision_name, resolve_precision
 
 __all__ = ["main"]
 
@@ -75,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--no-baseline", action="store_true", help="skip the zero-motion baseline row")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
+    # fp32 by default: recorded evaluation numbers stay comparable; bf16 differences are bounded in tests
+    add_precision_argument(p, default="fp32")
     a = p.parse_args(argv)
     from uq4r.errors import run_cli
 
@@ -103,6 +106,10 @@ def _run_eval(a: argparse.Namespace) -> int:
         raise UserError(f"--data must be 'synthetic' or a folder, got {a.data!r}")
     model, model_name = _build_model(a.config, a.checkpoint, a.override, a.device)
     patch = int(getattr(model.backbone, "patch_size", 14))
+    dtype = resolve_precision(a.precision, a.device)
+    if dtype != torch.float32:  # only encode / query enter bf16; alignment and metrics stay fp32
+        model = PrecisionModel(model, dtype, a.device)
+    print(f"uq4r eval: precision {precision_name(dtype)} ({a.precision})", file=sys.stderr)
     if a.data == "synthetic":
         H, W = a.size or (112, 112)
         tag = "synthetic"
