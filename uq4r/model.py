@@ -178,8 +178,7 @@ class UniQuery4R(nn.Module):
     for configs and checkpoints that predate ``position``.
     """
 
-    # set outside __init__: by create_model (the full config) and apply_published_weights (its reports)
-    config: DictConfig
+    config: DictConfig  # set by create_model (the full config)
     published_weights: list[WeightsReport]
 
     def __init__(
@@ -281,7 +280,7 @@ class UniQuery4R(nn.Module):
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
         )
-        apply_published_weights(self, published)
+        self.published_weights = apply_published_weights(self, published)
 
     # -- encoding -----------------------------------------------------------------------
     def encode(self, images: Tensor) -> EncodedClip:

@@ -24,15 +24,12 @@ import sys
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from torch import Tensor, nn
 
 from uq4r.backbones.pretrained import read_state_dict
 from uq4r.state_dict import CheckpointError, check_state_dict
-
-if TYPE_CHECKING:
-    from uq4r.model import UniQuery4R
 
 __all__ = [
     "LAYOUTS",
@@ -161,8 +158,8 @@ def load_part_weights(module: nn.Module, part: str, path: str | os.PathLike, qui
     return report
 
 
-def apply_published_weights(model: UniQuery4R, weights: Mapping[str, str]) -> list[WeightsReport]:
-    """Load every {part: path} of ``pop_weights`` into ``model.<part>``; kept as ``model.published_weights``."""
+def apply_published_weights(model: nn.Module, weights: Mapping[str, str]) -> list[WeightsReport]:
+    """Load every {part: path} of ``pop_weights`` into ``model.<part>`` -> the reports (UniQuery4R keeps them)."""
     reports: list[WeightsReport] = []
     if not _SKIP:
         for part, path in weights.items():
@@ -170,7 +167,6 @@ def apply_published_weights(model: UniQuery4R, weights: Mapping[str, str]) -> li
             if module is None:
                 raise KeyError(f"model.{part}.weights is set but the model has no {part}")
             reports.append(load_part_weights(module, part, path))
-    model.published_weights = reports
     return reports
 
 
