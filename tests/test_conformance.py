@@ -128,7 +128,12 @@ def composed():
     from uq4r.data.collate import collate_samples
 
     torch.manual_seed(0)
-    model = uq4r.create_model("quickstart", **SMALL_QUICKSTART)
+    # the corr head reads the matcher, so the loss terms on its logits (match_nll) see them too
+    matcher = {
+        "matcher": {"name": "global_match", "level": 1, "match_dim": 8, "window": 2},
+        "heads.corr": {"name": "corr_from_match", "input": "qc_match"},
+    }
+    model = uq4r.create_model("quickstart", **SMALL_QUICKSTART, **matcher)
     ds = ALL_REGISTRIES["datasets"].build(ALL_REGISTRIES["datasets"].test_config("synthetic"))
     batch = collate_samples([ds[0]])
     enc = model.encode(batch["images"])

@@ -27,20 +27,34 @@ def test_soft_argmax_lands_on_the_planted_match_of_the_query_view() -> None:
     with torch.no_grad():
         m.key[1].weight.copy_(torch.eye(16))  # identity embedding: matching is the raw cosine
         m.key[1].bias.zero_()
-    _, u_m = m(torch.zeros(1, 1, 8), pyr, uv, s, t)
-    torch.testing.assert_close(u_m[0, 0], want, atol=0.02, rtol=0)
-    _, u_other = m(torch.zeros(1, 1, 8), pyr, uv, s, torch.ones_like(t))  # view 1 holds no planted copy
-    assert (u_other[0, 0] - want).norm() > 0.1
+    _, match = m(torch.zeros(1, 1, 8), pyr, uv, s, t)
+    torch.testing.assert_close(match["uv"][0, 0], want, atol=0.02, rtol=0)
+    assert match["logits"].shape == (1, 1, 8, 8) and int(match["logits"][0, 0].argmax()) == 2 * 8 + 5
+    _, other = m(torch.zeros(1, 1, 8), pyr, uv, s, torch.ones_like(t))  # view 1 holds no planted copy
+    assert (other["uv"][0, 0] - want).norm() > 0.1
+
+
+def test_window_limits_the_search_around_the_source_pixel() -> None:
+    pyr, uv, s, t, want = _planted()  # the planted match sits 4 rows and 4 columns away from the source pixel
+    m = GlobalMatch(dim=8, level_dims=(16,), level=0, match_dim=16, init_scale=200.0, window=2)
+    with torch.no_grad():
+        m.key[1].weight.copy_(torch.eye(16))
+        m.key[1].bias.zero_()
+    _, match = m(torch.zeros(1, 1, 8), pyr, uv, s, t)
+    finite = torch.isfinite(match["logits"][0, 0])
+    assert int(finite.sum()) == 4 * 4  # rows 4..7 x columns 0..3: +-2 around (6, 1), clipped at the border
+    assert (match["uv"][0, 0] - uv[0, 0]).abs().max() <= 2 * 2 / 8 + 1e-6  # stays inside the window
+    assert (match["uv"][0, 0] - want).norm() > 0.1
 
 
 def test_starts_near_identity_and_gets_gradients() -> None:
     m = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8)
     q_c, pyr, uv, s, t = m.example_inputs()
     pyr = [p.requires_grad_() for p in pyr]
-    out, u_m = m(q_c, pyr, uv, s, t)
-    assert out.shape == q_c.shape and u_m.shape == uv.shape
+    out, match = m(q_c, pyr, uv, s, t)
+    assert out.shape == q_c.shape and match["uv"].shape == uv.shape
     assert (out - q_c).abs().max() < 0.05
-    (out.sum() + u_m.sum()).backward()
+    (out.sum() + match["uv"].sum()).backward()
     assert pyr[1].grad is not None and pyr[1].grad.abs().sum() > 0
     assert all(p.grad is not None for p in m.parameters())
 

@@ -56,3 +56,14 @@ def test_match_input_without_a_matcher_is_refused_at_build() -> None:
     cfg = load_config("quickstart", SMALL + ["model.heads.corr={name: corr_from_match, input: qc_match}"])
     with pytest.raises(ValueError, match="no matcher"):
         create_model(cfg.model)
+
+
+def test_match_head_returns_logits_in_training_only() -> None:
+    from uq4r.heads.match import CorrFromMatch
+
+    head = CorrFromMatch(dim=8)
+    x, match = head.example_inputs()
+    assert set(head.train()(x, match)) == {"corr", "match_logits"} == set(head.provides())
+    assert set(head.eval()(x, match)) == {"corr"} == set(head.provides())
+    with pytest.raises(ValueError, match="matcher"):
+        head(x, match["uv"])

@@ -28,7 +28,7 @@ __all__ = ["GlobalMatch"]
 
 @MATCHERS.register("global_match", test_config={"dim": 16, "level_dims": (16, 16, 16, 16), "match_dim": 8})
 class GlobalMatch(nn.Module):
-    """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), soft-argmax match u_m (B, Q, 2) in [-1, 1])."""
+    """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), {"uv": soft-argmax match (B, Q, 2), "logits"})."""
 
     def __init__(
         self,
@@ -38,6 +38,7 @@ class GlobalMatch(nn.Module):
         match_dim: int = 32,
         init_scale: float = 10.0,
         mlp_ratio: float = 2.0,
+        window: int | None = None,
     ) -> None:
         super().__init__()
         level_dims = tuple(int(c) for c in level_dims)
@@ -45,6 +46,9 @@ class GlobalMatch(nn.Module):
             raise ValueError(f"level must name a pyramid level in [0, {len(level_dims)}), got {level}")
         if match_dim < 1 or init_scale <= 0:
             raise ValueError(f"match_dim must be >= 1 and init_scale > 0, got {match_dim}, {init_scale}")
+        if window is not None and int(window) < 0:
+            raise ValueError(f"window must be >= 0 level pixels or null (the whole view), got {window}")
+        self.window = None if window is None else int(window)
         self.dim = dim
         self.level_dims = level_dims
         self.level = int(level)
@@ -70,8 +74,14 @@ class GlobalMatch(nn.Module):
         s = torch.zeros(batch_size, 5, dtype=torch.long)
         return torch.randn(batch_size, 5, self.dim), pyr, uv, s, 1 - s
 
-    def forward(self, q_c: Tensor, pyramid: list[Tensor], uv: Tensor, s: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
-        """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), u_m (B, Q, 2))."""
+    def forward(
+        self, q_c: Tensor, pyramid: list[Tensor], uv: Tensor, s: Tensor, t: Tensor
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), match).
+
+        match: {"uv": soft-argmax u_m (B, Q, 2), "logits": matching logits over view t (B, Q, H_l, W_l),
+        -inf outside the search window}.
+        """
         vol = pyramid[self.level]
         B, C, T, H, W = vol.shape
         f_s = sample_views(vol, uv, s)  # (B, Q, C)
@@ -82,12 +92,18 @@ class GlobalMatch(nn.Module):
         # (Q, N, c) keys, but one batched GEMM instead of a (Q, N, c) copy
         logits = torch.einsum("bqc,btnc->bqtn", k_s, k_t) * self.log_scale.exp()
         logits = logits.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, H * W)).squeeze(2)  # (B, Q, N)
-        p = logits.float().softmax(-1)
         centres = token_centres(H, W, device=vol.device)  # (N, 2)
+        if self.window is not None:
+            # search only a (2w+1)^2 window of level pixels around the source position: the soft-argmax
+            # then starts at "no 2D motion" instead of the view's centre, and distant look-alikes cannot win
+            off = (centres[None, None] - uv[:, :, None].to(centres.dtype)) * centres.new_tensor([W / 2.0, H / 2.0])
+            logits = logits.masked_fill((off.abs() > self.window + 0.5).any(-1), float("-inf"))
+        p = logits.float().softmax(-1)
         u_m = p @ centres  # (B, Q, 2)
         v_t = self.value(grid)  # (B, T, N, c)
         matched = torch.einsum("bqn,btnc->bqtc", p.to(v_t.dtype), v_t)
         matched = matched.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, matched.shape[-1])).squeeze(2)
         disp = (u_m - uv) * u_m.new_tensor([W / 2.0, H / 2.0])  # level pixels
         update = self.mlp(torch.cat([matched, self.value(f_s), disp.to(matched.dtype)], dim=-1))
-        return q_c + update.to(q_c.dtype), u_m.to(uv.dtype)
+        match = {"uv": u_m.to(uv.dtype), "logits": logits.reshape(B, -1, H, W)}
+        return q_c + update.to(q_c.dtype), match

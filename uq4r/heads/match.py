@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from uq4r.contracts import QueryHead, Shape
 from uq4r.registry import HEADS
 
-__all__ = ["CorrFromPosition"]
+__all__ = ["CorrFromPosition", "CorrFromMatch"]
 
 
 class CorrFromPosition(QueryHead):
@@ -47,5 +47,35 @@ class CorrFromPosition(QueryHead):
         return {self.key: base.to(x.dtype) + self.mlp(x)}
 
 
-HEADS.register("corr_from_match", test_config={"dim": 16})(CorrFromPosition)
+class CorrFromMatch(CorrFromPosition):
+    """(q_c, matcher output {"uv", "logits"}) -> {key: match uv + MLP(q_c)}; in training also the matching logits.
+
+    ``match_logits`` (B, Q, h, w) feed the ``match_nll`` loss (cross-entropy at the true target
+    cell), a direct signal for matching features; they are returned in training mode only,
+    because at inference a dense query grid would hold h*w logits per query.
+    """
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, dict[str, Tensor]]:  # type: ignore[override]
+        """(q_c (batch_size, 5, dim), {"uv": (batch_size, 5, 2), "logits": (batch_size, 5, 3, 4)})."""
+        match = {"uv": torch.rand(batch_size, 5, 2) * 2 - 1, "logits": torch.randn(batch_size, 5, 3, 4)}
+        return torch.randn(batch_size, 5, self.dim), match
+
+    def provides(self) -> dict[str, Shape]:
+        """{key: (B, Q, 2)}; in training mode also match_logits (B, Q, h, w)."""
+        out: dict[str, Shape] = {self.key: ("B", "Q", 2)}
+        if self.training:
+            out["match_logits"] = ("B", "Q", "h", "w")
+        return out
+
+    def forward(self, x: Tensor, match: dict[str, Tensor]) -> dict[str, Tensor]:  # type: ignore[override]
+        """x (B, Q, D), match {"uv": (B, Q, 2), "logits": (B, Q, h, w)} -> {key: (B, Q, 2)[, match_logits]}."""
+        if not isinstance(match, dict) or "uv" not in match:
+            raise ValueError(f"{type(self).__name__} reads the matcher's output {{'uv', 'logits'}} (input: qc_match)")
+        out = super().forward(x, match["uv"])
+        if self.training and "logits" in match:
+            out["match_logits"] = match["logits"]
+        return out
+
+
+HEADS.register("corr_from_match", test_config={"dim": 16})(CorrFromMatch)
 HEADS.register("corr_offset", test_config={"dim": 16})(CorrFromPosition)

@@ -5,7 +5,7 @@
 #
 #     uq4r sweep uq4r/configs/ablations/correspondence.yaml --max-parallel 2
 #
-# 3 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap). Paper-scale
+# 7 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: correspondence
 base: quickstart
@@ -19,6 +19,21 @@ variants:
   - name: global_match
     label: "+ global soft-argmax match (stride 4), corr = match + residual"
     overrides: ["model.matcher={name: global_match, level: 1}", "model.heads.corr={name: corr_from_match, input: qc_match}"]
+  - name: local_match
+    label: "+ windowed soft-argmax match (stride 4, +-4 level px around uv), corr = match + residual"
+    overrides: ["model.matcher={name: global_match, level: 1, window: 4}", "model.heads.corr={name: corr_from_match, input: qc_match}"]
+  - name: local_match_l1
+    label: "windowed match + correspondence kernel alpha 1 (Charbonnier, mean-seeking) instead of 0.5"
+    overrides: ["model.matcher={name: global_match, level: 1, window: 4}", "model.heads.corr={name: corr_from_match, input: qc_match}",
+                "loss.terms.correspondence.alpha=1.0"]
+  - name: local_match_nll
+    label: "windowed match + cross-entropy on its logits at the true cell (match_nll, weight 1)"
+    overrides: ["model.matcher={name: global_match, level: 1, window: 4}", "model.heads.corr={name: corr_from_match, input: qc_match}",
+                "loss.terms.match_nll={name: match_nll, weight: 1.0}"]
+  - name: mlp_l1
+    label: "paper corr head + correspondence kernel alpha 1"
+    overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}",
+                "loss.terms.correspondence.alpha=1.0"]
 seeds: [2024, 12024]
 budget_minutes: 30            # a safety cap only: max_steps ends every run
 eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
