@@ -43,9 +43,10 @@ def test_load_model_into_another_config_names_the_mismatch(saved):
         load_model(path, config="uq4r_tiny")
 
 
-def test_create_model_stays_at_its_old_addresses():
+def test_create_model_lives_above_config():
+    """The front door keeps ``uq4r.create_model``; the config layer no longer names the model (no cycle)."""
     import uq4r
     import uq4r.config
     from uq4r.factory import create_model as new
 
-    assert uq4r.create_model is new and uq4r.config.create_model is new
+    assert uq4r.create_model is new and not hasattr(uq4r.config, "create_model")

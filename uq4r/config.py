@@ -219,16 +219,6 @@ def load_config(
     return cfg
 
 
-def __getattr__(name: str) -> Any:
-    # deprecation alias: ``create_model`` moved to ``uq4r.factory`` (above this module); resolved on
-    # first access only, so loading the config layer never imports the model
-    if name == "create_model":
-        import importlib
-
-        return importlib.import_module("uq4r.factory").create_model
-    raise AttributeError(f"module 'uq4r.config' has no attribute '{name}'")
-
-
 def to_dict(node: DictConfig | Mapping[str, Any]) -> dict[str, Any]:
     """A mapping config node as a plain dict, interpolations resolved."""
     if not isinstance(node, DictConfig):

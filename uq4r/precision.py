@@ -125,14 +125,16 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
     width = getattr(backbone, "embed_dim", None)
     if isinstance(backbone, nn.Module) and isinstance(width, int) and width < BF16_MIN_BACKBONE_WIDTH:
         full.append(backbone)
-    if getattr(model, "camera_head", None) is not None:
-        full.append(model.camera_head)
+    camera = getattr(model, "camera_head", None)
+    if isinstance(camera, nn.Module):
+        full.append(camera)
     for name in ("heads", "dense_heads"):
         group = getattr(model, name, None)
         if isinstance(group, nn.ModuleDict):
             full.extend(group.values())
-    if isinstance(getattr(model, "position", None), nn.Module):
-        full.append(model.position)
+    position = getattr(model, "position", None)
+    if isinstance(position, nn.Module):
+        full.append(position)
     out = [
         getattr(model, n)
         for n in ("pyramid", "fusion", "decoder", "refiner")

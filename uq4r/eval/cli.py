@@ -109,7 +109,8 @@ def _run_eval(a: argparse.Namespace) -> int:
     dtype = resolve_precision(a.precision, a.device)
     if dtype != torch.float32:  # only encode / query enter bf16; alignment and metrics stay fp32
         model = PrecisionModel(model, dtype, a.device)
-    print(f"uq4r eval: precision {precision_name(dtype)} ({a.precision})", file=sys.stderr)
+    if a.precision != "fp32":  # say what auto / bf16 chose; the default stays silent (one-line errors)
+        print(f"uq4r eval: precision {precision_name(dtype)} ({a.precision})", file=sys.stderr)
     if a.data == "synthetic":
         H, W = a.size or (112, 112)
         tag = "synthetic"

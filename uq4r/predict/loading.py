@@ -68,6 +68,8 @@ def free_cpu_threads(sample_s: float = 0.2) -> int:
         return max(1, allowed)
     time.sleep(sample_s)
     b = _cpu_busy_fractions()
+    if b is None:  # /proc/stat vanished between the two reads
+        return max(1, allowed)
     busy, idle = b[0] - a[0], b[1] - a[1]
     if busy + idle <= 0:
         return max(1, allowed)

@@ -29,8 +29,8 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
@@ -42,6 +42,9 @@ from uq4r.inputs import to_unit_range
 from uq4r.precision import inference_precision, precision_name, resolve_precision
 from uq4r.predict.loading import load_predict_model
 from uq4r.predict.options import PredictOptions
+
+if TYPE_CHECKING:
+    from uq4r.model import UniQuery4R
 
 __all__ = ["Predictor", "ProgressFn"]
 
@@ -67,15 +70,15 @@ class Predictor:
         model = load_predict_model(config_or_checkpoint)
         cfg = getattr(model, "config", None)
         section = cfg.get("predict") if cfg is not None and hasattr(cfg, "get") else None
-        if section is not None and not isinstance(section, Mapping):
-            from omegaconf import OmegaConf
+        if section is not None:
+            from uq4r.config import to_dict
 
-            section = OmegaConf.to_container(section, resolve=True)
+            section = to_dict(section)
         self.options = PredictOptions.merged(section, options)
         self.device = (
             torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
         )
-        self.model = model.to(self.device).eval()
+        self.model = cast("UniQuery4R", model.to(self.device).eval())  # load_predict_model returns one
         self.patch_size = int(getattr(model.backbone, "patch_size", 14))
         self.dtype = resolve_precision(self.options.precision, self.device)
         self._head_fields: dict[str, set[str]] | None = None
