@@ -98,10 +98,9 @@ def load_model(
         model = create_model(cfg)
     sd = model_state_dict(ckpt)
     if overrides:
-        own = model.state_dict()
-        bad = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [
-            k for k in sd if k not in own
-        ]
+        from uq4r.state_dict import mismatched_keys
+
+        bad = mismatched_keys(model.state_dict(), sd)
         if bad:
             raise UserError(
                 f"--override {' '.join(overrides)} does not fit the weights of checkpoint {path} "

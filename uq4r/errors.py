@@ -11,13 +11,20 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 __all__ = ["UserError", "RunStopped", "NonFiniteLossError", "USER_ERRORS", "debug_enabled", "error_line", "run_cli"]
 
 
 class UserError(ValueError):
     """A problem with the user's input, options or paths; reported as one line, exit code 2."""
+
+
+def check_at_least(values: Iterable[tuple[str, float | None, float]]) -> None:
+    """(flag, value, minimum) triples -> UserError naming the first value below its minimum (None = not given)."""
+    for flag, v, lo in values:
+        if v is not None and v < lo:
+            raise UserError(f"{flag} must be >= {lo}, got {v}")
 
 
 class RunStopped(RuntimeError):

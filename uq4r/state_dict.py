@@ -10,7 +10,7 @@ from collections.abc import Mapping
 
 from torch import Tensor, nn
 
-__all__ = ["CheckpointError", "check_state_dict"]
+__all__ = ["CheckpointError", "check_state_dict", "mismatched_keys"]
 
 
 class CheckpointError(KeyError):
@@ -18,6 +18,13 @@ class CheckpointError(KeyError):
 
     def __str__(self) -> str:  # KeyError quotes its message; keep it readable
         return str(self.args[0]) if self.args else ""
+
+
+def mismatched_keys(own: Mapping[str, Tensor], sd: Mapping[str, Tensor]) -> list[str]:
+    """Keys of ``own`` missing from or shaped differently in ``sd``, then keys of ``sd`` that ``own`` lacks."""
+    return [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)] + [
+        k for k in sd if k not in own
+    ]
 
 
 def check_state_dict(module: nn.Module, sd: Mapping[str, Tensor], source: str = "checkpoint") -> None:

@@ -87,19 +87,19 @@ def main(argv: list[str] | None = None) -> int:
 def _run_eval(a: argparse.Namespace) -> int:
     """The body of ``uq4r eval`` after parsing (user errors raise; ``main`` reports them)."""
     from uq4r import safety
-    from uq4r.errors import UserError
+    from uq4r.errors import UserError, check_at_least
 
-    for flag, v, lo in (
-        ("--num-clips", a.num_clips, 1),
-        ("--views", a.views, 1),
-        ("--num-tracks", a.num_tracks, 1),
-        ("--max-targets", a.max_targets, 1),
-        ("--depth-stride", a.depth_stride, 1),
-        ("--chunk-size", a.chunk_size, 1),
-        ("--max-side", a.max_side, 14),
-    ):
-        if v is not None and v < lo:
-            raise UserError(f"{flag} must be >= {lo}, got {v}")
+    check_at_least(
+        (
+            ("--num-clips", a.num_clips, 1),
+            ("--views", a.views, 1),
+            ("--num-tracks", a.num_tracks, 1),
+            ("--max-targets", a.max_targets, 1),
+            ("--depth-stride", a.depth_stride, 1),
+            ("--chunk-size", a.chunk_size, 1),
+            ("--max-side", a.max_side, 14),
+        )
+    )
     if a.size is not None and min(a.size) < 14:
         raise UserError(f"--size must be at least 14 x 14 (one patch), got {a.size[0]} x {a.size[1]}")
     if a.data != "synthetic" and not Path(a.data).is_dir():

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from uq4r.contracts import DenseHead, QueryHead, Shape
-from uq4r.heads.mlp import DEPTH_KEYS
+from uq4r.heads.mlp import DEPTH_KEYS, residual_mlp2
 from uq4r.registry import HEADS
 
 __all__ = ["DenseDepthHead", "DepthFromDense"]
@@ -58,11 +58,7 @@ class DepthFromDense(QueryHead):
         super().__init__()
         self.dim = dim
         self.key = key
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 2))
-        last = self.mlp[-1]
-        assert isinstance(last, nn.Linear)  # the Sequential ends in a Linear
-        nn.init.normal_(last.weight, std=1e-3)
-        nn.init.zeros_(last.bias)
+        self.mlp = residual_mlp2(dim, hidden, 2)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, dict[str, Tensor]]:
         """(q_s (batch_size, 5, dim), {key: sampled log-depth (batch_size, 5)})."""

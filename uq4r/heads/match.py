@@ -11,9 +11,10 @@ residual layer starts near zero.
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from uq4r.contracts import QueryHead, Shape
+from uq4r.heads.mlp import residual_mlp2
 from uq4r.registry import HEADS
 
 __all__ = ["CorrFromPosition", "CorrFromMatch"]
@@ -26,11 +27,7 @@ class CorrFromPosition(QueryHead):
         super().__init__()
         self.dim = dim
         self.key = key
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 2))
-        last = self.mlp[-1]
-        assert isinstance(last, nn.Linear)  # the Sequential ends in a Linear
-        nn.init.normal_(last.weight, std=1e-3)
-        nn.init.zeros_(last.bias)
+        self.mlp = residual_mlp2(dim, hidden, 2)
 
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, Tensor]:
         """(q_c (batch_size, 5, dim), base uv (batch_size, 5, 2))."""

@@ -9,7 +9,7 @@ from uq4r.contracts import QueryHead, Shape
 from uq4r.heads.activations import get_activation
 from uq4r.registry import HEADS
 
-__all__ = ["mlp2", "MLPHead", "DepthHead", "DEPTH_KEYS"]
+__all__ = ["mlp2", "residual_mlp2", "MLPHead", "DepthHead", "DEPTH_KEYS"]
 
 # the outputs of every source-depth head (the depth and confidence losses read depth / depth_conf)
 DEPTH_KEYS = ("depth", "depth_raw", "depth_conf", "depth_conf_raw")
@@ -18,6 +18,16 @@ DEPTH_KEYS = ("depth", "depth_raw", "depth_conf", "depth_conf_raw")
 def mlp2(dim: int, hidden: int, out: int) -> nn.Sequential:
     """Linear(dim, hidden) -> ReLU -> Linear(hidden, out)."""
     return nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, out))
+
+
+def residual_mlp2(dim: int, hidden: int, out: int) -> nn.Sequential:
+    """``mlp2`` whose last layer starts near zero: a residual on a base value (not zero, so every weight learns)."""
+    net = mlp2(dim, hidden, out)
+    last = net[-1]
+    assert isinstance(last, nn.Linear)  # mlp2 ends in a Linear
+    nn.init.normal_(last.weight, std=1e-3)
+    nn.init.zeros_(last.bias)
+    return net
 
 
 @HEADS.register("mlp", test_config={"dim": 16, "out_channels": 3, "key": "point", "activation": "inv_log"})

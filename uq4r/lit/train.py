@@ -425,10 +425,9 @@ def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: UQ4RModu
             "the run's own config.yaml, or train into another --out"
         )
     sd = model_state_dict(ckpt)
-    want = module.model.state_dict()
-    bad = [k for k in want if k not in sd or tuple(sd[k].shape) != tuple(want[k].shape)] + [
-        k for k in sd if k not in want
-    ]
+    from uq4r.state_dict import mismatched_keys
+
+    bad = mismatched_keys(module.model.state_dict(), sd)
     if bad:
         raise UserError(
             f"cannot resume from {ckpt_path} (step {step}): its weights do not fit the model "

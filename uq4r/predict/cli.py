@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from uq4r import safety
-from uq4r.errors import UserError, run_cli
+from uq4r.errors import UserError, check_at_least, run_cli
 from uq4r.precision import add_precision_argument
 from uq4r.predict.frames import parse_frame_slice, read_input_frames
 from uq4r.predict.loading import free_cpu_threads
@@ -139,17 +139,17 @@ def _check_args(a: argparse.Namespace) -> None:
     """UserError for option values no run could use (before anything is loaded)."""
     if a.max_side is not None and a.max_side < 14:
         raise UserError(f"--max-side must be >= 14 (one 14-pixel patch), got {a.max_side}")
-    for flag, v, lo in (
-        ("--track-grid", a.track_grid, 1),
-        ("--track-source", a.track_source, 0),
-        ("--window", a.window, 2),
-        ("--window-overlap", a.window_overlap, 1),
-        ("--flow-stride", a.flow_stride, 1),
-        ("--flow-points", a.flow_points, 1),
-        ("--threads", a.threads, 1),
-    ):
-        if v is not None and v < lo:
-            raise UserError(f"{flag} must be >= {lo}, got {v}")
+    check_at_least(
+        (
+            ("--track-grid", a.track_grid, 1),
+            ("--track-source", a.track_source, 0),
+            ("--window", a.window, 2),
+            ("--window-overlap", a.window_overlap, 1),
+            ("--flow-stride", a.flow_stride, 1),
+            ("--flow-points", a.flow_points, 1),
+            ("--threads", a.threads, 1),
+        )
+    )
     if a.full_density and a.flow_stride not in (None, 1):
         raise UserError(f"--full-density means --flow-stride 1; got --flow-stride {a.flow_stride} as well")
     for flag, v in (("--memory-budget-mb", a.memory_budget_mb), ("--metres-per-unit", a.metres_per_unit)):
