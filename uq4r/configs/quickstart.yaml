@@ -18,12 +18,17 @@ model:
     depth: {name: dense_depth}  # per-pixel depth on the stride-2 level, supervised on every pixel
   heads:
     depth: {name: depth_from_dense, input: qs_dense}  # query depth = the dense map at (uv, s) + a q_s residual
+    corr: {name: corr_from_match, input: qc_match}    # correspondence = the matcher's soft-argmax + a q_c residual
+  # soft-argmax matching of the source feature in view t's stride-4 level, +-4 level px around uv; its
+  # update joins q_c. The paper's corr head (an MLP on q_c) did not beat "no 2D motion" at this scale.
+  matcher: {name: global_match, level: 1, window: 4}
   # model.refiner {name: local_correlation} is not part of it: no gain in the leave-one-out sweep
 loss:
   terms:
     flow_direction: {weight: 10.0}
     depth_uniform: {name: depth_silog, queries: uniform, weight: 1.0}  # scale-invariant log depth on uniform pixels
     dense_depth: {name: dense_depth_silog, weight: 1.0}                # ... and on every pixel of the dense map
+    match_nll: {name: match_nll, weight: 1.0}                          # cross-entropy of the match at the true cell
 data:
   train:
     datasets:

@@ -5,7 +5,7 @@
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
-# 8 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
+# 9 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
 # about 35 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: small_scale_recipe
@@ -26,7 +26,14 @@ variants:
   - name: no_uniform_depth
     label: "- uniform-pixel depth queries"
     overrides: ["loss.terms.depth_uniform=null", "train.uniform_depth_queries=0"]
-  - {name: plus_refiner, label: "+ local-correlation refiner", overrides: ["model.refiner={name: local_correlation}"]}
+  - name: no_matcher
+    label: "- matcher + match_nll (paper corr head)"
+    overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}",
+                "loss.terms.match_nll=null"]
+  - name: plus_refiner
+    label: "+ local-correlation refiner (on the paper corr head: it refines from q_c alone)"
+    overrides: ["model.refiner={name: local_correlation}", "model.matcher=null", "loss.terms.match_nll=null",
+                "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}"]
   - {name: target_stride4, label: "+ M_t from the stride-4 level", overrides: ["model.target_level=1"]}
   - {name: query_position, label: "+ Fourier uv on q_s (paper default)", overrides: ["model.query_position=true"]}
   - name: paper_tiny
@@ -34,7 +41,8 @@ variants:
     overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
                 "model.pyramid.factors=[4,2,1,1]", "model.dense_heads.depth=null", "loss.terms.dense_depth=null",
                 "model.heads.depth={name: depth, input: qs}", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
-                "model.query_position=true"]
+                "model.query_position=true", "model.matcher=null", "loss.terms.match_nll=null",
+                "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}"]
 seeds: [2024, 12024]
 budget_minutes: 30            # a safety cap only: max_steps ends every run
 eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
