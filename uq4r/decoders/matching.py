@@ -39,6 +39,7 @@ class GlobalMatch(nn.Module):
         init_scale: float = 10.0,
         mlp_ratio: float = 2.0,
         window: int | None = None,
+        backbone_grad: float = 1.0,
     ) -> None:
         super().__init__()
         level_dims = tuple(int(c) for c in level_dims)
@@ -49,6 +50,9 @@ class GlobalMatch(nn.Module):
         if window is not None and int(window) < 0:
             raise ValueError(f"window must be >= 0 level pixels or null (the whole view), got {window}")
         self.window = None if window is None else int(window)
+        if not 0.0 <= float(backbone_grad) <= 1.0:
+            raise ValueError(f"backbone_grad must lie in [0, 1], got {backbone_grad}")
+        self.backbone_grad = float(backbone_grad)
         self.dim = dim
         self.level_dims = level_dims
         self.level = int(level)
@@ -83,6 +87,10 @@ class GlobalMatch(nn.Module):
         -inf outside the search window}.
         """
         vol = pyramid[self.level]
+        if self.backbone_grad < 1.0:
+            # the shared features get a scaled share of the matching gradient (the matcher's own layers the
+            # whole of it): matching then competes less with depth for the backbone
+            vol = vol * self.backbone_grad + vol.detach() * (1.0 - self.backbone_grad)
         B, C, T, H, W = vol.shape
         f_s = sample_views(vol, uv, s)  # (B, Q, C)
         grid = vol.permute(0, 2, 3, 4, 1).reshape(B, T, H * W, C)
