@@ -62,3 +62,20 @@ def test_starts_near_identity_and_gets_gradients() -> None:
 def test_bad_level_is_refused() -> None:
     with pytest.raises(ValueError, match="level"):
         GlobalMatch(dim=8, level_dims=(16, 16), level=2)
+
+
+def test_backbone_grad_scales_only_the_gradient_into_the_features() -> None:
+    full = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8)
+    part = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8, backbone_grad=0.25)
+    part.load_state_dict(full.state_dict())
+    q_c, pyr, uv, s, t = full.example_inputs()
+    grads = []
+    for m in (full, part):
+        level = pyr[1].clone().requires_grad_()
+        out, match = m(q_c, [pyr[0], level], uv, s, t)
+        (out.sum() + match["uv"].sum()).backward()
+        grads.append((out.detach(), level.grad))
+    torch.testing.assert_close(grads[1][0], grads[0][0])  # the same forward
+    torch.testing.assert_close(grads[1][1], 0.25 * grads[0][1])
+    with pytest.raises(ValueError, match="backbone_grad"):
+        GlobalMatch(dim=8, level_dims=(16,), level=0, backbone_grad=1.5)
