@@ -141,7 +141,15 @@ def test_local_correlation_refiner_sees_the_target_around_the_estimate():
 def test_refiner_in_the_model_needs_a_corr_head():
     import uq4r
 
-    small = {"backbone.stem_dims": [8, 8, 16], "backbone.embed_dim": 16, "backbone.depth": 2, "backbone.num_heads": 2}
+    small = {
+        "backbone.stem_dims": [8, 8, 16],
+        "backbone.embed_dim": 16,
+        "backbone.depth": 2,
+        "backbone.num_heads": 2,
+        # the refiner reads the paper's corr head from q_c (the recipe's corr head reads the matcher)
+        "matcher": None,
+        "heads.corr": {"name": "mlp", "input": "qc", "out_channels": 2, "activation": "identity"},
+    }
     model = uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"})
     enc = model.encode(torch.rand(1, 2, 3, 28, 28))
     out = model.query(
@@ -151,9 +159,8 @@ def test_refiner_in_the_model_needs_a_corr_head():
     with pytest.raises(ValueError, match="corr"):
         uq4r.create_model(
             "quickstart",
-            **small,
             refiner={"name": "local_correlation"},
-            **{"heads.corr": None, "heads.corr_conf": None},
+            **{**small, "heads.corr": None, "heads.corr_conf": None},
         )
 
 

@@ -53,7 +53,9 @@ def test_model_feeds_the_position_to_the_head(extra: list[str]) -> None:
 
 
 def test_match_input_without_a_matcher_is_refused_at_build() -> None:
-    cfg = load_config("quickstart", SMALL + ["model.heads.corr={name: corr_from_match, input: qc_match}"])
+    cfg = load_config(
+        "quickstart", SMALL + ["model.matcher=null", "model.heads.corr={name: corr_from_match, input: qc_match}"]
+    )
     with pytest.raises(ValueError, match="no matcher"):
         create_model(cfg.model)
 
