@@ -72,6 +72,7 @@ class EncodedClip:
     camera_tokens: (B, T, C) backbone camera tokens.
     image_size: (H, W) of the encoded images.
     dense: per-pixel outputs of the dense heads (``model.dense_heads``), e.g. "depth" (B, T, H_l, W_l).
+    match: the matcher's embedding of every target pixel (``model.matcher``; empty without one).
     """
 
     pyramid: list[Tensor]
@@ -80,6 +81,7 @@ class EncodedClip:
     camera_tokens: Tensor
     image_size: tuple[int, int]
     dense: dict[str, Tensor] = field(default_factory=dict)
+    match: dict[str, Tensor] = field(default_factory=dict)
 
     @property
     def batch_size(self) -> int:
@@ -310,6 +312,7 @@ class UniQuery4R(nn.Module):
             camera_tokens=feats.camera,
             image_size=(images.shape[-2], images.shape[-1]),
             dense=dense,
+            match=self.matcher.embed_targets(pyramid) if self.matcher is not None else {},
         )
 
     # -- querying -----------------------------------------------------------------------
@@ -433,7 +436,7 @@ class UniQuery4R(nn.Module):
         results: dict[str, Tensor] = {}
         match = None
         if q_c is not None and self.matcher is not None:
-            q_c, match = self.matcher(q_c, enc.pyramid, uv, s, t)
+            q_c, match = self.matcher(q_c, enc.pyramid, uv, s, t, enc.match or None)
         for name in heads:
             src = self.head_inputs[name]
             if src == "qs_dense":  # q_s plus the dense maps (log values) sampled at (uv, view s)

@@ -78,23 +78,42 @@ class GlobalMatch(nn.Module):
         s = torch.zeros(batch_size, 5, dtype=torch.long)
         return torch.randn(batch_size, 5, self.dim), pyr, uv, s, 1 - s
 
-    def forward(
-        self, q_c: Tensor, pyramid: list[Tensor], uv: Tensor, s: Tensor, t: Tensor
-    ) -> tuple[Tensor, dict[str, Tensor]]:
-        """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), match).
-
-        match: {"uv": soft-argmax u_m (B, Q, 2), "logits": matching logits over view t (B, Q, H_l, W_l),
-        -inf outside the search window}.
-        """
+    def _level(self, pyramid: list[Tensor]) -> Tensor:
+        """The matched level (B, C, T, H_l, W_l), its gradient into the backbone scaled by ``backbone_grad``."""
         vol = pyramid[self.level]
         if self.backbone_grad < 1.0:
             # the shared features get a scaled share of the matching gradient (the matcher's own layers the
             # whole of it): matching then competes less with depth for the backbone
             vol = vol * self.backbone_grad + vol.detach() * (1.0 - self.backbone_grad)
+        return vol
+
+    def embed_targets(self, pyramid: list[Tensor]) -> dict[str, Tensor]:
+        """levels -> {"keys": unit keys (B, T, N, c), "values": (B, T, N, c)} of every pixel: once per clip (encode)."""
+        vol = self._level(pyramid)
+        B, C, T, H, W = vol.shape
+        grid = vol.permute(0, 2, 3, 4, 1).reshape(B, T, H * W, C)
+        return {"keys": nn.functional.normalize(self.key(grid), dim=-1), "values": self.value(grid)}
+
+    def forward(
+        self,
+        q_c: Tensor,
+        pyramid: list[Tensor],
+        uv: Tensor,
+        s: Tensor,
+        t: Tensor,
+        targets: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), match).
+
+        match: {"uv": soft-argmax u_m (B, Q, 2), "logits": matching logits over view t (B, Q, H_l, W_l),
+        -inf outside the search window}. ``targets`` is ``embed_targets(pyramid)`` (the model computes
+        it in ``encode``, so query tiles do not project every target pixel again); None computes it here.
+        """
+        vol = self._level(pyramid)
         B, C, T, H, W = vol.shape
         f_s = sample_views(vol, uv, s)  # (B, Q, C)
-        grid = vol.permute(0, 2, 3, 4, 1).reshape(B, T, H * W, C)
-        k_t = nn.functional.normalize(self.key(grid), dim=-1)  # (B, T, N, c)
+        targets = self.embed_targets(pyramid) if targets is None else targets
+        k_t = targets["keys"]  # (B, T, N, c)
         k_s = nn.functional.normalize(self.key(f_s), dim=-1)  # (B, Q, c)
         # all views at once, then the query's own view: T x the work of a per-query gather of
         # (Q, N, c) keys, but one batched GEMM instead of a (Q, N, c) copy
@@ -108,7 +127,7 @@ class GlobalMatch(nn.Module):
             logits = logits.masked_fill((off.abs() > self.window + 0.5).any(-1), float("-inf"))
         p = logits.float().softmax(-1)
         u_m = p @ centres  # (B, Q, 2)
-        v_t = self.value(grid)  # (B, T, N, c)
+        v_t = targets["values"]  # (B, T, N, c)
         matched = torch.einsum("bqn,btnc->bqtc", p.to(v_t.dtype), v_t)
         matched = matched.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, matched.shape[-1])).squeeze(2)
         disp = (u_m - uv) * u_m.new_tensor([W / 2.0, H / 2.0])  # level pixels
