@@ -29,7 +29,9 @@ def test_soft_argmax_lands_on_the_planted_match_of_the_query_view() -> None:
         m.key[1].bias.zero_()
     _, match = m(torch.zeros(1, 1, 8), pyr, uv, s, t)
     torch.testing.assert_close(match["uv"][0, 0], want, atol=0.02, rtol=0)
-    assert match["logits"].shape == (1, 1, 8, 8) and int(match["logits"][0, 0].argmax()) == 2 * 8 + 5
+    assert match["logits"].shape == match["cells"].shape == (1, 1, 64)
+    assert int(match["cells"][0, 0, match["logits"][0, 0].argmax()]) == 2 * 8 + 5
+    assert match["size"].tolist() == [8, 8]
     _, other = m(torch.zeros(1, 1, 8), pyr, uv, s, torch.ones_like(t))  # view 1 holds no planted copy
     assert (other["uv"][0, 0] - want).norm() > 0.1
 
@@ -41,8 +43,12 @@ def test_window_limits_the_search_around_the_source_pixel() -> None:
         m.key[1].weight.copy_(torch.eye(16))
         m.key[1].bias.zero_()
     _, match = m(torch.zeros(1, 1, 8), pyr, uv, s, t)
+    assert match["logits"].shape == (1, 1, 5 * 5)  # only the window's cells are scored
     finite = torch.isfinite(match["logits"][0, 0])
     assert int(finite.sum()) == 4 * 4  # rows 4..7 x columns 0..3: +-2 around (6, 1), clipped at the border
+    rows, cols = match["cells"][0, 0][finite] // 8, match["cells"][0, 0][finite] % 8
+    assert set(rows.tolist()) == {4, 5, 6, 7} and set(cols.tolist()) == {0, 1, 2, 3}
+    assert (match["cells"][0, 0][~finite] == -1).all()
     assert (match["uv"][0, 0] - uv[0, 0]).abs().max() <= 2 * 2 / 8 + 1e-6  # stays inside the window
     assert (match["uv"][0, 0] - want).norm() > 0.1
 
@@ -79,3 +85,23 @@ def test_backbone_grad_scales_only_the_gradient_into_the_features() -> None:
     torch.testing.assert_close(grads[1][1], 0.25 * grads[0][1])
     with pytest.raises(ValueError, match="backbone_grad"):
         GlobalMatch(dim=8, level_dims=(16,), level=0, backbone_grad=1.5)
+
+
+def test_window_gather_equals_the_masked_full_search() -> None:
+    """The gathered window scores exactly the cells a full search masked to the same window would."""
+    torch.manual_seed(0)
+    full = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8)
+    win = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8, window=1)
+    win.load_state_dict(full.state_dict())
+    pyr = [torch.randn(2, 16, 3, 7, 9) for _ in range(2)]
+    uv = torch.rand(2, 11, 2) * 2.2 - 1.1  # some queries off the image: their window is clamped
+    s = torch.randint(0, 3, (2, 11))
+    t = torch.randint(0, 3, (2, 11))
+    _, a = full(torch.zeros(2, 11, 8), pyr, uv, s, t)
+    _, b = win(torch.zeros(2, 11, 8), pyr, uv, s, t)
+    cells, inside = win.window_cells(uv, 7, 9)
+    want = a["logits"].gather(-1, cells).masked_fill(~inside, float("-inf"))
+    torch.testing.assert_close(b["logits"], want)
+    p = want.softmax(-1)
+    centres = token_centres(7, 9)
+    torch.testing.assert_close(b["uv"], (p[..., None] * centres[cells]).sum(-2))

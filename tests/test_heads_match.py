@@ -65,7 +65,7 @@ def test_match_head_returns_logits_in_training_only() -> None:
 
     head = CorrFromMatch(dim=8)
     x, match = head.example_inputs()
-    assert set(head.train()(x, match)) == {"corr", "match_logits"} == set(head.provides())
+    assert set(head.train()(x, match)) == {"corr", "match_logits", "match_cells", "match_size"} == set(head.provides())
     assert set(head.eval()(x, match)) == {"corr"} == set(head.provides())
     with pytest.raises(ValueError, match="matcher"):
         head(x, match["uv"])

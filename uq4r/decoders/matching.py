@@ -28,7 +28,7 @@ __all__ = ["GlobalMatch"]
 
 @MATCHERS.register("global_match", test_config={"dim": 16, "level_dims": (16, 16, 16, 16), "match_dim": 8})
 class GlobalMatch(nn.Module):
-    """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), {"uv": soft-argmax match (B, Q, 2), "logits"})."""
+    """(q_c, pyramid, uv, s, t) -> (q_c + match update (B, Q, D), {"uv": soft-argmax match (B, Q, 2), "logits", "cells"})."""
 
     def __init__(
         self,
@@ -94,6 +94,18 @@ class GlobalMatch(nn.Module):
         grid = vol.permute(0, 2, 3, 4, 1).reshape(B, T, H * W, C)
         return {"keys": nn.functional.normalize(self.key(grid), dim=-1), "values": self.value(grid)}
 
+    def window_cells(self, uv: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
+        """uv (B, Q, 2) -> flat indices (B, Q, (2w+1)^2) of the window around uv's cell (clamped), on-level mask."""
+        w = int(self.window or 0)
+        col = ((uv[..., 0].detach() + 1) * 0.5 * W).floor().clamp(0, W - 1).long()
+        row = ((uv[..., 1].detach() + 1) * 0.5 * H).floor().clamp(0, H - 1).long()
+        d = torch.arange(-w, w + 1, device=uv.device)
+        cols = (col[..., None, None] + d[None, :]).expand(*col.shape, 2 * w + 1, 2 * w + 1)
+        rows = (row[..., None, None] + d[:, None]).expand(*row.shape, 2 * w + 1, 2 * w + 1)
+        inside = ((cols >= 0) & (cols < W) & (rows >= 0) & (rows < H)).flatten(-2)
+        cells = (rows.clamp(0, H - 1) * W + cols.clamp(0, W - 1)).flatten(-2)
+        return cells, inside
+
     def forward(
         self,
         q_c: Tensor,
@@ -105,32 +117,54 @@ class GlobalMatch(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), match).
 
-        match: {"uv": soft-argmax u_m (B, Q, 2), "logits": matching logits over view t (B, Q, H_l, W_l),
-        -inf outside the search window}. ``targets`` is ``embed_targets(pyramid)`` (the model computes
+        match: {"uv": soft-argmax u_m (B, Q, 2), "logits": matching logits (B, Q, K) over the K searched
+        cells of view t (all H_l * W_l, or the (2w+1)^2 window; -inf off the level), "cells": their flat
+        level index row * W_l + col (B, Q, K), -1 off the level, "size": (H_l, W_l)}. ``targets`` is ``embed_targets(pyramid)`` (the model computes
         it in ``encode``, so query tiles do not project every target pixel again); None computes it here.
         """
         vol = self._level(pyramid)
         B, C, T, H, W = vol.shape
+        Q = uv.shape[1]
         f_s = sample_views(vol, uv, s)  # (B, Q, C)
         targets = self.embed_targets(pyramid) if targets is None else targets
-        k_t = targets["keys"]  # (B, T, N, c)
+        k_t, v_t = targets["keys"], targets["values"]  # (B, T, N, c)
         k_s = nn.functional.normalize(self.key(f_s), dim=-1)  # (B, Q, c)
-        # all views at once, then the query's own view: T x the work of a per-query gather of
-        # (Q, N, c) keys, but one batched GEMM instead of a (Q, N, c) copy
-        logits = torch.einsum("bqc,btnc->bqtn", k_s, k_t) * self.log_scale.exp()
-        logits = logits.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, H * W)).squeeze(2)  # (B, Q, N)
         centres = token_centres(H, W, device=vol.device)  # (N, 2)
-        if self.window is not None:
-            # search only a (2w+1)^2 window of level pixels around the source position: the soft-argmax
-            # then starts at "no 2D motion" instead of the view's centre, and distant look-alikes cannot win
-            off = (centres[None, None] - uv[:, :, None].to(centres.dtype)) * centres.new_tensor([W / 2.0, H / 2.0])
-            logits = logits.masked_fill((off.abs() > self.window + 0.5).any(-1), float("-inf"))
+        if self.window is None:
+            # all views at once, then the query's own view: one batched GEMM instead of a (Q, N, c) copy
+            logits = torch.einsum("bqc,btnc->bqtn", k_s, k_t)
+            logits = logits.gather(2, t[:, :, None, None].expand(B, Q, 1, H * W)).squeeze(2)  # (B, Q, N)
+            cells = torch.arange(H * W, device=vol.device).expand(B, Q, H * W)
+            inside = None
+        else:
+            cells, inside = self.window_cells(uv, H, W)  # (B, Q, K)
+            # gather only the (2w+1)^2 window keys of view t: the work no longer grows with the level's size
+            flat = (t[:, :, None] * (H * W) + cells).reshape(B, -1, 1)
+            k_t = (
+                k_t.reshape(B, T * H * W, -1)
+                .gather(1, flat.expand(-1, -1, k_t.shape[-1]))
+                .reshape(B, Q, -1, k_t.shape[-1])
+            )
+            v_t = (
+                v_t.reshape(B, T * H * W, -1)
+                .gather(1, flat.expand(-1, -1, v_t.shape[-1]))
+                .reshape(B, Q, -1, v_t.shape[-1])
+            )
+            logits = torch.einsum("bqc,bqkc->bqk", k_s, k_t)
+        logits = logits * self.log_scale.exp()
+        if inside is not None:
+            logits = logits.masked_fill(~inside, float("-inf"))
         p = logits.float().softmax(-1)
-        u_m = p @ centres  # (B, Q, 2)
-        v_t = targets["values"]  # (B, T, N, c)
-        matched = torch.einsum("bqn,btnc->bqtc", p.to(v_t.dtype), v_t)
-        matched = matched.gather(2, t[:, :, None, None].expand(B, t.shape[1], 1, matched.shape[-1])).squeeze(2)
+        u_m = (p[..., None] * centres[cells]).sum(-2)  # (B, Q, 2)
+        if self.window is None:
+            matched = torch.einsum("bqn,btnc->bqtc", p.to(v_t.dtype), v_t)
+            matched = matched.gather(2, t[:, :, None, None].expand(B, Q, 1, matched.shape[-1])).squeeze(2)
+        else:
+            matched = torch.einsum("bqk,bqkc->bqc", p.to(v_t.dtype), v_t)
         disp = (u_m - uv) * u_m.new_tensor([W / 2.0, H / 2.0])  # level pixels
         update = self.mlp(torch.cat([matched, self.value(f_s), disp.to(matched.dtype)], dim=-1))
-        match = {"uv": u_m.to(uv.dtype), "logits": logits.reshape(B, -1, H, W)}
+        if inside is not None:
+            cells = cells.masked_fill(~inside, -1)
+        size = torch.tensor([H, W], device=vol.device)
+        match = {"uv": u_m.to(uv.dtype), "logits": logits, "cells": cells, "size": size}
         return q_c + update.to(q_c.dtype), match

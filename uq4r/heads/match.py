@@ -47,30 +47,36 @@ class CorrFromPosition(QueryHead):
 class CorrFromMatch(CorrFromPosition):
     """(q_c, matcher output {"uv", "logits"}) -> {key: match uv + MLP(q_c)}; in training also the matching logits.
 
-    ``match_logits`` (B, Q, h, w) feed the ``match_nll`` loss (cross-entropy at the true target
-    cell), a direct signal for matching features; they are returned in training mode only,
-    because at inference a dense query grid would hold h*w logits per query.
+    ``match_logits`` (B, Q, K) over the K searched cells, their level indices ``match_cells``
+    (B, Q, K) and the level's ``match_size`` (h, w) feed the ``match_nll`` loss (cross-entropy at
+    the true target cell), a direct signal for matching features; they are returned in training
+    mode only, because at inference a dense query grid would hold K logits per query.
     """
 
     def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, dict[str, Tensor]]:  # type: ignore[override]
-        """(q_c (batch_size, 5, dim), {"uv": (batch_size, 5, 2), "logits": (batch_size, 5, 3, 4)})."""
-        match = {"uv": torch.rand(batch_size, 5, 2) * 2 - 1, "logits": torch.randn(batch_size, 5, 3, 4)}
+        """(q_c (batch_size, 5, dim), {"uv": (batch_size, 5, 2), "logits", "cells": (batch_size, 5, 12), "size"})."""
+        match = {
+            "uv": torch.rand(batch_size, 5, 2) * 2 - 1,
+            "logits": torch.randn(batch_size, 5, 12),
+            "cells": torch.arange(12).expand(batch_size, 5, 12),
+            "size": torch.tensor([3, 4]),
+        }
         return torch.randn(batch_size, 5, self.dim), match
 
     def provides(self) -> dict[str, Shape]:
-        """{key: (B, Q, 2)}; in training mode also match_logits (B, Q, h, w)."""
+        """{key: (B, Q, 2)}; in training mode also match_logits, match_cells (B, Q, K) and match_size (2,)."""
         out: dict[str, Shape] = {self.key: ("B", "Q", 2)}
         if self.training:
-            out["match_logits"] = ("B", "Q", "h", "w")
+            out.update(match_logits=("B", "Q", "K"), match_cells=("B", "Q", "K"), match_size=(2,))
         return out
 
     def forward(self, x: Tensor, match: dict[str, Tensor]) -> dict[str, Tensor]:  # type: ignore[override]
-        """x (B, Q, D), match {"uv": (B, Q, 2), "logits": (B, Q, h, w)} -> {key: (B, Q, 2)[, match_logits]}."""
+        """x (B, Q, D), match {"uv": (B, Q, 2), "logits", "cells": (B, Q, K), "size"} -> {key: (B, Q, 2)[, match_*]}."""
         if not isinstance(match, dict) or "uv" not in match:
             raise ValueError(f"{type(self).__name__} reads the matcher's output {{'uv', 'logits'}} (input: qc_match)")
         out = super().forward(x, match["uv"])
         if self.training and "logits" in match:
-            out["match_logits"] = match["logits"]
+            out.update(match_logits=match["logits"], match_cells=match["cells"], match_size=match["size"])
         return out
 
 
