@@ -285,8 +285,12 @@ class UniQuery4R(nn.Module):
         self.published_weights = apply_published_weights(self, published)
 
     # -- encoding -----------------------------------------------------------------------
-    def encode(self, images: Tensor) -> EncodedClip:
-        """images (B, T, 3, H, W) in [0, 1] -> EncodedClip (independent of any query)."""
+    def encode(self, images: Tensor, dense_only: bool = False) -> EncodedClip:
+        """images (B, T, 3, H, W) in [0, 1] -> EncodedClip (independent of any query).
+
+        ``dense_only`` skips the camera head and the matcher's target embedding (no cameras, no
+        ``match``): the training step's extra single-view depth images need only the dense heads.
+        """
         from uq4r.inputs import param_dtype, prepare_images
 
         images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/inputs.py
@@ -299,7 +303,7 @@ class UniQuery4R(nn.Module):
         if self.target_position:
             assert self.position is not None  # built when query_position or target_position is set
             targets = targets + self.position(token_centres(h, w, targets.device, targets.dtype))
-        cameras = self.camera_head(feats.camera) if self.camera_head is not None else []
+        cameras = self.camera_head(feats.camera) if self.camera_head is not None and not dense_only else []
         dense: dict[str, Tensor] = {}
         for dname, head in self.dense_heads.items():
             out = head(pyramid)
@@ -312,7 +316,7 @@ class UniQuery4R(nn.Module):
             camera_tokens=feats.camera,
             image_size=(images.shape[-2], images.shape[-1]),
             dense=dense,
-            match=self.matcher.embed_targets(pyramid) if self.matcher is not None else {},
+            match=self.matcher.embed_targets(pyramid) if self.matcher is not None and not dense_only else {},
         )
 
     # -- querying -----------------------------------------------------------------------

@@ -55,6 +55,9 @@ data:
     datasets:
       synthetic: {name: synthetic, num_clips: 100000, num_views: [4, 12], height: 504, width: 504, num_queries: 4096, seed: 0}
     weights: {synthetic: 1.0}
+    # extra single views of other scenes per item, for dense depth terms with `queries: images`
+    # (a small-scale aid; 0 = the paper: off): {num: N, dataset: {name: synthetic, num_views: 1, ...}}
+    depth_images: {num: 0, dataset: null}
   val: {name: synthetic, num_clips: 4, num_views: 8, height: 504, width: 504, num_queries: 4096, seed: 900000}
 train:
   max_steps: 150000

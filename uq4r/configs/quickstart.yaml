@@ -29,6 +29,7 @@ loss:
     depth_uniform: {name: depth_silog, queries: uniform, weight: 1.0}  # scale-invariant log depth on uniform pixels
     dense_depth: {name: dense_depth_silog, weight: 1.0}                # ... and on every pixel of the dense map
     match_nll: {name: match_nll, weight: 1.0}                          # cross-entropy of the match at the true cell
+    dense_depth_images: {name: dense_depth_silog, queries: images, weight: 1.0}  # ... on data.train.depth_images
 data:
   train:
     datasets:
@@ -37,6 +38,11 @@ data:
       # frame at 112 px (2.3 px at the default speed; 30 generator clips, docs/small_scale.md).
       # The held-out clips of quickstart follow it; the default-speed figures are in README.
       synthetic: {object_speed: [0.15, 0.4]}
+    # single views of other scenes per step for the dense depth loss: scene diversity per step
+    # (ablations/depth_images.yaml); one view has no motion, so no object_speed; seeds apart from the clips'
+    depth_images:
+      num: 4
+      dataset: {name: synthetic, num_clips: 100000, num_views: 1, height: 112, width: 112, num_queries: 16, seed: 3000000}
 train:
   uniform_depth_queries: 1024   # pixel-centre depth queries per clip, spread over every view
   grad_norm_every: 100          # per-term gradient norms on the backbone in the logs

@@ -15,6 +15,7 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig
+from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from uq4r.config import to_dict
@@ -44,9 +45,15 @@ class StepMixture(MixtureDataset):
     """
 
     def __init__(
-        self, datasets: Mapping[str, Dataset], weights: Mapping[str, float] | None, length: int, seed: int
+        self,
+        datasets: Mapping[str, Dataset],
+        weights: Mapping[str, float] | None,
+        length: int,
+        seed: int,
+        depth_images: tuple[Dataset, int] | None = None,
     ) -> None:
         self.names = list(datasets)
+        self.depth_images = depth_images
         unknown = sorted(set(weights or {}) - set(self.names))
         if unknown:
             raise KeyError(f"mixture weights name unknown datasets {unknown}; datasets: {self.names}")
@@ -66,7 +73,22 @@ class StepMixture(MixtureDataset):
         # augmentations inside the datasets draw from the global RNG: pin it to the index
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed + int(index))
-            return super().__getitem__(index)
+            sample = super().__getitem__(index)
+            if self.depth_images is not None:
+                sample["depth_images"] = self.extra_depth_images(int(index))
+            return sample
+
+    def extra_depth_images(self, index: int) -> dict[str, Tensor]:
+        """Item ``index``'s extra single views of other scenes -> {images (N, 3, H, W), depth/depth_valid (N, H, W)}."""
+        assert self.depth_images is not None
+        source, n = self.depth_images
+        length = len(source)  # type: ignore[arg-type]
+        views = [source[(index * n + k) % length] for k in range(n)]
+        return {
+            "images": torch.stack([v["images"][0] for v in views]),
+            "depth": torch.stack([v["depth"][0] for v in views]),
+            "depth_valid": torch.stack([v["depth_valid"][0] for v in views]),
+        }
 
 
 class StartAtSampler(Sampler[int]):
@@ -93,9 +115,34 @@ class StartAtSampler(Sampler[int]):
         return len(range(self.start + self.rank, self.length, self.world))
 
 
+def depth_images_source(train: Any) -> tuple[Dataset, int] | None:
+    """``data.train.depth_images: {num, dataset}`` -> (its dataset, N) or None when unset or num is 0.
+
+    Each training item then carries N single views of other scenes (view 0 of N consecutive
+    clips of ``dataset``) that the step encodes as one-view clips for the dense depth terms
+    with ``queries: images``: at CPU scale one clip of correlated views per step is too little
+    scene diversity for dense depth (docs/small_scale.md).
+    """
+    node = train.get("depth_images") if hasattr(train, "get") else None
+    if not node or not int(node.get("num", 0) or 0):
+        return None
+    num = int(node["num"])
+    if num < 0:
+        raise ValueError(f"data.train.depth_images.num must be >= 0, got {num}")
+    if not node.get("dataset"):
+        raise ValueError("data.train.depth_images needs a dataset: {num: N, dataset: {name: synthetic, ...}}")
+    return DATASETS.build(to_dict(node["dataset"])), num
+
+
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """Batch samples with the data package's collate (pads views/queries of ragged clips)."""
-    return collate_samples(samples)
+    """Batch samples with the data package's collate (pads views/queries of ragged clips); stacks extra depth images."""
+    extra = [s.pop("depth_images") for s in samples if "depth_images" in s]
+    batch = collate_samples(samples)
+    if extra:
+        if len(extra) != len(samples):
+            raise ValueError("either every sample of a batch carries depth_images or none does")
+        batch["depth_images"] = {k: torch.stack([e[k] for e in extra]) for k in extra[0]}
+    return batch
 
 
 class UQ4RDataModule(pl.LightningDataModule):
@@ -121,7 +168,9 @@ class UQ4RDataModule(pl.LightningDataModule):
                     f"data.train.weights name unknown datasets {unknown}; datasets: {list(d.train.datasets)}"
                 )
             weights = {k: v for k, v in weights.items() if k in datasets}  # members switched off with null
-            self.train_set = StepMixture(datasets, weights, steps * int(d.batch_size), self.seed)
+            self.train_set = StepMixture(
+                datasets, weights, steps * int(d.batch_size), self.seed, depth_images_source(d.train)
+            )
         if self.val_set is None and d.get("val"):
             self.val_set = DATASETS.build(to_dict(d.val))
 

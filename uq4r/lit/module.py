@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from uq4r.config import to_dict
 from uq4r.factory import create_model
 from uq4r.lit.diagnostics import FlowCollapseMonitor, flow_stats, term_grad_norms
+from uq4r.losses.base import batch_datasets
 
 __all__ = ["UQ4RModule", "warmup_cosine"]
 
@@ -60,9 +61,20 @@ class UQ4RModule(pl.LightningModule):
             raise ValueError(
                 "a loss term reads the 'uniform' query set but train.uniform_depth_queries is 0; set it (e.g. 1024)"
             )
-        unknown = sorted(wanted - {"uniform"})
+        self.depth_images = int(OmegaConf.select(cfg, "data.train.depth_images.num", default=0) or 0)
+        if "images" in wanted and not self.depth_images:
+            raise ValueError(
+                "a loss term reads the 'images' set but data.train.depth_images.num is 0; set it "
+                "(e.g. {num: 4, dataset: {name: synthetic, num_views: 1, ...}})"
+            )
+        if self.depth_images and "images" not in wanted:
+            raise ValueError(
+                "data.train.depth_images draws extra images but no loss term reads them: add a dense depth term "
+                "with queries: images (e.g. loss.terms.dense_depth_images={name: dense_depth_silog, queries: images})"
+            )
+        unknown = sorted(wanted - {"uniform", "images"})
         if unknown:
-            raise ValueError(f"loss terms read unknown query set(s) {unknown}; known: 'sampled', 'uniform'")
+            raise ValueError(f"loss terms read unknown query set(s) {unknown}; known: 'sampled', 'uniform', 'images'")
         self._uniform_heads = [h for h, src in self.model.head_inputs.items() if src in ("qs", "qs_dense")]
         t = cfg.get("train", {})
         self.grad_norm_every = int(t.get("grad_norm_every", 0) or 0)
@@ -80,9 +92,32 @@ class UQ4RModule(pl.LightningModule):
             uv, s = self.uniform_query_set(batch)
             out_u = self.model.query(enc, uv, s, s, heads=self._uniform_heads)  # q_s heads only: no cross-attention
             extra["uniform"] = (out_u, {**batch, "query_uv": uv, "query_s": s, "query_t": s})
+        if self.depth_images and "images" in self.loss.query_sets():
+            extra["images"] = self.depth_image_set(batch)
         total, logs = self.loss(out, enc, batch, extra)
         logs.update(flow_stats(out, batch))
         return total, logs
+
+    def depth_image_set(self, batch: dict) -> tuple[None, dict, Any]:
+        """batch["depth_images"] {images (B, N, 3, H, W), depth/depth_valid (B, N, H, W)} -> (None, batch, enc).
+
+        Each extra image is encoded as its own one-view clip (no cross-view attention between
+        unrelated scenes), dense heads only; the dense terms read them as B * N samples.
+        """
+        if "depth_images" not in batch:
+            raise KeyError(
+                "data.train.depth_images is set but the batch has no 'depth_images' (built by the datamodule)"
+            )
+        di = batch["depth_images"]
+        B, N = di["images"].shape[:2]
+        enc = self.model.encode(di["images"].flatten(0, 1)[:, None], dense_only=True)
+        sub = {
+            "depth": di["depth"].flatten(0, 1)[:, None],
+            "depth_valid": di["depth_valid"].flatten(0, 1)[:, None],
+            "query_uv": torch.zeros(B * N, 1, 2, device=di["images"].device),
+            "dataset": [d for d in batch_datasets(batch, B) for _ in range(N)],
+        }
+        return None, sub, enc
 
     def uniform_query_set(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Pixel-centre queries spread uniformly over every view -> uv (B, N, 2), s (B, N).

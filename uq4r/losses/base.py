@@ -228,6 +228,24 @@ def _device_type(batch: Mapping[str, Any]) -> str:
 
 
 # -- the weighted total ----------------------------------------------------------------------
+def _extra_args(entry: tuple, enc: Any) -> tuple[Any, Any, Any]:
+    """An extra set's (out, batch[, enc]) -> the term's (out, enc, batch): its own encoding if it has one."""
+    if len(entry) not in (2, 3):
+        raise ValueError(f"an extra query set is (out, batch) or (out, batch, enc), got {len(entry)} items")
+    return entry[0], (entry[2] if len(entry) == 3 else enc), entry[1]
+
+
+def per_clip(value: LossValue, B: int) -> LossValue:
+    """A term's value over B * k samples (k per clip, clip-major) -> the mean over each clip's available ones (B,)."""
+    n = value.per_sample.shape[0]
+    if n == B:
+        return value
+    if n % B:
+        raise ValueError(f"an extra set's loss has {n} samples, not a multiple of the batch's {B} clips")
+    ps, av = value.per_sample.reshape(B, n // B), value.available.reshape(B, n // B)
+    return LossValue(masked_mean(ps, av, dim=1), av.any(1), value.logs)
+
+
 class TotalLoss(nn.Module):
     """Weighted sum of named terms: ``sum_k outer_k * sum_b w_kb L_kb a_kb / B`` (see module docstring).
 
@@ -282,7 +300,11 @@ class TotalLoss(nn.Module):
         batch: Mapping[str, Any],
         extra: Mapping[str, tuple[Any, Mapping[str, Any]]] | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """(QueryOutput, EncodedClip, batch[, {set: (QueryOutput, batch)}]) -> (total loss (), logs of detached scalars)."""
+        """(QueryOutput, EncodedClip, batch[, {set: (QueryOutput, batch[, EncodedClip])}]) -> (total (), logs).
+
+        An extra set may bring its own encoding (the extra depth images) and B * k samples; its
+        per-sample values are then averaged back to the B clips they were drawn for.
+        """
         if "query_uv" not in batch:
             raise KeyError("batch needs 'query_uv' (B, Q, 2)")
         B = batch["query_uv"].shape[0]
@@ -300,7 +322,7 @@ class TotalLoss(nn.Module):
                         f"loss term '{key}' reads the '{term.queries}' query set, which this step did not decode "
                         f"(sets given: {sorted(extra or {})}; set train.uniform_depth_queries > 0 for 'uniform')"
                     )
-                value = term(extra[term.queries][0], enc, extra[term.queries][1])
+                value = per_clip(term(*_extra_args(extra[term.queries], enc)), B)
             if value.per_sample.shape != (B,):
                 raise ValueError(
                     f"loss term '{key}' returned per_sample {tuple(value.per_sample.shape)}, expected ({B},)"

@@ -83,8 +83,11 @@ class DenseDepthSILogLoss(LossTerm):
         lam: float = 0.5,
         key: str = "depth",
         min_depth: float = 1e-6,
+        queries: str = "sampled",
     ) -> None:
-        super().__init__(weight, overrides)
+        # queries: "sampled" reads the clip's own encoding; "images" the extra single-view depth
+        # images of data.train.depth_images (their own encoding, B * N samples)
+        super().__init__(weight, overrides, queries)
         if not 0.0 <= lam <= 1.0:
             raise ValueError(f"lam must lie in [0, 1], got {lam}")
         self.lam, self.key, self.min_depth = float(lam), str(key), float(min_depth)
