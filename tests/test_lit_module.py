@@ -2,7 +2,7 @@ import math
 
 import pytest
 import torch
-from test_lit_train import _cfg
+from test_lit_train import TINY_QUICKSTART, _cfg
 
 from uq4r.lit.module import UQ4RModule, warmup_cosine
 
@@ -82,3 +82,39 @@ def test_flow_collapse_monitor_warns_once_after_patience():
     with pytest.warns(RuntimeWarning, match="collapsing at step 6"):
         assert mon.update(6, 0.001, 0.015)
     assert not mon.update(7, 0.001, 0.015)  # once
+
+
+def _quickstart(*extra):
+    from uq4r.config import load_config
+
+    return load_config("quickstart", TINY_QUICKSTART + list(extra))
+
+
+def test_depth_images_are_encoded_alone_and_trained_by_the_dense_term():
+    from uq4r.lit.datamodule import UQ4RDataModule, collate
+
+    cfg = _quickstart()
+    module = UQ4RModule(cfg)
+    dm = UQ4RDataModule(cfg, seed=0)
+    dm.setup("fit")
+    items = [dm.train_set[0], dm.train_set[1]]
+    extra = items[0]["depth_images"]
+    assert extra["images"].shape == (2, 3, 56, 56) and extra["depth"].shape == extra["depth_valid"].shape == (2, 56, 56)
+    assert not torch.equal(extra["images"], items[0]["images"][:2])  # other scenes than the clip's
+    assert torch.equal(dm.train_set[0]["depth_images"]["images"], extra["images"])  # a function of the index
+    batch = collate(items)
+    assert batch["depth_images"]["images"].shape == (2, 2, 3, 56, 56)
+    total, logs = module.compute_loss(batch)
+    assert torch.isfinite(total) and float(logs["loss/dense_depth_images"]) > 0
+    # the term reads the extra images' own encoding: changing them changes only that term
+    other = {**batch, "depth_images": {**batch["depth_images"], "images": batch["depth_images"]["images"].flip(-1)}}
+    _, logs2 = module.compute_loss(other)
+    assert float(logs2["loss/dense_depth_images"]) != float(logs["loss/dense_depth_images"])
+    assert float(logs2["loss/dense_depth"]) == pytest.approx(float(logs["loss/dense_depth"]))
+
+
+def test_depth_images_need_their_term_and_the_term_its_images():
+    with pytest.raises(ValueError, match="no loss term reads them"):
+        UQ4RModule(_quickstart("loss.terms.dense_depth_images=null"))
+    with pytest.raises(ValueError, match="depth_images.num is 0"):
+        UQ4RModule(_quickstart("data.train.depth_images.num=0"))

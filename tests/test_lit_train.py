@@ -29,6 +29,9 @@ TINY_QUICKSTART = [o for o in TINY if not o.startswith("model.backbone.")] + [
     "model.backbone.num_heads=2",
     "model.backbone.out_dim=32",
     "train.uniform_depth_queries=128",
+    "data.train.depth_images.num=2",
+    "data.train.depth_images.dataset.height=56",
+    "data.train.depth_images.dataset.width=56",
 ]
 
 

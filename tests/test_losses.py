@@ -547,3 +547,15 @@ def test_total_loss_routes_terms_to_their_query_set():
     assert logs_a["loss/depth_uniform"] != logs_b["loss/depth_uniform"]
     with pytest.raises(ValueError, match="queries"):
         TotalLoss({"depth": {"name": "depth", "queries": ""}})
+
+
+def test_an_extra_set_with_k_samples_per_clip_is_averaged_back_to_the_clips():
+    from uq4r.losses.base import LossValue, per_clip
+
+    v = LossValue(torch.tensor([1.0, 3.0, 5.0, 100.0]), torch.tensor([True, True, True, False]))
+    out = per_clip(v, 2)
+    torch.testing.assert_close(out.per_sample, torch.tensor([2.0, 5.0]))  # clip 1's unavailable sample left out
+    assert out.available.tolist() == [True, True]
+    assert per_clip(v, 4) is v
+    with pytest.raises(ValueError, match="multiple"):
+        per_clip(v, 3)

@@ -243,3 +243,23 @@ def test_tiling_is_declared_by_the_decoder_not_inspected(monkeypatch):
     with torch.no_grad():
         model.query(model.encode(torch.rand(1, 2, 3, 28, 28)), torch.zeros(1, 9, 2), 0, 1)
     assert seen == [{}]
+
+
+def test_dense_only_encoding_skips_cameras_and_matching():
+    from uq4r.config import load_config
+    from uq4r.factory import create_model
+
+    small = [
+        "model.dim=16",
+        "model.backbone.stem_dims=[8,8,16]",
+        "model.backbone.embed_dim=16",
+        "model.backbone.depth=2",
+        "model.backbone.num_heads=2",
+        "model.backbone.out_dim=16",
+    ]
+    model = create_model(load_config("quickstart", small).model).eval()
+    images = torch.rand(1, 2, 3, 56, 56)
+    with torch.no_grad():
+        full, dense = model.encode(images), model.encode(images, dense_only=True)
+    assert full.cameras and full.match and not dense.cameras and not dense.match
+    torch.testing.assert_close(dense.dense["depth"], full.dense["depth"])
