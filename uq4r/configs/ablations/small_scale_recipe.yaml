@@ -5,7 +5,7 @@
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
-# 9 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
+# 10 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
 # about 35 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: small_scale_recipe
@@ -22,7 +22,11 @@ variants:
                 "model.pyramid.factors=[4,2,1,1]"]
   - name: no_dense_depth
     label: "- dense depth head + loss (q_s depth head)"
-    overrides: ["model.dense_heads.depth=null", "loss.terms.dense_depth=null", "model.heads.depth={name: depth, input: qs}"]
+    overrides: ["model.dense_heads.depth=null", "loss.terms.dense_depth=null", "model.heads.depth={name: depth, input: qs}",
+                "loss.terms.dense_depth_images=null", "data.train.depth_images.num=0"]
+  - name: no_depth_images
+    label: "- extra single-view depth images"
+    overrides: ["loss.terms.dense_depth_images=null", "data.train.depth_images.num=0"]
   - name: no_uniform_depth
     label: "- uniform-pixel depth queries"
     overrides: ["loss.terms.depth_uniform=null", "train.uniform_depth_queries=0"]
@@ -40,7 +44,8 @@ variants:
     label: "none (paper-faithful tiny, old quickstart)"
     overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
                 "model.pyramid.factors=[4,2,1,1]", "model.dense_heads.depth=null", "loss.terms.dense_depth=null",
-                "model.heads.depth={name: depth, input: qs}", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
+                "model.heads.depth={name: depth, input: qs}", "loss.terms.dense_depth_images=null",
+                "data.train.depth_images.num=0", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
                 "model.query_position=true", "model.matcher=null", "loss.terms.match_nll=null",
                 "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}"]
 seeds: [2024, 12024]
