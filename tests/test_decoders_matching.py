@@ -105,3 +105,23 @@ def test_window_gather_equals_the_masked_full_search() -> None:
     p = want.softmax(-1)
     centres = token_centres(7, 9)
     torch.testing.assert_close(b["uv"], (p[..., None] * centres[cells]).sum(-2))
+
+
+def test_own_features_come_from_the_images_and_train_only_the_matcher() -> None:
+    torch.manual_seed(0)
+    m = GlobalMatch(dim=8, level_dims=(16, 16), level=1, match_dim=8, window=1, own_features=8, backbone_grad=0.0)
+    q_c, pyr, uv, s, t = m.example_inputs()
+    images = torch.rand(1, 2, 3, 24, 24)  # stride 4 -> 6 x 6, the level's size
+    level = pyr[1].clone().requires_grad_()
+    targets = m.embed_targets([pyr[0], level], images)
+    assert targets["volume"].shape == (1, 16 + 8, 2, 6, 6)
+    out, match = m(q_c, [pyr[0], level], uv, s, t, targets)
+    again, _ = m(q_c, [pyr[0], level], uv, s, t, images=images)  # called alone: encodes the images itself
+    torch.testing.assert_close(out, again)
+    (out.sum() + match["uv"].sum()).backward()
+    assert level.grad is None or level.grad.abs().sum() == 0  # the backbone level is read, not trained
+    assert m.encoder is not None and m.encoder.net[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="needs the images"):
+        m(q_c, pyr, uv, s, t)
+    with pytest.raises(ValueError, match="own_features"):
+        GlobalMatch(dim=8, level_dims=(16,), level=0, own_features=-1)

@@ -69,3 +69,17 @@ def test_match_head_returns_logits_in_training_only() -> None:
     assert set(head.eval()(x, match)) == {"corr"} == set(head.provides())
     with pytest.raises(ValueError, match="matcher"):
         head(x, match["uv"])
+
+
+def test_training_outputs_of_chunked_queries_concatenate() -> None:
+    """match_logits / match_cells join along the query axis; the level size (2,) is shared by every chunk."""
+    torch.manual_seed(0)
+    model = create_model(load_config("quickstart", [*SMALL, "model.matcher.own_features=8"]).model).train()
+    enc = model.encode(torch.rand(1, 2, 3, 56, 56))
+    uv = torch.rand(1, 7, 2) * 2 - 1
+    s, t = torch.zeros(1, 7, dtype=torch.long), torch.ones(1, 7, dtype=torch.long)
+    whole, chunked = model.query(enc, uv, s, t), model.query(enc, uv, s, t, chunk_size=3)
+    assert chunked.raw["match_logits"].shape == whole.raw["match_logits"].shape == (1, 7, 81)
+    assert torch.equal(chunked.raw["match_cells"], whole.raw["match_cells"])
+    assert chunked.raw["match_size"].tolist() == [14, 14]
+    torch.testing.assert_close(chunked.corr, whole.corr)

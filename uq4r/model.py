@@ -151,11 +151,13 @@ class QueryOutput:
 
     @classmethod
     def cat(cls, outs: list[QueryOutput], dim: int = 1) -> QueryOutput:
-        """Concatenate chunks along the query axis."""
+        """Concatenate chunks along the query axis; an output without one (e.g. ``match_size`` (2,)) is shared."""
         if len(outs) == 1:
             return outs[0]
         flat = [dict(o.items()) for o in outs]
-        return cls.from_dict({k: torch.cat([f[k] for f in flat], dim=dim) for k in flat[0]})
+        return cls.from_dict(
+            {k: torch.cat([f[k] for f in flat], dim=dim) if flat[0][k].ndim > dim else flat[0][k] for k in flat[0]}
+        )
 
 
 def _accepts(fn: Callable, name: str) -> bool:
@@ -316,7 +318,7 @@ class UniQuery4R(nn.Module):
             camera_tokens=feats.camera,
             image_size=(images.shape[-2], images.shape[-1]),
             dense=dense,
-            match=self.matcher.embed_targets(pyramid) if self.matcher is not None and not dense_only else {},
+            match=self.matcher.embed_targets(pyramid, images) if self.matcher is not None and not dense_only else {},
         )
 
     # -- querying -----------------------------------------------------------------------

@@ -23,7 +23,30 @@ from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
 from uq4r.registry import MATCHERS
 
-__all__ = ["GlobalMatch"]
+__all__ = ["GlobalMatch", "OwnFeatures"]
+
+
+class OwnFeatures(nn.Module):
+    """images (B, T, 3, H, W) in [0, 1] -> (B, C, T, h, w): three 3x3 convs to stride 4, resized to (h, w)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        mid = max(8, channels // 2)
+        self.net = nn.Sequential(
+            nn.Conv2d(3, mid, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(mid, channels, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+        )
+
+    def forward(self, images: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:
+        """images (B, T, 3, H, W), level size (h, w) -> features (B, C, T, h, w)."""
+        B, T = images.shape[:2]
+        x = self.net(images.flatten(0, 1).to(self.net[0].weight.dtype) - 0.5)
+        if tuple(x.shape[-2:]) != tuple(size):
+            x = nn.functional.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
+        return x.reshape(B, T, *x.shape[1:]).transpose(1, 2)
 
 
 @MATCHERS.register("global_match", test_config={"dim": 16, "level_dims": (16, 16, 16, 16), "match_dim": 8})
@@ -40,6 +63,7 @@ class GlobalMatch(nn.Module):
         mlp_ratio: float = 2.0,
         window: int | None = None,
         backbone_grad: float = 1.0,
+        own_features: int = 0,
     ) -> None:
         super().__init__()
         level_dims = tuple(int(c) for c in level_dims)
@@ -56,7 +80,13 @@ class GlobalMatch(nn.Module):
         self.dim = dim
         self.level_dims = level_dims
         self.level = int(level)
-        c = level_dims[self.level]
+        if int(own_features) < 0:
+            raise ValueError(f"own_features must be >= 0 channels (0 = none), got {own_features}")
+        self.own_features = int(own_features)
+        # a small conv encoder of the images (stride 4) whose features only matching trains: matching
+        # then need not reshape the backbone's features, which depth also needs (docs/small_scale.md)
+        self.encoder = OwnFeatures(self.own_features) if self.own_features else None
+        c = level_dims[self.level] + self.own_features
         self.key = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, match_dim))  # shared by both views: a siamese embedding
         self.value = nn.Linear(c, match_dim)
         # logits = exp(log_scale) * cos-similarity: a learned temperature that starts peaked enough to
@@ -78,21 +108,30 @@ class GlobalMatch(nn.Module):
         s = torch.zeros(batch_size, 5, dtype=torch.long)
         return torch.randn(batch_size, 5, self.dim), pyr, uv, s, 1 - s
 
-    def _level(self, pyramid: list[Tensor]) -> Tensor:
-        """The matched level (B, C, T, H_l, W_l), its gradient into the backbone scaled by ``backbone_grad``."""
+    def _level(self, pyramid: list[Tensor], images: Tensor | None = None) -> Tensor:
+        """The matched features (B, C [+ own], T, H_l, W_l): the level, its backbone gradient scaled, [+ own features]."""
         vol = pyramid[self.level]
         if self.backbone_grad < 1.0:
             # the shared features get a scaled share of the matching gradient (the matcher's own layers the
             # whole of it): matching then competes less with depth for the backbone
             vol = vol * self.backbone_grad + vol.detach() * (1.0 - self.backbone_grad)
+        if self.encoder is not None:
+            if images is None:
+                raise ValueError(
+                    "global_match with own_features needs the images (B, T, 3, H, W): model.encode passes them"
+                )
+            vol = torch.cat([vol, self.encoder(images, vol.shape[-2:]).to(vol.dtype)], dim=1)
         return vol
 
-    def embed_targets(self, pyramid: list[Tensor]) -> dict[str, Tensor]:
-        """levels -> {"keys": unit keys (B, T, N, c), "values": (B, T, N, c)} of every pixel: once per clip (encode)."""
-        vol = self._level(pyramid)
+    def embed_targets(self, pyramid: list[Tensor], images: Tensor | None = None) -> dict[str, Tensor]:
+        """levels [, images] -> {"keys": unit keys, "values": (B, T, N, c)[, "volume"]} of every pixel: once per clip."""
+        vol = self._level(pyramid, images)
         B, C, T, H, W = vol.shape
         grid = vol.permute(0, 2, 3, 4, 1).reshape(B, T, H * W, C)
-        return {"keys": nn.functional.normalize(self.key(grid), dim=-1), "values": self.value(grid)}
+        out = {"keys": nn.functional.normalize(self.key(grid), dim=-1), "values": self.value(grid)}
+        if self.encoder is not None:
+            out["volume"] = vol  # query tiles sample their source feature from it, not from a recomputed encoder
+        return out
 
     def window_cells(self, uv: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
         """uv (B, Q, 2) -> flat indices (B, Q, (2w+1)^2) of the window around uv's cell (clamped), on-level mask."""
@@ -114,19 +153,21 @@ class GlobalMatch(nn.Module):
         s: Tensor,
         t: Tensor,
         targets: dict[str, Tensor] | None = None,
+        images: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """q_c (B, Q, D), levels (B, C_l, T, H_l, W_l), uv (B, Q, 2), s/t (B, Q) -> (q_c' (B, Q, D), match).
 
         match: {"uv": soft-argmax u_m (B, Q, 2), "logits": matching logits (B, Q, K) over the K searched
         cells of view t (all H_l * W_l, or the (2w+1)^2 window; -inf off the level), "cells": their flat
         level index row * W_l + col (B, Q, K), -1 off the level, "size": (H_l, W_l)}. ``targets`` is ``embed_targets(pyramid)`` (the model computes
-        it in ``encode``, so query tiles do not project every target pixel again); None computes it here.
+        it in ``encode``, so query tiles do not project every target pixel again); None computes it here
+        (from ``images`` too when the matcher has its own features).
         """
-        vol = self._level(pyramid)
+        targets = self.embed_targets(pyramid, images) if targets is None else targets
+        vol = targets["volume"] if "volume" in targets else self._level(pyramid)
         B, C, T, H, W = vol.shape
         Q = uv.shape[1]
         f_s = sample_views(vol, uv, s)  # (B, Q, C)
-        targets = self.embed_targets(pyramid) if targets is None else targets
         k_t, v_t = targets["keys"], targets["values"]  # (B, T, N, c)
         k_s = nn.functional.normalize(self.key(f_s), dim=-1)  # (B, Q, c)
         centres = token_centres(H, W, device=vol.device)  # (N, 2)
