@@ -43,7 +43,9 @@ class OwnFeatures(nn.Module):
     def forward(self, images: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:
         """images (B, T, 3, H, W), level size (h, w) -> features (B, C, T, h, w)."""
         B, T = images.shape[:2]
-        x = self.net(images.flatten(0, 1).to(self.net[0].weight.dtype) - 0.5)
+        first = self.net[0]
+        assert isinstance(first, nn.Conv2d)
+        x = self.net(images.flatten(0, 1).to(first.weight.dtype) - 0.5)
         if tuple(x.shape[-2:]) != tuple(size):
             x = nn.functional.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
         return x.reshape(B, T, *x.shape[1:]).transpose(1, 2)

@@ -87,7 +87,7 @@ class UQ4RModule(pl.LightningModule):
         """Encode the clip once, decode every sampled query, weigh the loss terms -> (total, logs)."""
         enc = self.model.encode(batch["images"])
         out = self.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
-        extra = {}
+        extra: dict[str, tuple] = {}
         if self.uniform_queries and "uniform" in self.loss.query_sets():
             uv, s = self.uniform_query_set(batch)
             out_u = self.model.query(enc, uv, s, s, heads=self._uniform_heads)  # q_s heads only: no cross-attention
