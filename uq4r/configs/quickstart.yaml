@@ -27,9 +27,11 @@ loss:
   terms:
     flow_direction: {weight: 10.0}
     depth_uniform: {name: depth_silog, queries: uniform, weight: 1.0}  # scale-invariant log depth on uniform pixels
-    dense_depth: {name: dense_depth_silog, weight: 1.0}                # ... and on every pixel of the dense map
+    # ... and on every pixel of the dense map, at weight 30: at weight 1 its gradient on the backbone was
+    # 10-50x smaller than the point / flow terms' (diag/grad_norm), so AdamW's shared steps followed them
+    dense_depth: {name: dense_depth_silog, weight: 30.0}
     match_nll: {name: match_nll, weight: 1.0}                          # cross-entropy of the match at the true cell
-    dense_depth_images: {name: dense_depth_silog, queries: images, weight: 1.0}  # ... on data.train.depth_images
+    dense_depth_images: {name: dense_depth_silog, queries: images, weight: 30.0}  # ... on data.train.depth_images
 data:
   train:
     datasets:
