@@ -7,14 +7,17 @@
 #
 #     uq4r sweep uq4r/configs/ablations/depth_images.yaml --max-parallel 2
 #
-# 4 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap). Paper-scale
-# configs are not affected: data.train.depth_images.num is 0 in base.yaml.
+# 4 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap), with the dense
+# depth terms at weight 1 as when it was measured (the recipe now uses 30: dense_depth_weight.yaml).
+# Paper-scale configs are not affected: data.train.depth_images.num is 0 in base.yaml.
 name: depth_images
 base: quickstart
 overrides:
   - train.max_steps=400
   - train.warmup_steps=40
   - train.checkpoint_every=200
+  - loss.terms.dense_depth.weight=1.0
+  - loss.terms.dense_depth_images.weight=1.0
 variants:
   - {name: none, label: "no extra depth images", overrides: ["data.train.depth_images.num=0", "loss.terms.dense_depth_images=null"]}
   - {name: four, label: "+ 4 single views of other scenes per step", overrides: ["data.train.depth_images.num=4"]}

@@ -1,12 +1,12 @@
 # The small-scale recipe, leave-one-out: what each change in configs/quickstart.yaml is worth
 # at CPU scale (docs/small_scale.md has the measured table). Rows: the full recipe, the
-# recipe without one change each, the recipe plus the refiner (measured, not kept), and the
-# paper-faithful tiny model (none of them).
+# recipe without one change each, and the paper-faithful tiny model (none of them). Changes
+# measured and not kept are rows of ablations/small_scale_extras.yaml.
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
-# 10 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
-# about 35 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
+# 8 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
+# about 30 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: small_scale_recipe
 base: quickstart
@@ -34,12 +34,9 @@ variants:
     label: "- matcher + match_nll (paper corr head)"
     overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}",
                 "loss.terms.match_nll=null"]
-  - name: plus_refiner
-    label: "+ local-correlation refiner (on the paper corr head: it refines from q_c alone)"
-    overrides: ["model.refiner={name: local_correlation}", "model.matcher=null", "loss.terms.match_nll=null",
-                "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}"]
-  - {name: target_stride4, label: "+ M_t from the stride-4 level", overrides: ["model.target_level=1"]}
-  - {name: query_position, label: "+ Fourier uv on q_s (paper default)", overrides: ["model.query_position=true"]}
+  - name: dense_weight_1
+    label: "dense depth terms at weight 1 (not 30)"
+    overrides: ["loss.terms.dense_depth.weight=1.0", "loss.terms.dense_depth_images.weight=1.0"]
   - name: paper_tiny
     label: "none (paper-faithful tiny, old quickstart)"
     overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
