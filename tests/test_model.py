@@ -246,18 +246,12 @@ def test_tiling_is_declared_by_the_decoder_not_inspected(monkeypatch):
 
 
 def test_dense_only_encoding_skips_cameras_and_matching():
+    from test_heads_match import SMALL
+
     from uq4r.config import load_config
     from uq4r.factory import create_model
 
-    small = [
-        "model.dim=16",
-        "model.backbone.stem_dims=[8,8,16]",
-        "model.backbone.embed_dim=16",
-        "model.backbone.depth=2",
-        "model.backbone.num_heads=2",
-        "model.backbone.out_dim=16",
-    ]
-    model = create_model(load_config("quickstart", small).model).eval()
+    model = create_model(load_config("quickstart", SMALL).model).eval()
     images = torch.rand(1, 2, 3, 56, 56)
     with torch.no_grad():
         full, dense = model.encode(images), model.encode(images, dense_only=True)

@@ -137,7 +137,8 @@ class GlobalMatch(nn.Module):
 
     def window_cells(self, uv: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
         """uv (B, Q, 2) -> flat indices (B, Q, (2w+1)^2) of the window around uv's cell (clamped), on-level mask."""
-        w = int(self.window or 0)
+        assert self.window is not None, "window_cells is the windowed search"
+        w = self.window
         col = ((uv[..., 0].detach() + 1) * 0.5 * W).floor().clamp(0, W - 1).long()
         row = ((uv[..., 1].detach() + 1) * 0.5 * H).floor().clamp(0, H - 1).long()
         d = torch.arange(-w, w + 1, device=uv.device)
@@ -183,16 +184,12 @@ class GlobalMatch(nn.Module):
             cells, inside = self.window_cells(uv, H, W)  # (B, Q, K)
             # gather only the (2w+1)^2 window keys of view t: the work no longer grows with the level's size
             flat = (t[:, :, None] * (H * W) + cells).reshape(B, -1, 1)
-            k_t = (
-                k_t.reshape(B, T * H * W, -1)
-                .gather(1, flat.expand(-1, -1, k_t.shape[-1]))
-                .reshape(B, Q, -1, k_t.shape[-1])
-            )
-            v_t = (
-                v_t.reshape(B, T * H * W, -1)
-                .gather(1, flat.expand(-1, -1, v_t.shape[-1]))
-                .reshape(B, Q, -1, v_t.shape[-1])
-            )
+
+            def in_window(x: Tensor) -> Tensor:  # (B, T, N, c) -> the window's rows of view t (B, Q, K, c)
+                c = x.shape[-1]
+                return x.reshape(B, T * H * W, c).gather(1, flat.expand(-1, -1, c)).reshape(B, Q, -1, c)
+
+            k_t, v_t = in_window(k_t), in_window(v_t)
             logits = torch.einsum("bqc,bqkc->bqk", k_s, k_t)
         logits = logits * self.log_scale.exp()
         if inside is not None:

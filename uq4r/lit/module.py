@@ -20,7 +20,6 @@ from omegaconf import DictConfig, OmegaConf
 from uq4r.config import to_dict
 from uq4r.factory import create_model
 from uq4r.lit.diagnostics import FlowCollapseMonitor, flow_stats, term_grad_norms
-from uq4r.losses.base import batch_datasets
 
 __all__ = ["UQ4RModule", "warmup_cosine"]
 
@@ -92,7 +91,7 @@ class UQ4RModule(pl.LightningModule):
             uv, s = self.uniform_query_set(batch)
             out_u = self.model.query(enc, uv, s, s, heads=self._uniform_heads)  # q_s heads only: no cross-attention
             extra["uniform"] = (out_u, {**batch, "query_uv": uv, "query_s": s, "query_t": s})
-        if self.depth_images and "images" in self.loss.query_sets():
+        if self.depth_images:  # __init__ checked that a term reads them
             extra["images"] = self.depth_image_set(batch)
         total, logs = self.loss(out, enc, batch, extra)
         logs.update(flow_stats(out, batch))
@@ -108,16 +107,10 @@ class UQ4RModule(pl.LightningModule):
             raise KeyError(
                 "data.train.depth_images is set but the batch has no 'depth_images' (built by the datamodule)"
             )
-        di = batch["depth_images"]
-        B, N = di["images"].shape[:2]
-        enc = self.model.encode(di["images"].flatten(0, 1)[:, None], dense_only=True)
-        sub = {
-            "depth": di["depth"].flatten(0, 1)[:, None],
-            "depth_valid": di["depth_valid"].flatten(0, 1)[:, None],
-            "query_uv": torch.zeros(B * N, 1, 2, device=di["images"].device),
-            "dataset": [d for d in batch_datasets(batch, B) for _ in range(N)],
-        }
-        return None, sub, enc
+        # (B, N, ...) -> (B * N, 1, ...): clip-major, as TotalLoss averages them back per clip
+        one_view = {k: v.flatten(0, 1)[:, None] for k, v in batch["depth_images"].items()}
+        enc = self.model.encode(one_view["images"], dense_only=True)
+        return None, {"depth": one_view["depth"], "depth_valid": one_view["depth_valid"]}, enc
 
     def uniform_query_set(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Pixel-centre queries spread uniformly over every view -> uv (B, N, 2), s (B, N).
