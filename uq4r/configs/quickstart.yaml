@@ -30,7 +30,9 @@ loss:
     # ... and on every pixel of the dense map, at weight 30: at weight 1 its gradient on the backbone was
     # 10-50x smaller than the point / flow terms' (diag/grad_norm), so AdamW's shared steps followed them
     dense_depth: {name: dense_depth_silog, weight: 30.0}
-    match_nll: {name: match_nll, weight: 1.0}                          # cross-entropy of the match at the true cell
+    # cross-entropy of the match at the true cell; weight 3 (with the LR below): corr 3.07 -> 2.59 px and
+    # flow cos 0.56 -> 0.61 at 400 steps for depth r 0.63 -> 0.60 (ablations/learning_rate.yaml)
+    match_nll: {name: match_nll, weight: 3.0}
     dense_depth_images: {name: dense_depth_silog, queries: images, weight: 30.0}  # ... on data.train.depth_images
 data:
   train:
@@ -46,5 +48,8 @@ data:
       num: 4
       dataset: {name: synthetic, num_clips: 100000, num_views: 1, height: 112, width: 112, num_queries: 16, seed: 3000000}
 train:
+  # peak LR 1e-3 (uq4r_tiny: 5e-4): at 400 steps depth r 0.52 -> 0.63, corr 3.51 -> 3.07 px, flow unchanged;
+  # 2e-3 costs flow (cos 0.51); ablations/learning_rate.yaml
+  lr: 1.0e-3
   uniform_depth_queries: 1024   # pixel-centre depth queries per clip, spread over every view
   grad_norm_every: 100          # per-term gradient norms on the backbone in the logs
