@@ -25,6 +25,7 @@ fp32 and bf16, ``uq4r.precision``'s region) times the decoder against it, and
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -57,11 +58,24 @@ def _cpu_flash_attention_flop(query, key, value, *args, out_shape=None, **kwargs
     return sdpa_flop_count(query, key, value)
 
 
+def _fused_linear_flop(x_shape, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of oneDNN's fused linear from shapes, 2 M K N as FlopCounterMode counts addmm.
+
+    Both overloads share one packet: ``default`` (x, weight, bias, attr, ...) and ``binary``
+    (x, other, weight, bias, attr); the attr string's position tells them apart.
+    """
+    w_shape = args[0] if isinstance(args[2], str) else args[1]
+    return 2 * math.prod(x_shape[:-1]) * x_shape[-1] * w_shape[0]
+
+
 # FlopCounterMode knows the CUDA attention kernels but not the CPU one that SDPA dispatches
-# to, which would leave attention uncounted on CPU; teach it with torch's own formula.
+# to, nor oneDNN's fused linear that the bf16 decoder uses (uq4r.layers.fused), which would
+# leave them uncounted on CPU; teach it their formulas.
 _CUSTOM_FLOPS = {}
 if hasattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu"):
     _CUSTOM_FLOPS[torch.ops.aten._scaled_dot_product_flash_attention_for_cpu] = _cpu_flash_attention_flop
+if hasattr(torch.ops.mkldnn, "_linear_pointwise"):
+    _CUSTOM_FLOPS[torch.ops.mkldnn._linear_pointwise] = _fused_linear_flop
 
 
 def count_flops(fn) -> tuple[int, dict[str, int]]:

@@ -22,6 +22,7 @@ from uq4r.layers import (
     SwiGLUFused,
     apply_rope_2d,
     attention,
+    fused,
     get_activation,
     grid_positions,
     maybe_checkpoint,
@@ -120,6 +121,37 @@ def test_mlp_inplace_gelu_same_as_autograd_path_and_timm_keys():
     slow.sum().backward()
     assert x.grad is not None and torch.isfinite(x.grad).all()
     assert set(mlp.state_dict()) == {"fc1.weight", "fc1.bias", "fc2.weight", "fc2.bias"}
+
+
+@pytest.mark.skipif(fused._FUSED_OP is None, reason="this torch build has no oneDNN (mkldnn) fused linear")
+def test_fused_epilogues_equal_the_plain_ops_and_run_only_where_exact():
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(32, 48).to(torch.bfloat16)
+    x = torch.randn(2, 5, 32).to(torch.bfloat16)
+    res = torch.randn(2, 5, 48).to(torch.bfloat16)
+    # reference in float32 from the same bf16 values: the fused op rounds once, the plain path twice
+    ref = F.linear(x.float(), lin.weight.float(), lin.bias.float())
+    with torch.inference_mode():
+        assert fused.fusable(x, lin)
+        gelu, add = fused.linear_gelu(x, lin), fused.linear_add(x, lin, res)
+    assert gelu.shape == add.shape == (2, 5, 48) and gelu.dtype == torch.bfloat16
+    torch.testing.assert_close(gelu.float(), F.gelu(ref), atol=0.05, rtol=0.02)
+    torch.testing.assert_close(add.float(), ref + res.float(), atol=0.05, rtol=0.02)
+    # where fusing would change what runs: recording a graph, float32 weights, inside autocast
+    assert not fused.fusable(x, lin)  # grad mode on
+    with torch.inference_mode():
+        assert not fused.fusable(x, torch.nn.Linear(32, 48))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not fused.fusable(x, lin)
+
+
+def test_mlp_residual_argument_adds_after_fc2():
+    torch.manual_seed(0)
+    mlp = Mlp(8, 32, 4)
+    x, r = torch.randn(3, 8), torch.randn(3, 4)
+    torch.testing.assert_close(mlp(x, residual=r), mlp(x) + r)
+    with torch.inference_mode():
+        torch.testing.assert_close(mlp(x, residual=r), mlp(x) + r)
 
 
 def test_swiglu_width_and_formula():

@@ -10,6 +10,7 @@ import torch
 from uq4r import precision as P
 from uq4r.config import load_config
 from uq4r.factory import create_model
+from uq4r.layers import fused
 from uq4r.model import QUERY_FIELDS
 
 # Bounds on |bf16 - fp32| per output (tiny and paper-width models, docs/precision.md): measured medians
@@ -69,6 +70,25 @@ def test_region_runs_matmuls_in_bf16_and_restores_modules():
     with pytest.raises(ValueError, match="float32 and bfloat16"):
         with P.inference_precision(torch.float16, "cpu"):
             pass
+
+
+def test_region_casts_the_per_query_modules_once_and_restores_their_weights():
+    model = create_model("uq4r_tiny").eval()
+    w = model.decoder.blocks[0].q.weight
+    before, ptr = w.detach().clone(), w.data_ptr()
+    T, Q = 2, 64
+    x = torch.rand(1, T, 3, 56, 56)
+    uv, s, t = torch.rand(1, Q, 2) * 2 - 1, torch.zeros(1, Q, dtype=torch.long), torch.ones(1, Q, dtype=torch.long)
+    with torch.inference_mode(), P.inference_precision(torch.bfloat16, "cpu", model):
+        assert w.dtype == torch.bfloat16 and model.fusion.parameters().__next__().dtype == torch.bfloat16
+        assert model.camera_head.parameters().__next__().dtype == torch.float32  # sensitive: untouched
+        enc = model.encode(x)
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            out = model.query(enc, uv, s, t)
+    assert w.dtype == torch.float32 and w.data_ptr() == ptr and torch.equal(w.detach(), before)
+    assert out.point.dtype == torch.float32
+    if fused._FUSED_OP is not None:  # the decoder's GELU and residual adds ran in oneDNN's GEMM epilogues
+        assert any("_linear_pointwise" in e.key for e in prof.key_averages())
 
 
 def _outputs(model, precision: torch.dtype):

@@ -4,17 +4,21 @@
 reporting AMX or AVX-512 BF16, a CUDA GPU with bf16 support) and fp32 elsewhere: without those
 instructions bf16 on a CPU is emulated and slower than fp32.
 
-``inference_precision(dtype, device, model)`` applies bf16 by autocast: matmuls, linears,
-convolutions and attention run in bf16 while weights stay fp32 (autocast caches each weight's bf16
-copy within the region), so a checkpoint never needs converting. Measured on this Xeon
-(docs/precision.md) autocast is within ~10 % of casting the whole model once and keeps layer
-norms, residual sums and coordinates in fp32.
+``inference_precision(dtype, device, model)`` applies bf16 two ways, per part of the model
+(``sensitive_modules``): the backbone (when wide enough to gain) and the matcher run under
+autocast (matmuls, convolutions and attention in bf16, weights fp32, layer norms fp32); the
+pyramid, fusion, decoder and refiner -- the per-query work -- have their weights cast to bf16
+once per region (``bf16_weights``) and run with autocast off, so no op casts activations and
+the decoder's GEMM epilogues fuse (``uq4r.layers.fused``): at width 256 this took bf16 from
+2.76x to 3.25x fp32 (docs/precision.md). A checkpoint never needs converting: the float32
+weights are restored on exit.
 
-Kept fp32 inside the region (``sensitive_modules``): the camera head (quaternion / field-of-view
-encodings feed geometry), every query head (confidences are ``1 + exp(logit)``; points, flow,
-depth are geometry), the dense heads, the position embedding and backbones too narrow to gain;
-the pyramid, fusion and decoder compute in bf16 and hand float32 on. Alignment and metrics run
-outside the region; code that must call them inside one wraps them in ``fp32_region(device)``.
+Kept fp32 inside the region: the camera head (quaternion / field-of-view encodings feed
+geometry), the query heads' output layers (confidences are ``1 + exp(logit)``; points, flow,
+depth are geometry; their hidden layers run in bf16, ``head_trunks``), the dense heads, the
+position embedding and backbones too narrow to gain; the bf16 parts hand float32 on.
+Alignment and metrics run outside the region; code that must call them inside one wraps them
+in ``fp32_region(device)``.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +42,9 @@ __all__ = [
     "inference_precision",
     "fp32_region",
     "fp32_modules",
+    "bf16_weights",
+    "bf16_trunks",
+    "head_trunks",
     "sensitive_modules",
     "add_precision_argument",
 ]
@@ -113,8 +120,10 @@ def fp32_region(device: str | torch.device) -> contextlib.AbstractContextManager
 def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
     """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "fp32_out": [...]}.
 
-    "fp32" (autocast off, float32 inputs): camera head, query heads, dense heads, position
-    embedding, and a backbone narrower than ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). "fp32_out" (bf16 inside, float32 results): the pyramid, the source fusion, the
+    "fp32" (autocast off, float32 inputs): camera head, query heads (whose hidden layers
+    ``head_trunks`` runs in bf16), dense heads, position embedding, and a backbone narrower
+    than ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). "fp32_out" (weights cast to bf16,
+    bf16 inside, float32 results): the pyramid, the source fusion, the
     decoder and the refiner, so that the model's ``uv.to(q_s.dtype)`` /
     ``token_centres(..., targets.dtype)`` stay float32 (bf16 coordinates are off by up to 1/256,
     which the 2^7 pi Fourier frequency turns into ~1.6 rad), sampling reads float32 maps, and
@@ -143,28 +152,32 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
     return {"fp32": full, "fp32_out": out}
 
 
-@contextlib.contextmanager
-def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: bool = False) -> Iterator[None]:
-    """While open, each module's forward returns float32 tensors; restored on exit.
+def head_trunks(model: nn.Module) -> list[nn.Sequential]:
+    """The query heads' MLPs (an ``nn.Sequential`` from a Linear to a Linear, ``heads.mlp.mlp2``) -> list.
 
-    ``inside=False``: the forward itself runs with autocast off on float32 inputs.
-    ``inside=True``: the forward runs in bf16 (floating inputs cast to it, so that ops autocast
-    leaves alone, such as ``lerp``, see one dtype) and only its results are cast.
+    In a bf16 region their hidden layers run in bf16 and their output layer in float32
+    (``bf16_trunks``): the raw outputs (logits of confidences, points, flow, depth) stay float32
+    computations, from hidden features that carry one bf16 rounding as the decoder's do.
     """
-    dev_type = torch.device(device).type
+    group = getattr(model, "heads", None)
+    if not isinstance(group, nn.ModuleDict):
+        return []
+    return [
+        m
+        for head in group.values()
+        for m in head.modules()
+        if isinstance(m, nn.Sequential) and len(m) >= 3 and isinstance(m[0], nn.Linear) and isinstance(m[-1], nn.Linear)
+    ]
+
+
+@contextlib.contextmanager
+def _forwards(modules: list[nn.Module], wrap: Callable[[nn.Module], Callable[..., Any]]) -> Iterator[None]:
+    """While open, each module's forward is ``wrap(module)``; restored on exit (an instance-level forward too)."""
     patched: list[tuple[nn.Module, Any]] = []
     try:
         for m in modules:
             own = m.__dict__.get("forward")  # an instance-level forward (already patched) is kept and restored
-            inner = m.forward
-
-            def forward(*args: Any, __inner=inner, **kwargs: Any) -> Any:
-                if inside:
-                    return _cast(__inner(*_cast(args, torch.bfloat16), **_cast(kwargs, torch.bfloat16)), torch.float32)
-                with torch.autocast(dev_type, enabled=False):
-                    return _cast(__inner(*_cast(args, torch.float32), **_cast(kwargs, torch.float32)), torch.float32)
-
-            m.forward = forward
+            m.forward = wrap(m)
             patched.append((m, own))
         yield
     finally:
@@ -173,6 +186,74 @@ def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: b
                 del m.forward
             else:
                 m.forward = own
+
+
+def _trunk_forward(mlp: nn.Module) -> Callable[[Tensor], Tensor]:
+    """An MLP's forward with every layer but the last in bf16 and the last in its input's dtype."""
+    layers = list(mlp.children())
+
+    def forward(x: Tensor) -> Tensor:
+        h = x.to(torch.bfloat16)
+        for layer in layers[:-1]:
+            h = layer(h)
+        return layers[-1](h.to(x.dtype))
+
+    return forward
+
+
+@contextlib.contextmanager
+def bf16_trunks(mlps: list[nn.Sequential]) -> Iterator[None]:
+    """While open, each MLP runs its layers but the last in bf16 (weights cast once), the last in its input's dtype."""
+    with _forwards(list(mlps), _trunk_forward), bf16_weights([layer for seq in mlps for layer in list(seq)[:-1]]):
+        yield
+
+
+@contextlib.contextmanager
+def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: bool = False) -> Iterator[None]:
+    """While open, each module's forward returns float32 tensors; restored on exit.
+
+    ``inside=False``: the forward itself runs with autocast off on float32 inputs.
+    ``inside=True``: the forward runs in bf16 with autocast off (floating inputs cast to bf16;
+    the module's weights must be bf16 too, see ``bf16_weights``) and only its results are cast.
+    """
+    dev_type = torch.device(device).type
+    dtype = torch.bfloat16 if inside else torch.float32
+
+    def wrap(m: nn.Module) -> Callable[..., Any]:
+        inner = m.forward
+
+        def forward(*args: Any, **kwargs: Any) -> Any:
+            with torch.autocast(dev_type, enabled=False):
+                return _cast(inner(*_cast(args, dtype), **_cast(kwargs, dtype)), torch.float32)
+
+        return forward
+
+    with _forwards(modules, wrap):
+        yield
+
+
+@contextlib.contextmanager
+def bf16_weights(modules: list[nn.Module]) -> Iterator[None]:
+    """While open, the modules' floating parameters and buffers hold bf16 copies; the float32 data is restored on exit.
+
+    Inference only (the copies are not what an optimizer steps). Casting once per region instead of
+    autocast's per-op casts lets every op of the module run in one dtype: no activation casts around
+    layer norms, and GEMM epilogues fuse (``uq4r.layers.fused``).
+    """
+    saved: list[tuple[Tensor, Tensor]] = []
+    seen: set[int] = set()
+    try:
+        for m in modules:
+            for p in [*m.parameters(), *m.buffers()]:
+                if id(p) in seen or not p.is_floating_point() or p.dtype == torch.bfloat16:
+                    continue
+                seen.add(id(p))
+                saved.append((p, p.data))
+                p.data = p.data.to(torch.bfloat16)
+        yield
+    finally:
+        for p, data in reversed(saved):
+            p.data = data
 
 
 @contextlib.contextmanager
@@ -195,6 +276,8 @@ def inference_precision(
     keep = sensitive_modules(model) if model is not None else {"fp32": [], "fp32_out": []}
     with (
         fp32_modules(keep["fp32"], device),
+        bf16_trunks(head_trunks(model) if model is not None else []),
+        bf16_weights(keep["fp32_out"]),
         fp32_modules(keep["fp32_out"], device, inside=True),
         torch.autocast(dev_type, dtype=torch.bfloat16),
     ):

@@ -10,6 +10,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from uq4r.decoders.ffn import FFN
+from uq4r.layers.fused import linear_add
 from uq4r.registry import DECODERS
 
 __all__ = ["CrossAttentionBlock", "CrossAttentionDecoder", "group_by_key"]
@@ -44,13 +45,9 @@ class CrossAttentionBlock(nn.Module):
         h = self.num_heads
         q = self.q(self.norm_q(x)).reshape(G, Q, h, D // h).transpose(1, 2)
         a = F.scaled_dot_product_attention(q, k, v)
-        # residuals added in place into the fresh outputs of proj / fc2 (autograd-safe: a
-        # matmul's backward keeps its inputs, not its output), saving two (Q, D) buffers
-        y = self.proj(a.transpose(1, 2).reshape(G, Q, D))
-        y += x
-        out = self.ffn(self.norm_ffn(y))
-        out += y
-        return out
+        # residual adds in the GEMMs' epilogues (in place, or fused in bf16 inference on CPU)
+        y = linear_add(a.transpose(1, 2).reshape(G, Q, D), self.proj, x)
+        return self.ffn(self.norm_ffn(y), residual=y)
 
     def forward(self, x: Tensor, m: Tensor) -> Tensor:
         """x (G, Q, D) queries, m (G, N, D) target tokens -> (G, Q, D)."""

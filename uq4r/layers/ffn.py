@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
+
+from uq4r.layers.fused import linear_add, linear_gelu
 
 __all__ = ["Mlp", "SwiGLUFused", "FFN_LAYERS", "make_ffn"]
 
@@ -14,7 +15,9 @@ class Mlp(nn.Module):
 
     When no gradient is being recorded the GELU runs in place on fc1's output, so a call
     allocates one (..., hidden) buffer instead of two; freshly allocated multi-MB
-    buffers are page-faulted in on every call on CPU, which cost more than the GELU.
+    buffers are page-faulted in on every call on CPU, which cost more than the GELU. In bf16
+    inference on CPU the GELU and a given ``residual`` add run fused into the GEMMs
+    (``uq4r.layers.fused``).
     """
 
     def __init__(
@@ -24,11 +27,10 @@ class Mlp(nn.Module):
         self.fc1 = nn.Linear(in_features, hidden_features, bias=bias)
         self.fc2 = nn.Linear(hidden_features, out_features or in_features, bias=bias)
 
-    def forward(self, x: Tensor) -> Tensor:
-        """x (..., in) -> (..., out)."""
-        h = self.fc1(x)
-        h = F.gelu(h) if torch.is_grad_enabled() and h.requires_grad else torch.ops.aten.gelu_(h)
-        return self.fc2(h)
+    def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
+        """x (..., in) [, residual (..., out)] -> fc2(GELU(fc1(x))) [+ residual] (..., out)."""
+        h = linear_gelu(x, self.fc1)
+        return self.fc2(h) if residual is None else linear_add(h, self.fc2, residual)
 
 
 class SwiGLUFused(nn.Module):

@@ -1,0 +1,61 @@
+"""GEMM epilogues fused by oneDNN for bf16 inference on CPU: linear + GELU and linear + residual add.
+
+In a bf16 region on CPU the width-256 decoder spent a fifth of its time outside the GEMMs
+(a separate GELU pass over every (Q, 4D) hidden tile and a residual add over every (Q, D)
+one, docs/precision.md); oneDNN applies both as post-ops of the GEMM while its output tile is
+still in cache. The fused path runs only when it computes what the plain one does: CPU, bf16
+input *and* bf16 weights (weights cast once, ``uq4r.precision``), no autograd recording, no
+autocast; everywhere else the plain ops run (training, fp32, CUDA, autocast regions).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+__all__ = ["fusable", "linear_gelu", "linear_add"]
+
+# oneDNN's fused linear (the op torch.compile's CPU backend emits): absent in builds without mkldnn
+_FUSED_OP: Any = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
+
+
+def fusable(x: Tensor, linear: nn.Linear) -> bool:
+    """True when ``linear(x)``'s epilogue may run fused: CPU, bf16 input and weight, no grad, no autocast."""
+    return (
+        _FUSED_OP is not None
+        and x.device.type == "cpu"
+        and x.dtype == torch.bfloat16
+        and linear.weight.dtype == torch.bfloat16
+        and not torch.is_grad_enabled()
+        and not torch.is_autocast_enabled("cpu")
+    )
+
+
+def _flat(x: Tensor) -> Tensor:
+    """(..., C) -> contiguous (N, C): oneDNN's linear takes a 2-D input."""
+    return x.reshape(-1, x.shape[-1]).contiguous()
+
+
+def linear_gelu(x: Tensor, linear: nn.Linear) -> Tensor:
+    """x (..., in) -> GELU(linear(x)) (..., out), exact (erf) GELU; fused on CPU bf16 inference."""
+    if fusable(x, linear):
+        y = _FUSED_OP(_flat(x), linear.weight, linear.bias, "gelu", [], "none")
+        return y.reshape(*x.shape[:-1], y.shape[-1])
+    h = linear(x)
+    # in place when nothing records the graph: one (..., out) buffer instead of two
+    return F.gelu(h) if torch.is_grad_enabled() and h.requires_grad else torch.ops.aten.gelu_(h)
+
+
+def linear_add(x: Tensor, linear: nn.Linear, residual: Tensor) -> Tensor:
+    """x (..., in), residual (..., out) -> linear(x) + residual (..., out); fused on CPU bf16 inference."""
+    if fusable(x, linear) and residual.dtype == torch.bfloat16:
+        y = _FUSED_OP.binary(_flat(x), _flat(residual), linear.weight, linear.bias, "add")
+        return y.reshape(residual.shape)
+    y = linear(x)
+    # added in place into the fresh output (autograd-safe: a matmul's backward keeps its inputs,
+    # not its output), saving one (..., out) buffer
+    y += residual
+    return y
