@@ -22,7 +22,7 @@ from uq4r.losses.base import LossValue, TotalLoss, confidence_weighted, discard_
 from uq4r.losses.camera import CameraLoss, quaternion_multiply_xyzw
 from uq4r.losses.confidence_l1 import DepthLoss, PointLoss, gather_source_depth
 from uq4r.losses.correspondence import CorrespondenceLoss, robust_kernel
-from uq4r.losses.flow import FlowDirectionLoss, FlowDisplacementLoss, radial_log
+from uq4r.losses.flow import FlowDirectionLoss, FlowDisplacementLoss, FlowMagnitudeLoss, radial_log
 from uq4r.model import QueryOutput
 from uq4r.registry import FLOW_PARAMS, LOSSES
 
@@ -283,6 +283,27 @@ def test_flow_direction_formula(param):
     out.raw["flow_dir"] = gt_dir
     out.raw["flow_mag"] = torch.zeros(B, Q)
     assert torch.allclose(FlowDirectionLoss()(out, None, batch).per_sample, torch.zeros(B), atol=1e-6)
+
+
+def test_flow_magnitude_is_log_l1_on_moving_queries_only():
+    batch = fake_batch()
+    out = fake_output(batch)
+    dyn = batch["dynamic"] & batch["query_valid"]
+    eps = 1e-3
+    mag, true = out.raw["flow_mag"], batch["flow"].norm(dim=-1)
+    err = (torch.log(mag + eps) - torch.log(true + eps)).abs()
+    expected = torch.stack([err[b][dyn[b]].mean() for b in range(B)])
+    val = FlowMagnitudeLoss(eps=eps)(out, None, batch)
+    assert torch.allclose(val.per_sample, expected, atol=1e-6)
+    # static queries do not count; the true size gives zero; half the size gives log 2 (signed log_ratio < 0)
+    out.raw["flow_mag"] = torch.where(dyn, true, torch.full_like(true, 5.0))
+    assert torch.allclose(FlowMagnitudeLoss(eps=eps)(out, None, batch).per_sample, torch.zeros(B), atol=1e-6)
+    out.raw["flow_mag"] = (true + eps) / 2 - eps
+    half = FlowMagnitudeLoss(eps=eps)(out, None, batch)
+    assert torch.allclose(half.per_sample, torch.full((B,), math.log(2.0)), atol=1e-5)
+    assert float(half.logs["log_ratio"]) == pytest.approx(-math.log(2.0), abs=1e-5)
+    with pytest.raises(ValueError, match="eps"):
+        FlowMagnitudeLoss(eps=0.0)
 
 
 def test_correspondence_matching_occlusion_and_bce():

@@ -31,7 +31,7 @@ from uq4r.contracts import Requirement
 from uq4r.losses.base import LossTerm, LossValue, masked_mean, require, require_output
 from uq4r.registry import LOSSES
 
-__all__ = ["radial_log", "FlowDisplacementLoss", "FlowDirectionLoss", "balance_sets", "FLOW_HEAD"]
+__all__ = ["radial_log", "FlowDisplacementLoss", "FlowDirectionLoss", "FlowMagnitudeLoss", "balance_sets", "FLOW_HEAD"]
 
 # the head config that provides flow / flow_dir / flow_mag (any FlowParam does); named in composition errors
 FLOW_HEAD = "{name: flow, param: {name: dir_mag}}"
@@ -156,3 +156,39 @@ class FlowDirectionLoss(LossTerm):
             "static_magnitude": masked_mean(mag_term.detach(), stat.any(1), dim=0),
         }
         return LossValue(per_sample, dyn.any(1) | stat.any(1), logs)
+
+
+@LOSSES.register("flow_magnitude", test_config={})
+class FlowMagnitudeLoss(LossTerm):
+    """L1 of the log flow magnitude on moving points, ``mean_D |log(m + eps) - log(|dP*| + eps)|`` (not in the paper).
+
+    A small-scale aid (docs/small_scale.md): ``flow_displacement``'s L1 on the vector pulls the
+    magnitude down wherever the direction is uncertain, and the static-magnitude penalty of
+    ``flow_direction`` pulls it down on every query that looks static; this term asks only for
+    the size of the motion, in log space so that slow and fast objects count alike.
+    """
+
+    requires_batch = _FLOW_BATCH
+
+    def __init__(
+        self, weight: float | None = None, overrides: Mapping[str, float] | None = None, eps: float = 1e-3
+    ) -> None:
+        super().__init__(weight, overrides)
+        if eps <= 0:
+            raise ValueError(f"eps must be > 0, got {eps}")
+        self.eps = float(eps)
+
+    def requirements(self) -> list[Requirement]:
+        """raw flow_mag (B, Q), which every flow parameterization returns."""
+        return [Requirement("flow_mag", ("B", "Q"), "flow", FLOW_HEAD)]
+
+    def compute(self, out: Any, enc: Any, batch: Mapping[str, Any]) -> LossValue:
+        """raw flow_mag (B, Q); batch flow (B, Q, 3), query_valid, dynamic -> LossValue over moving queries."""
+        gt, dyn, _ = _flow_sets(batch)
+        B, Q = gt.shape[:2]
+        mag = require_output((getattr(out, "raw", {}) or {}).get("flow_mag"), "flow_mag", (B, Q))
+        log_ratio = torch.log(mag + self.eps) - torch.log(gt.norm(dim=-1) + self.eps)
+        per_sample = masked_mean(log_ratio.abs(), dyn, dim=1)
+        # signed mean: < 0 while the predicted motion is too small
+        mean_ratio = masked_mean(log_ratio.detach(), dyn, dim=1)
+        return LossValue(per_sample, dyn.any(1), {"log_ratio": masked_mean(mean_ratio, dyn.any(1), dim=0)})

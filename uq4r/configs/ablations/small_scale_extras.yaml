@@ -1,11 +1,12 @@
 # Small-scale changes measured and not kept in the recipe (configs/quickstart.yaml), each a row
 # on top of the full recipe: the local-correlation refiner, M_t from the stride-4 level, the
-# paper's Fourier uv on q_s, the matcher on its own conv features, and the dense depth terms at
-# weight 100. docs/small_scale.md has the measured rows.
+# paper's Fourier uv on q_s, the matcher on its own conv features, the dense depth terms at
+# weight 100, and three flow / optimizer changes tried on today's recipe (a weaker static-magnitude
+# penalty, a log-magnitude term, AdamW beta2 0.95). docs/small_scale.md has the measured rows.
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_extras.yaml --max-parallel 2
 #
-# 6 variants x 2 seeds at 400 steps, about 22 minutes on 2 cores with two runs at a time.
+# 9 variants x 2 seeds at 400 steps, about 33 minutes on 2 cores with two runs at a time.
 name: small_scale_extras
 base: quickstart
 overrides:
@@ -26,6 +27,11 @@ variants:
   - name: dense_weight_100
     label: "dense depth terms at weight 100 (not 30)"
     overrides: ["loss.terms.dense_depth.weight=100.0", "loss.terms.dense_depth_images.weight=100.0"]
+  - {name: lambda_stat_01, label: "static-magnitude penalty lambda_stat 0.1 (not 1)", overrides: ["loss.terms.flow_direction.lambda_stat=0.1"]}
+  - name: flow_magnitude
+    label: "+ flow_magnitude: log-magnitude L1 on moving queries, weight 5"
+    overrides: ["loss.terms.flow_magnitude={name: flow_magnitude, weight: 5.0}"]
+  - {name: beta2_095, label: "AdamW betas (0.9, 0.95)", overrides: ["train.betas=[0.9,0.95]"]}
 seeds: [2024, 12024]
 budget_minutes: 30            # a safety cap only: max_steps ends every run
 eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
