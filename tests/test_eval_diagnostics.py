@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, gt_track_uv, pearson
+from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, flow_in_views, gt_track_uv, pearson
 from uq4r.eval.protocols import evaluate, synthetic_eval_clips
 from uq4r.geometry import pixel_to_normalized
 
@@ -49,6 +49,21 @@ def test_flow_cos_zero_prediction_and_opposite():
         flow_cos(gt, torch.zeros(3, 3), m)
 
 
+def test_flow_in_views_rotates_into_each_view_and_checks_shapes():
+    # view 0 looks along world z; view 1 is turned 90 degrees about y (world x is its optical axis)
+    e = torch.eye(4).repeat(2, 1, 1)
+    e[1, :3, :3] = torch.tensor([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]])
+    e[1, :3, 3] = torch.tensor([5.0, 0, 0])  # translation does not act on a displacement
+    flow = torch.tensor([[[1.0, 0, 0]], [[1.0, 0, 0]]])
+    cam = flow_in_views(flow, e)
+    assert torch.allclose(cam[0, 0], torch.tensor([1.0, 0, 0]))  # across view 0's axis
+    assert torch.allclose(cam[1, 0], torch.tensor([0.0, 0, 1]))  # along view 1's axis
+    with pytest.raises(ValueError, match=r"flow must be \(T, N, 3\)"):
+        flow_in_views(flow[0], e)
+    with pytest.raises(ValueError, match=r"extrinsics must be \(2, 4, 4\)"):
+        flow_in_views(flow, e[:1])
+
+
 def test_gt_track_uv_matches_generator_projection():
     from uq4r.data.synthetic import SyntheticScene
 
@@ -70,6 +85,23 @@ def test_baseline_rows_report_the_diagnostics():
 
     model = uq4r.create_model("uq4r_tiny", **{"backbone.depth": 4, "backbone.out_layers": [0, 1, 2, 3]}).eval()
     r = evaluate(model, clips)
-    for key in ("depth_pearson", "corr_px_median", "flow_cos_t1", "flow_epe_t1_unaligned"):
+    for key in ("depth_pearson", "corr_px_median", "flow_cos_t1", "flow_epe_t1_unaligned", "flow_cos_t1_lateral"):
         assert math.isfinite(r[key]), key
     assert -1 <= r["depth_pearson"] <= 1 and -1 <= r["flow_cos_t1"] <= 1
+    assert -1 <= r["flow_cos_t1_lateral"] <= 1 and -1 <= r["flow_axial_r_t1"] <= 1
+    assert zero["flow_cos_t1_lateral"] == 0.0 and zero["flow_axial_r_t1"] == 0.0  # no motion, no direction
+
+
+def test_flow_split_of_a_prediction_with_the_optical_axis_part_reversed():
+    """The true flow with its optical-axis part negated: lateral cosine 1, axial r -1, overall cosine below 1."""
+    from uq4r.eval.scoring import _diagnostics
+
+    clip = synthetic_eval_clips(num_clips=1, num_views=3, height=28, width=28, num_tracks=64, object_speed=(0.3, 0.5))[0]
+    gt = clip["trajectories"].double()
+    cam = flow_in_views(gt - gt[:1], clip["extrinsics"].double())
+    cam[..., 2] = -cam[..., 2]
+    pred = torch.einsum("tji,tnj->tni", clip["extrinsics"].double()[:, :3, :3], cam)  # back to the world frame
+    d = _diagnostics(pred, None, clip, 1.0, "clip")
+    assert d["flow_cos_t1_lateral"] == pytest.approx(1.0)
+    assert d["flow_axial_r_t1"] == pytest.approx(-1.0)
+    assert d["flow_cos_t1"] < 0.99

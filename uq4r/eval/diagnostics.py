@@ -11,6 +11,10 @@ zero motion. These numbers are alignment-free and are reported beside them:
   (a zero prediction scores 0; a random direction ~0).
 - ``flow_epe_t1_unaligned``: mean flow end-point error on dynamic tracks, t >= 1, in metres
   (the prediction restored with the clip's recorded scale, no alignment).
+- ``flow_cos_t1_lateral`` / ``flow_axial_r_t1``: the same flows split in view t's camera frame:
+  the mean cosine of their image-plane (x, y) components, and the Pearson r of their
+  optical-axis (z) components. Motion along the axis shows only as a change of depth, motion
+  across it as 2D motion; the split tells which of the two limits the flow.
 """
 
 from __future__ import annotations
@@ -20,9 +24,16 @@ from torch import Tensor
 
 from uq4r.geometry import normalized_to_pixel, project, transform_points
 
-__all__ = ["DIAGNOSTIC_KEYS", "pearson", "depth_pearson", "corr_px_errors", "flow_cos", "gt_track_uv"]
+__all__ = ["DIAGNOSTIC_KEYS", "pearson", "depth_pearson", "corr_px_errors", "flow_cos", "flow_in_views", "gt_track_uv"]
 
-DIAGNOSTIC_KEYS = ("depth_pearson", "corr_px_median", "flow_cos_t1", "flow_epe_t1_unaligned")
+DIAGNOSTIC_KEYS = (
+    "depth_pearson",
+    "corr_px_median",
+    "flow_cos_t1",
+    "flow_epe_t1_unaligned",
+    "flow_cos_t1_lateral",
+    "flow_axial_r_t1",
+)
 
 
 def pearson(x: Tensor, y: Tensor) -> float:
@@ -73,3 +84,13 @@ def flow_cos(pred: Tensor, gt: Tensor, mask: Tensor, eps: float = 1e-12) -> floa
     pn = pred.double().norm(dim=-1)
     cos = (pred.double() * gt.double()).sum(-1) / (pn.clamp_min(eps) * gn.clamp_min(eps))
     return float(cos[m].mean())
+
+
+def flow_in_views(flow: Tensor, extrinsics: Tensor) -> Tensor:
+    """World-frame flow (T, N, 3) of tracks at times t, world-to-camera extrinsics (T, 4, 4) -> view t's frame (T, N, 3)."""
+    if flow.ndim != 3 or flow.shape[-1] != 3:
+        raise ValueError(f"flow must be (T, N, 3), got {tuple(flow.shape)}")
+    if extrinsics.shape != (flow.shape[0], 4, 4):
+        raise ValueError(f"extrinsics must be ({flow.shape[0]}, 4, 4), got {tuple(extrinsics.shape)}")
+    rot = extrinsics[:, :3, :3].to(flow.dtype)
+    return torch.einsum("tij,tnj->tni", rot, flow)

@@ -31,6 +31,8 @@ HIGHER_IS_BETTER: dict[str, bool] = {
     "corr_px_median": False,
     "flow_cos_t1": True,
     "flow_epe_t1_unaligned": False,
+    "flow_cos_t1_lateral": True,
+    "flow_axial_r_t1": True,
 }
 
 

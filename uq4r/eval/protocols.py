@@ -35,7 +35,8 @@ where it is silent):
   and has no camera or depth numbers (those keys are omitted). ``constant_depth`` predicts
   one depth everywhere (median-aligned: the clip's median depth) and has depth keys only.
 - Diagnostics (``uq4r.eval.diagnostics``, alignment-free): ``depth_pearson``,
-  ``corr_px_median``, ``flow_cos_t1``, ``flow_epe_t1_unaligned``.
+  ``corr_px_median``, ``flow_cos_t1``, ``flow_epe_t1_unaligned``, and the flow split in view
+  t's camera frame: ``flow_cos_t1_lateral`` (image-plane part), ``flow_axial_r_t1`` (optical axis).
 - Camera: AUC@5/@30 over all view pairs, ATE / RPE (delta 1 frame) after Sim(3) Umeyama
   alignment of the camera centres (camera-to-world). Video depth: median-aligned AbsRel and
   delta1 from dense source-depth queries ``(u, v, s=t=view)`` pooled over the clip's frames.

@@ -45,11 +45,13 @@ TABLES: dict[str, list[tuple[str, str, str]]] = {
         ("depth_abs_rel", "Rel", "{:.4f}"),
         ("depth_delta1", "delta", "{:.4f}"),
     ],
-    "Learning diagnostics (alignment-free; depth Pearson r, 2D corr. px median s!=t, dynamic flow cos / EPE in m at t>=1)": [
+    "Learning diagnostics (alignment-free; depth Pearson r, 2D corr. px median s!=t, dynamic flow cos / EPE in m at t>=1; cos of its image-plane part and r of its optical-axis part in view t)": [
         ("depth_pearson", "depth_r", "{:.3f}"),
         ("corr_px_median", "corr_px", "{:.2f}"),
         ("flow_cos_t1", "flow_cos_t1", "{:.3f}"),
         ("flow_epe_t1_unaligned", "EPE_t1_unal", "{:.4f}"),
+        ("flow_cos_t1_lateral", "cos_t1_lat", "{:.3f}"),
+        ("flow_axial_r_t1", "axial_r_t1", "{:.3f}"),
     ],
 }
 MACRO = "Macro Avg."

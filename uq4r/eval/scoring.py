@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from uq4r.eval.clips import first_frames
-from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, gt_track_uv
+from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, flow_in_views, gt_track_uv, pearson
 from uq4r.eval.metrics import (
     apd,
     ate,
@@ -59,6 +59,7 @@ TRACK_KEYS = (
 )
 CAMERA_KEYS = ("auc@5", "auc@30", "ate", "rpe_trans", "rpe_rot")
 DEPTH_KEYS = ("depth_abs_rel", "depth_delta1", "depth_pearson")
+FLOW_DIAGNOSTICS = ("flow_cos_t1", "flow_epe_t1_unaligned", "flow_cos_t1_lateral", "flow_axial_r_t1")
 
 
 def _nan_dict(keys: Iterable[str]) -> dict[str, float]:
@@ -176,9 +177,16 @@ def _diagnostics(
         if not bool(dyn.any()):
             raise ValueError("no dynamic track at t >= 1")
         err = (pred - gt_flow).norm(dim=-1)[dyn]
-        return {"flow_cos_t1": flow_cos(pred, gt_flow, dyn), "flow_epe_t1_unaligned": float(err.mean())}
+        p_cam, g_cam = flow_in_views(pred, clip["extrinsics"]), flow_in_views(gt_flow, clip["extrinsics"])
+        return {
+            "flow_cos_t1": flow_cos(pred, gt_flow, dyn),
+            "flow_epe_t1_unaligned": float(err.mean()),
+            "flow_cos_t1_lateral": flow_cos(p_cam[..., :2], g_cam[..., :2], dyn),
+            # a correlation needs two tracks; one moving track leaves only this key NaN
+            "flow_axial_r_t1": pearson(p_cam[..., 2][dyn], g_cam[..., 2][dyn]) if int(dyn.sum()) >= 2 else math.nan,
+        }
 
-    out.update(_guarded(flow_diag, ("flow_cos_t1", "flow_epe_t1_unaligned"), who, "flow diagnostics"))
+    out.update(_guarded(flow_diag, FLOW_DIAGNOSTICS, who, "flow diagnostics"))
     if pred_corr is not None:
         H, W = clip["images"].shape[-2:]
         vis = clip.get("track_visible", valid).bool() & valid & (torch.arange(T)[:, None] >= 1)

@@ -34,6 +34,8 @@ METRIC_KEYS = (
     "corr_px_median",
     "flow_cos_t1",
     "flow_epe_t1_unaligned",
+    "flow_cos_t1_lateral",
+    "flow_axial_r_t1",
 )
 
 
