@@ -221,7 +221,7 @@ def test_slurm_executor_through_submitit_local(tmp_path):
 
 def test_shipped_specs_validate():
     shipped = ("flow_param", "supervised_tasks", "pyramid_blocks", "small_scale_recipe", "small_scale_extras")
-    for name in (*shipped, "depth_images", "dense_depth_weight", "correspondence", "learning_rate"):
+    for name in (*shipped, "depth_images", "dense_depth_weight", "correspondence", "learning_rate", "match_window"):
         spec = load_spec(name)
         cfgs = validate(spec)
         assert len(cfgs) == len(spec.variants) * len(spec.seeds) >= 4
