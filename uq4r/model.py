@@ -166,8 +166,8 @@ def _accepts(fn: Callable, name: str) -> bool:
     return name in sig.parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values())
 
 
-# what a query head reads (its config's ``input``); the first three need the cross-attention decoder's q_c
-QC_INPUTS = ("qc", "qc_match", "qc_uv")
+# what a query head reads (its config's ``input``); the first four need the cross-attention decoder's q_c
+QC_INPUTS = ("qc", "qc_match", "qc_uv", "qc_depth_cue")
 HEAD_INPUTS = (*QC_INPUTS, "qs", "qs_dense")
 
 
@@ -275,11 +275,17 @@ class UniQuery4R(nn.Module):
             self.matcher = MATCHERS.build(
                 _with_defaults(MATCHERS, matcher, dim=dim, level_dims=tuple(self.pyramid.out_dims))
             )
-        wants_match = [h for h, src in self.head_inputs.items() if src == "qc_match"]
+        wants_match = [h for h, src in self.head_inputs.items() if src in ("qc_match", "qc_depth_cue")]
         if wants_match and self.matcher is None:
             raise ValueError(
-                f"head(s) {wants_match} read 'qc_match' but the model has no matcher: set model.matcher "
+                f"head(s) {wants_match} read the match (qc_match / qc_depth_cue) but the model has no matcher: set model.matcher "
                 f"(e.g. {{name: global_match}}) or give the head another input"
+            )
+        wants_cue = [h for h, src in self.head_inputs.items() if src == "qc_depth_cue"]
+        if wants_cue and "depth" not in self.dense_heads:
+            raise ValueError(
+                f"head(s) {wants_cue} read 'qc_depth_cue' (the dense depth map at the match) but the model has no "
+                f"dense head 'depth': set model.dense_heads.depth={{name: dense_depth}}"
             )
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
@@ -449,6 +455,11 @@ class UniQuery4R(nn.Module):
                 out = self.heads[name](q_s, self._sample_dense(enc, uv, s))
             elif src == "qc_match":  # q_c plus the matcher's soft-argmax position in view t
                 out = self.heads[name](q_c, match)
+            elif src == "qc_depth_cue":  # q_c plus the dense log depth at (uv, s), at the match in view t, and their change
+                assert match is not None  # __init__ checked that the model has a matcher
+                ld = torch.log(enc.dense["depth"].clamp_min(1e-6))[:, None]  # (B, 1, T, h, w)
+                d_s, d_t = sample_views(ld, uv, s)[..., 0], sample_views(ld, match["uv"], t)[..., 0]
+                out = self.heads[name](q_c, torch.stack([d_s, d_t, d_t - d_s], dim=-1))
             elif src == "qc_uv":  # q_c plus the query's source position (the head predicts the 2D displacement)
                 out = self.heads[name](q_c, uv)
             else:

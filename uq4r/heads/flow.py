@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.nn import functional as F
 
 from uq4r.contracts import ContractError, FlowParam, QueryHead, Shape
 from uq4r.heads.mlp import mlp2
 from uq4r.registry import FLOW_PARAMS, HEADS
 
-__all__ = ["DirMagFlow", "CartesianFlow", "FlowHead"]
+__all__ = ["DirMagFlow", "CartesianFlow", "FlowHead", "FlowFromDepthCue"]
 
 
 @FLOW_PARAMS.register("dir_mag", test_config={})
@@ -90,3 +90,36 @@ class FlowHead(QueryHead):
         """x (B, Q, dim) -> flow (B, Q, 3) in the view-0 frame, flow_dir, flow_mag (B, Q), flow_raw."""
         raw = self.mlp(x)
         return {**self.param(raw), "flow_raw": raw}
+
+
+@HEADS.register("flow_depth_cue", test_config={"dim": 16, "param": {"name": "dir_mag"}})
+class FlowFromDepthCue(FlowHead):
+    """Scene flow from q_c plus the depth change seen along the match (``input: qc_depth_cue``; a small-scale aid).
+
+    Motion along view t's optical axis shows in the images only as a change of depth; on the
+    fast regime it holds half of the flow's energy and is what the recipe's flow misses most
+    (docs/small_scale.md). The model passes ``cue`` (B, Q, 3) = [log D(uv, s), log D(u_m, t),
+    their difference] from the dense depth map D at the source pixel and at the matcher's
+    position u_m in view t; an MLP of it is added to q_c before the flow MLP. ``detach`` keeps
+    the flow loss off the depth map and the match (they have their own terms).
+    """
+
+    def __init__(self, dim: int, param: dict | str = "dir_mag", hidden: int = 64, detach: bool = True) -> None:
+        super().__init__(dim, param, hidden)
+        self.detach = bool(detach)
+        self.cue = nn.Sequential(nn.Linear(3, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        last = self.cue[-1]
+        assert isinstance(last, nn.Linear)  # the Sequential ends in a Linear
+        nn.init.normal_(last.weight, std=1e-3)  # starts as the plain flow head
+        nn.init.zeros_(last.bias)
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Tensor, Tensor]:  # type: ignore[override]
+        """(q_c (batch_size, 5, dim), cue (batch_size, 5, 3))."""
+        return torch.randn(batch_size, 5, self.dim), torch.randn(batch_size, 5, 3)
+
+    def forward(self, x: Tensor, cue: Tensor) -> dict[str, Tensor]:  # type: ignore[override]
+        """x (B, Q, dim), cue (B, Q, 3) -> flow (B, Q, 3) in the view-0 frame, flow_dir, flow_mag (B, Q), flow_raw."""
+        if cue.shape != (*x.shape[:-1], 3):
+            raise ValueError(f"{type(self).__name__}: cue must be {(*x.shape[:-1], 3)}, got {tuple(cue.shape)}")
+        c = cue.detach() if self.detach else cue
+        return super().forward(x + self.cue(c.to(x.dtype)))
