@@ -580,7 +580,18 @@ def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkey
             tmp_path / "q", budget_minutes=2.0, overrides=TINY, eval_clips=1, progress=False, config="uq4r_tiny"
         )
     assert seen["max_steps"] >= 10**6  # no step cap from the probe: the wall clock ends training
-    assert seen["budget"] == pytest.approx(0.85 * 2.0)
+    # the budget less what already ran and the reserve for evaluation and pictures (12 s margin at 2 min)
+    assert 1.0 < seen["budget"] < 2.0 - 12 / 60
+
+
+def test_quickstart_training_time_is_the_budget_less_what_ran_and_a_reserve():
+    from uq4r.lit.quickstart import training_minutes
+
+    # 30 min: 10 s of probe + 5 s of baseline evaluation so far; reserve 2 x 5 s + 30 s
+    assert training_minutes(30.0, 15.0, 5.0) == pytest.approx(30.0 - (15 + 10 + 30) / 60)
+    assert training_minutes(1.0, 3.0, 1.0) == pytest.approx(1.0 - (3 + 2 + 6) / 60)  # margin 10 % below 5 min
+    with pytest.raises(ValueError, match="leaves no time to train: the probe took 40 s and evaluation 20 s"):
+        training_minutes(1.0, 60.0, 20.0)
 
 
 # ----------------------------------------------------------------------------- loud failures

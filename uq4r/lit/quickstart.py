@@ -19,7 +19,7 @@ import torch
 
 from uq4r.config import load_config
 
-__all__ = ["calibrate_steps", "run_quickstart", "main", "METRIC_KEYS"]
+__all__ = ["calibrate_steps", "training_minutes", "run_quickstart", "main", "METRIC_KEYS"]
 
 METRIC_KEYS = (
     "dyn_point_apd",
@@ -67,6 +67,24 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
     return max(10, int(share * budget_minutes * 60 / per_step)), per_step
 
 
+def training_minutes(budget_minutes: float, elapsed_s: float, eval_s: float) -> float:
+    """Minutes of training that fit in the budget -> float: what remains after ``elapsed_s``, less a reserve for the end.
+
+    After training come the trained model's evaluation (as long as the untrained one's,
+    ``eval_s``, measured before training), reloading the checkpoint and the pictures: the
+    reserve is twice ``eval_s`` plus a margin of 10 % of the budget, at most 30 s. (A fixed
+    85 % share left 4.3 of 30 minutes unused: the end took 4 s.)
+    """
+    margin_s = min(30.0, 6.0 * budget_minutes)
+    left = budget_minutes - (elapsed_s + 2.0 * eval_s + margin_s) / 60.0
+    if left <= 0:
+        raise ValueError(
+            f"--budget-minutes {budget_minutes:g} leaves no time to train: the probe took {elapsed_s - eval_s:.0f} s "
+            f"and evaluation {eval_s:.0f} s (reserved twice more, plus {margin_s:.0f} s); give a larger budget"
+        )
+    return left
+
+
 def run_quickstart(
     out_dir: str | Path,
     budget_minutes: float = 8.0,
@@ -82,6 +100,7 @@ def run_quickstart(
     from uq4r.lit.fit_eval import fit_and_evaluate
     from uq4r.lit.validate import check_quickstart
 
+    t_start = time.monotonic()
     out_dir = Path(out_dir)
     cfg = load_config(config, overrides or [])
     check_quickstart(
@@ -92,19 +111,12 @@ def run_quickstart(
 
         shutil.rmtree(out_dir)  # checked above: a folder an earlier uq4r run wrote (its marker)
     out_dir.mkdir(parents=True, exist_ok=True)
-    share = 0.85  # of the budget for training; evaluation and pictures follow
-    steps, per_step = calibrate_steps(cfg, budget_minutes, share=share)
+    _, per_step = calibrate_steps(cfg, budget_minutes, share=1.0)
     # The wall clock alone ends training (max_time; the LR schedule anneals against it): any
     # probe-derived step cap ends the run early when the probe's steps were slow (another
     # process on the CPU: 220 steps in 1 of 8 minutes). A max_steps the user gave still holds.
     if not any(o.split("=", 1)[0].strip() == "train.max_steps" for o in overrides or []):
         cfg.train.max_steps = 10**9
-    cfg.train.warmup_steps = min(int(cfg.train.warmup_steps), max(1, steps // 10))
-    train_minutes = share * budget_minutes
-    print(
-        f"uq4r quickstart: {per_step:.2f} s/step (probe) -> about {steps} steps in {train_minutes:.1f} min "
-        f"of training, {share:.0%} of the {budget_minutes:g}-minute budget"
-    )
 
     d = cfg.data.train.datasets.synthetic
     scene = held_out_regime(d)  # held-out clips come from the training generator's regime
@@ -118,11 +130,19 @@ def run_quickstart(
     pl.seed_everything(int(cfg.seed), verbose=False)  # the same seed as fit(): the trained run's initial weights
     untrained = UQ4RModule(cfg).model.eval()
     ev: dict[str, Any] = {"depth_stride": 2}  # dense depth at every other pixel keeps CPU evaluation short
+    t_eval = time.monotonic()
     results = {
         "untrained": evaluate(untrained, clips, **ev),
         "zero_motion": evaluate(untrained, clips, predictor="zero_motion"),
         "constant_depth": evaluate(None, clips, predictor="constant_depth", **ev),
     }
+    train_minutes = training_minutes(budget_minutes, time.monotonic() - t_start, time.monotonic() - t_eval)
+    cfg.train.warmup_steps = min(int(cfg.train.warmup_steps), max(1, int(train_minutes * 60 / per_step) // 10))
+    print(
+        f"uq4r quickstart: {per_step:.2f} s/step (probe) -> about {int(train_minutes * 60 / per_step)} steps in "
+        f"{train_minutes:.1f} min of training, {train_minutes / budget_minutes:.0%} of the {budget_minutes:g}-minute "
+        "budget (the rest: probe, evaluation and pictures)"
+    )
 
     run = fit_and_evaluate(cfg, out_dir, clips, budget_minutes=train_minutes, progress=progress, **ev)
     assert run.metrics is not None  # clips were given, so the run was evaluated
