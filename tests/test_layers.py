@@ -134,9 +134,22 @@ def test_fused_epilogues_equal_the_plain_ops_and_run_only_where_exact():
     with torch.inference_mode():
         assert fused.fusable(x, lin)
         gelu, add = fused.linear_gelu(x, lin), fused.linear_add(x, lin, res)
-    assert gelu.shape == add.shape == (2, 5, 48) and gelu.dtype == torch.bfloat16
+        plain = fused.linear_bias(x, lin)
+        seq = [lin, torch.nn.ReLU(), torch.nn.Linear(48, 8).to(torch.bfloat16), torch.nn.GELU()]
+        layered = fused.run_layers(seq, x)
+    assert gelu.shape == add.shape == plain.shape == (2, 5, 48) and gelu.dtype == torch.bfloat16
     torch.testing.assert_close(gelu.float(), F.gelu(ref), atol=0.05, rtol=0.02)
     torch.testing.assert_close(add.float(), ref + res.float(), atol=0.05, rtol=0.02)
+    torch.testing.assert_close(plain.float(), ref, atol=0.05, rtol=0.02)
+    # run_layers fuses Linear + ReLU and Linear + GELU: the same values as the layers one by one
+    w2 = seq[2]
+    ref2 = F.gelu(F.linear(F.relu(ref).bfloat16().float(), w2.weight.float(), w2.bias.float()))
+    assert layered.shape == (2, 5, 8)
+    torch.testing.assert_close(layered.float(), ref2, atol=0.05, rtol=0.03)
+    # where nothing fuses (float32, a graph recorded) it is exactly the layers in order
+    f32 = [m.float() for m in (torch.nn.Linear(32, 48), torch.nn.ReLU(), torch.nn.Linear(48, 8), torch.nn.GELU())]
+    xf = torch.randn(2, 5, 32, requires_grad=True)
+    torch.testing.assert_close(fused.run_layers(f32, xf), torch.nn.Sequential(*f32)(xf), rtol=0, atol=0)
     # where fusing would change what runs: recording a graph, float32 weights, inside autocast
     assert not fused.fusable(x, lin)  # grad mode on
     with torch.inference_mode():

@@ -10,6 +10,7 @@ import torch
 from uq4r import precision as P
 from uq4r.config import load_config
 from uq4r.factory import create_model
+from uq4r.heads.mlp import mlp2
 from uq4r.layers import fused
 from uq4r.model import QUERY_FIELDS
 
@@ -89,6 +90,27 @@ def test_region_casts_the_per_query_modules_once_and_restores_their_weights():
     assert out.point.dtype == torch.float32
     if fused._FUSED_OP is not None:  # the decoder's GELU and residual adds ran in oneDNN's GEMM epilogues
         assert any("_linear_pointwise" in e.key for e in prof.key_averages())
+
+
+def test_head_trunks_share_one_bf16_copy_of_their_input():
+    torch.manual_seed(0)
+    a, b = mlp2(16, 8, 3), mlp2(16, 8, 2)
+    x, x2 = torch.randn(4, 16), torch.randn(4, 16)
+    with torch.inference_mode():
+        alone = []
+        for m, inp in ((a, x), (b, x), (a, x2)):
+            with P.bf16_trunks([m]):
+                alone.append(m(inp))
+        with P.bf16_trunks([a, b]):
+            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
+                shared = [a(x), b(x)]
+            shared.append(a(x2))  # another input is cast anew, not served from the memo
+    casts = [e for e in prof.events() if e.name == "aten::_to_copy" and e.input_shapes and list(e.input_shapes[0]) == [4, 16]]
+    assert len(casts) == 1, f"the two heads cast their shared input {len(casts)} times"
+    for got, want in zip(shared, alone):
+        assert got.dtype == torch.float32
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    assert "forward" not in a.__dict__ and a[0].weight.dtype == torch.float32  # restored on exit
 
 
 def _outputs(model, precision: torch.dtype):

@@ -33,6 +33,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from uq4r.layers.fused import run_layers
+
 __all__ = [
     "PRECISIONS",
     "cpu_has_fast_bf16",
@@ -188,15 +190,21 @@ def _forwards(modules: list[nn.Module], wrap: Callable[[nn.Module], Callable[...
                 m.forward = own
 
 
-def _trunk_forward(mlp: nn.Module) -> Callable[[Tensor], Tensor]:
-    """An MLP's forward with every layer but the last in bf16 and the last in its input's dtype."""
+def _trunk_forward(mlp: nn.Module, memo: dict[str, Tensor]) -> Callable[[Tensor], Tensor]:
+    """An MLP's forward with every layer but the last in bf16 and the last in its input's dtype.
+
+    ``memo`` holds the last input and its bf16 copy, shared by every trunk of a region: the heads
+    of one query tile all read the same q_c, which is then cast once instead of once per head.
+    """
     layers = list(mlp.children())
 
     def forward(x: Tensor) -> Tensor:
-        h = x.to(torch.bfloat16)
-        for layer in layers[:-1]:
-            h = layer(h)
-        return layers[-1](h.to(x.dtype))
+        if memo.get("x") is x:  # the memo keeps x alive, so the same object means the same data
+            h = memo["h"]
+        else:
+            h = x.to(torch.bfloat16)
+            memo.update(x=x, h=h)
+        return layers[-1](run_layers(layers[:-1], h).to(x.dtype))
 
     return forward
 
@@ -204,8 +212,15 @@ def _trunk_forward(mlp: nn.Module) -> Callable[[Tensor], Tensor]:
 @contextlib.contextmanager
 def bf16_trunks(mlps: list[nn.Sequential]) -> Iterator[None]:
     """While open, each MLP runs its layers but the last in bf16 (weights cast once), the last in its input's dtype."""
-    with _forwards(list(mlps), _trunk_forward), bf16_weights([layer for seq in mlps for layer in list(seq)[:-1]]):
-        yield
+    memo: dict[str, Tensor] = {}
+    try:
+        with (
+            _forwards(list(mlps), lambda m: _trunk_forward(m, memo)),
+            bf16_weights([layer for seq in mlps for layer in list(seq)[:-1]]),
+        ):
+            yield
+    finally:
+        memo.clear()  # the last tile's features are not kept past the region
 
 
 @contextlib.contextmanager

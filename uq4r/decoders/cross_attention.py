@@ -10,7 +10,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from uq4r.decoders.ffn import FFN
-from uq4r.layers.fused import linear_add
+from uq4r.layers.fused import linear_add, linear_bias
 from uq4r.registry import DECODERS
 
 __all__ = ["CrossAttentionBlock", "CrossAttentionDecoder", "group_by_key"]
@@ -36,14 +36,14 @@ class CrossAttentionBlock(nn.Module):
         """m (G, N, D) target tokens -> keys, values (G, h, N, D/h) (computed once per call, shared by all tiles)."""
         G, N, D = m.shape
         h = self.num_heads
-        k, v = self.kv(self.norm_kv(m)).reshape(G, N, 2, h, D // h).permute(2, 0, 3, 1, 4)
+        k, v = linear_bias(self.norm_kv(m), self.kv).reshape(G, N, 2, h, D // h).permute(2, 0, 3, 1, 4)
         return k, v
 
     def attend(self, x: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """x (G, Q, D) queries, k/v (G, h, N, D/h) -> (G, Q, D)."""
         G, Q, D = x.shape
         h = self.num_heads
-        q = self.q(self.norm_q(x)).reshape(G, Q, h, D // h).transpose(1, 2)
+        q = linear_bias(self.norm_q(x), self.q).reshape(G, Q, h, D // h).transpose(1, 2)
         a = F.scaled_dot_product_attention(q, k, v)
         # residual adds in the GEMMs' epilogues (in place, or fused in bf16 inference on CPU)
         y = linear_add(a.transpose(1, 2).reshape(G, Q, D), self.proj, x)

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from uq4r.decoders.ffn import FFN
+from uq4r.layers.fused import linear_bias
 from uq4r.registry import FUSIONS
 
 __all__ = ["GatedFusion", "SingleScaleFusion", "ConcatMLPFusion"]
@@ -58,7 +59,7 @@ class GatedFusion(nn.Module):
             raise ValueError(f"gated fusion expects {len(self.in_dims)} levels, got {len(feats)}")
         h = feats[0]
         for k in range(1, len(feats)):
-            h_t = self.w_h[k - 1](h)
+            h_t = linear_bias(h, cast(nn.Linear, self.w_h[k - 1]))
             w_g = cast(nn.Linear, self.w_g[k - 1])  # w_g holds only Linears
             g = torch.sigmoid(_linear_of_concat(w_g, h_t, feats[k]))
             z = torch.lerp(feats[k], h_t, g)  # g * h_t + (1 - g) * f_k in one pass

@@ -1,9 +1,10 @@
-"""GEMM epilogues fused by oneDNN for bf16 inference on CPU: linear + GELU and linear + residual add.
+"""GEMM epilogues fused by oneDNN for bf16 inference on CPU: linear (+ bias), + GELU / ReLU, + residual add.
 
 In a bf16 region on CPU the width-256 decoder spent a fifth of its time outside the GEMMs
 (a separate GELU pass over every (Q, 4D) hidden tile and a residual add over every (Q, D)
 one, docs/precision.md); oneDNN applies both as post-ops of the GEMM while its output tile is
-still in cache. The fused path runs only when it computes what the plain one does: CPU, bf16
+still in cache. Even with no post-op, oneDNN adds the bias in its epilogue, where ``addmm``
+first copies the bias into every output row (a tenth of the bf16 decoder's copies). The fused path runs only when it computes what the plain one does: CPU, bf16
 input *and* bf16 weights (weights cast once, ``uq4r.precision``), no autograd recording, no
 autocast; everywhere else the plain ops run (training, fp32, CUDA, autocast regions).
 """
@@ -16,7 +17,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-__all__ = ["fusable", "linear_gelu", "linear_add"]
+__all__ = ["fusable", "linear_bias", "linear_gelu", "linear_add", "run_layers"]
 
 # oneDNN's fused linear (the op torch.compile's CPU backend emits): absent in builds without mkldnn
 _FUSED_OP: Any = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
@@ -37,6 +38,31 @@ def fusable(x: Tensor, linear: nn.Linear) -> bool:
 def _flat(x: Tensor) -> Tensor:
     """(..., C) -> contiguous (N, C): oneDNN's linear takes a 2-D input."""
     return x.reshape(-1, x.shape[-1]).contiguous()
+
+
+def linear_bias(x: Tensor, layer: nn.Linear) -> Tensor:
+    """x (..., in) -> layer(x) (..., out); the bias added in the GEMM epilogue on CPU bf16 inference."""
+    if fusable(x, layer):
+        y = _FUSED_OP(_flat(x), layer.weight, layer.bias, "none", [], "")
+        return y.reshape(*x.shape[:-1], y.shape[-1])
+    return layer(x)
+
+
+def run_layers(layers: list[nn.Module], x: Tensor) -> Tensor:
+    """x through ``layers`` in order; a Linear followed by a ReLU or an exact GELU runs as one fused op where fusable."""
+    i = 0
+    while i < len(layers):
+        layer = layers[i]
+        nxt = layers[i + 1] if i + 1 < len(layers) else None
+        act = "relu" if isinstance(nxt, nn.ReLU) else "gelu" if isinstance(nxt, nn.GELU) and nxt.approximate == "none" else None
+        if isinstance(layer, nn.Linear) and act is not None and fusable(x, layer):
+            y = _FUSED_OP(_flat(x), layer.weight, layer.bias, act, [], "none" if act == "gelu" else "")
+            x = y.reshape(*x.shape[:-1], y.shape[-1])
+            i += 2
+            continue
+        x = layer(x)
+        i += 1
+    return x
 
 
 def linear_gelu(x: Tensor, linear: nn.Linear) -> Tensor:
