@@ -96,7 +96,9 @@ def test_flow_split_of_a_prediction_with_the_optical_axis_part_reversed():
     """The true flow with its optical-axis part negated: lateral cosine 1, axial r -1, overall cosine below 1."""
     from uq4r.eval.scoring import _diagnostics
 
-    clip = synthetic_eval_clips(num_clips=1, num_views=3, height=28, width=28, num_tracks=64, object_speed=(0.3, 0.5))[0]
+    clip = synthetic_eval_clips(num_clips=1, num_views=3, height=28, width=28, num_tracks=64, object_speed=(0.3, 0.5))[
+        0
+    ]
     gt = clip["trajectories"].double()
     cam = flow_in_views(gt - gt[:1], clip["extrinsics"].double())
     cam[..., 2] = -cam[..., 2]

@@ -73,4 +73,8 @@ def test_cue_input_needs_a_matcher_and_a_dense_depth_head() -> None:
     with pytest.raises(ValueError, match="no matcher"):
         create_model(load_config("quickstart", [*SMALL, "model.matcher=null", "model.heads.corr=null"]).model)
     with pytest.raises(ValueError, match="no dense head 'depth'"):
-        create_model(load_config("quickstart", [*SMALL, "model.dense_heads.depth=null", "model.heads.depth={name: depth, input: qs}"]).model)
+        create_model(
+            load_config(
+                "quickstart", [*SMALL, "model.dense_heads.depth=null", "model.heads.depth={name: depth, input: qs}"]
+            ).model
+        )

@@ -105,7 +105,9 @@ def test_head_trunks_share_one_bf16_copy_of_their_input():
             with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
                 shared = [a(x), b(x)]
             shared.append(a(x2))  # another input is cast anew, not served from the memo
-    casts = [e for e in prof.events() if e.name == "aten::_to_copy" and e.input_shapes and list(e.input_shapes[0]) == [4, 16]]
+    casts = [
+        e for e in prof.events() if e.name == "aten::_to_copy" and e.input_shapes and list(e.input_shapes[0]) == [4, 16]
+    ]
     assert len(casts) == 1, f"the two heads cast their shared input {len(casts)} times"
     for got, want in zip(shared, alone):
         assert got.dtype == torch.float32

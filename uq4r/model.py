@@ -278,7 +278,8 @@ class UniQuery4R(nn.Module):
         wants_match = [h for h, src in self.head_inputs.items() if src in ("qc_match", "qc_depth_cue")]
         if wants_match and self.matcher is None:
             raise ValueError(
-                f"head(s) {wants_match} read the match (qc_match / qc_depth_cue) but the model has no matcher: set model.matcher "
+                f"head(s) {wants_match} read the match (qc_match / qc_depth_cue) but the model has no matcher: "
+                f"set model.matcher "
                 f"(e.g. {{name: global_match}}) or give the head another input"
             )
         wants_cue = [h for h, src in self.head_inputs.items() if src == "qc_depth_cue"]
@@ -455,7 +456,7 @@ class UniQuery4R(nn.Module):
                 out = self.heads[name](q_s, self._sample_dense(enc, uv, s))
             elif src == "qc_match":  # q_c plus the matcher's soft-argmax position in view t
                 out = self.heads[name](q_c, match)
-            elif src == "qc_depth_cue":  # q_c plus the dense log depth at (uv, s), at the match in view t, and their change
+            elif src == "qc_depth_cue":  # q_c + dense log depth at (uv, s), at the match in view t, their change
                 assert match is not None  # __init__ checked that the model has a matcher
                 ld = torch.log(enc.dense["depth"].clamp_min(1e-6))[:, None]  # (B, 1, T, h, w)
                 d_s, d_t = sample_views(ld, uv, s)[..., 0], sample_views(ld, match["uv"], t)[..., 0]

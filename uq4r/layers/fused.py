@@ -54,7 +54,13 @@ def run_layers(layers: list[nn.Module], x: Tensor) -> Tensor:
     while i < len(layers):
         layer = layers[i]
         nxt = layers[i + 1] if i + 1 < len(layers) else None
-        act = "relu" if isinstance(nxt, nn.ReLU) else "gelu" if isinstance(nxt, nn.GELU) and nxt.approximate == "none" else None
+        act = (
+            "relu"
+            if isinstance(nxt, nn.ReLU)
+            else "gelu"
+            if isinstance(nxt, nn.GELU) and nxt.approximate == "none"
+            else None
+        )
         if isinstance(layer, nn.Linear) and act is not None and fusable(x, layer):
             y = _FUSED_OP(_flat(x), layer.weight, layer.bias, act, [], "none" if act == "gelu" else "")
             x = y.reshape(*x.shape[:-1], y.shape[-1])
