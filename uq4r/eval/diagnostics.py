@@ -87,7 +87,7 @@ def flow_cos(pred: Tensor, gt: Tensor, mask: Tensor, eps: float = 1e-12) -> floa
 
 
 def flow_in_views(flow: Tensor, extrinsics: Tensor) -> Tensor:
-    """World-frame flow (T, N, 3) of tracks at times t, world-to-camera extrinsics (T, 4, 4) -> view t's frame (T, N, 3)."""
+    """World-frame flow (T, N, 3) at times t, world-to-camera extrinsics (T, 4, 4) -> in view t's frame (T, N, 3)."""
     if flow.ndim != 3 or flow.shape[-1] != 3:
         raise ValueError(f"flow must be (T, N, 3), got {tuple(flow.shape)}")
     if extrinsics.shape != (flow.shape[0], 4, 4):

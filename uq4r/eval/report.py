@@ -45,7 +45,8 @@ TABLES: dict[str, list[tuple[str, str, str]]] = {
         ("depth_abs_rel", "Rel", "{:.4f}"),
         ("depth_delta1", "delta", "{:.4f}"),
     ],
-    "Learning diagnostics (alignment-free; depth Pearson r, 2D corr. px median s!=t, dynamic flow cos / EPE in m at t>=1; cos of its image-plane part and r of its optical-axis part in view t)": [
+    "Learning diagnostics (alignment-free; depth Pearson r, 2D corr. px median s!=t, dynamic flow cos / EPE in m "
+    "at t>=1; cos of its image-plane part and r of its optical-axis part in view t)": [
         ("depth_pearson", "depth_r", "{:.3f}"),
         ("corr_px_median", "corr_px", "{:.2f}"),
         ("flow_cos_t1", "flow_cos_t1", "{:.3f}"),

@@ -4,9 +4,10 @@ In a bf16 region on CPU the width-256 decoder spent a fifth of its time outside 
 (a separate GELU pass over every (Q, 4D) hidden tile and a residual add over every (Q, D)
 one, docs/precision.md); oneDNN applies both as post-ops of the GEMM while its output tile is
 still in cache. Even with no post-op, oneDNN adds the bias in its epilogue, where ``addmm``
-first copies the bias into every output row (a tenth of the bf16 decoder's copies). The fused path runs only when it computes what the plain one does: CPU, bf16
-input *and* bf16 weights (weights cast once, ``uq4r.precision``), no autograd recording, no
-autocast; everywhere else the plain ops run (training, fp32, CUDA, autocast regions).
+first copies the bias into every output row (a tenth of the bf16 decoder's copies). The fused
+path runs only when it computes what the plain one does: CPU, bf16 input *and* bf16 weights
+(weights cast once, ``uq4r.precision``), no autograd recording, no autocast; everywhere else
+the plain ops run (training, fp32, CUDA, autocast regions).
 """
 
 from __future__ import annotations
