@@ -4,23 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_heads_match import SMALL as QUICKSTART_SMALL  # the quickstart model at width 16
 
 from uq4r.config import load_config
 from uq4r.decoders.sampling import sample_views
 from uq4r.factory import create_model
 from uq4r.heads.flow import FlowFromDepthCue
 
-SMALL = [
-    "model.dim=16",
-    "model.backbone.stem_dims=[8,8,16]",
-    "model.backbone.embed_dim=16",
-    "model.backbone.depth=2",
-    "model.backbone.num_heads=2",
-    "model.backbone.out_dim=16",
-    "model.decoder.num_blocks=1",
-    "model.heads.flow.name=flow_depth_cue",
-    "model.heads.flow.input=qc_depth_cue",
-]
+SMALL = [*QUICKSTART_SMALL, "model.heads.flow.name=flow_depth_cue", "model.heads.flow.input=qc_depth_cue"]
 
 
 def test_head_starts_as_the_plain_flow_head_and_checks_shapes() -> None:
