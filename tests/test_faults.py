@@ -572,8 +572,8 @@ def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkey
         seen.update(max_steps=int(cfg.train.max_steps), budget=budget_minutes)
         raise Captured
 
-    # a probe timed while another process held the CPU: 3.69 s/step -> "about 10 steps"
-    monkeypatch.setattr(qs, "calibrate_steps", lambda cfg, budget, share=0.85: (10, 3.69))
+    # a probe timed while another process held the CPU: 3.69 s/step, about 30 steps of a 2-minute budget
+    monkeypatch.setattr(qs, "probe_step_seconds", lambda cfg: 3.69)
     monkeypatch.setattr(train, "fit", fake_fit)
     with pytest.raises(Captured):
         qs.run_quickstart(

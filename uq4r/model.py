@@ -458,8 +458,8 @@ class UniQuery4R(nn.Module):
                 out = self.heads[name](q_c, match)
             elif src == "qc_depth_cue":  # q_c + dense log depth at (uv, s), at the match in view t, their change
                 assert match is not None  # __init__ checked that the model has a matcher
-                ld = torch.log(enc.dense["depth"].clamp_min(1e-6))[:, None]  # (B, 1, T, h, w)
-                d_s, d_t = sample_views(ld, uv, s)[..., 0], sample_views(ld, match["uv"], t)[..., 0]
+                d_s = self._sample_dense(enc, uv, s)["depth"]
+                d_t = self._sample_dense(enc, match["uv"], t)["depth"]
                 out = self.heads[name](q_c, torch.stack([d_s, d_t, d_t - d_s], dim=-1))
             elif src == "qc_uv":  # q_c plus the query's source position (the head predicts the 2D displacement)
                 out = self.heads[name](q_c, uv)

@@ -3,7 +3,7 @@
 * ``rope``: 2D rotary position embedding (VGGT / DA3 convention);
 * ``attention``: the one attention kernel call and the self-attention module;
 * ``ffn``: GELU MLP and fused SwiGLU;
-* ``fused``: linear + GELU / linear + residual add as one oneDNN GEMM for bf16 inference on CPU;
+* ``fused``: linear + bias / ReLU / GELU / residual add as one oneDNN GEMM for bf16 inference on CPU;
 * ``pos_embed``: resampling a learned absolute position grid;
 * ``block``: the pre-norm transformer block with LayerScale / drop path / qk-norm;
 * ``activations``: output activations picked by name.

@@ -41,12 +41,15 @@ def _flat(x: Tensor) -> Tensor:
     return x.reshape(-1, x.shape[-1]).contiguous()
 
 
+def _pointwise(x: Tensor, layer: nn.Linear, attr: str) -> Tensor:
+    """x (..., in) -> oneDNN's linear with post-op ``attr`` ("none", "relu", exact "gelu") (..., out); call where fusable."""
+    y = _FUSED_OP(_flat(x), layer.weight, layer.bias, attr, [], "none" if attr == "gelu" else "")
+    return y.reshape(*x.shape[:-1], y.shape[-1])
+
+
 def linear_bias(x: Tensor, layer: nn.Linear) -> Tensor:
     """x (..., in) -> layer(x) (..., out); the bias added in the GEMM epilogue on CPU bf16 inference."""
-    if fusable(x, layer):
-        y = _FUSED_OP(_flat(x), layer.weight, layer.bias, "none", [], "")
-        return y.reshape(*x.shape[:-1], y.shape[-1])
-    return layer(x)
+    return _pointwise(x, layer, "none") if fusable(x, layer) else layer(x)
 
 
 def run_layers(layers: list[nn.Module], x: Tensor) -> Tensor:
@@ -63,8 +66,7 @@ def run_layers(layers: list[nn.Module], x: Tensor) -> Tensor:
             else None
         )
         if isinstance(layer, nn.Linear) and act is not None and fusable(x, layer):
-            y = _FUSED_OP(_flat(x), layer.weight, layer.bias, act, [], "none" if act == "gelu" else "")
-            x = y.reshape(*x.shape[:-1], y.shape[-1])
+            x = _pointwise(x, layer, act)
             i += 2
             continue
         x = layer(x)
@@ -75,8 +77,7 @@ def run_layers(layers: list[nn.Module], x: Tensor) -> Tensor:
 def linear_gelu(x: Tensor, linear: nn.Linear) -> Tensor:
     """x (..., in) -> GELU(linear(x)) (..., out), exact (erf) GELU; fused on CPU bf16 inference."""
     if fusable(x, linear):
-        y = _FUSED_OP(_flat(x), linear.weight, linear.bias, "gelu", [], "none")
-        return y.reshape(*x.shape[:-1], y.shape[-1])
+        return _pointwise(x, linear, "gelu")
     h = linear(x)
     # in place when nothing records the graph: one (..., out) buffer instead of two
     return F.gelu(h) if torch.is_grad_enabled() and h.requires_grad else torch.ops.aten.gelu_(h)

@@ -18,8 +18,9 @@ from typing import Any
 import torch
 
 from uq4r.config import load_config
+from uq4r.eval.diagnostics import DIAGNOSTIC_KEYS
 
-__all__ = ["calibrate_steps", "training_minutes", "run_quickstart", "main", "METRIC_KEYS"]
+__all__ = ["probe_step_seconds", "training_minutes", "run_quickstart", "main", "METRIC_KEYS"]
 
 METRIC_KEYS = (
     "dyn_point_apd",
@@ -30,17 +31,12 @@ METRIC_KEYS = (
     "flow_tau_t1",
     "flow_epe_t1",
     "depth_abs_rel",
-    "depth_pearson",
-    "corr_px_median",
-    "flow_cos_t1",
-    "flow_epe_t1_unaligned",
-    "flow_cos_t1_lateral",
-    "flow_axial_r_t1",
+    *DIAGNOSTIC_KEYS,
 )
 
 
-def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: float = 0.85) -> tuple[int, float]:
-    """Time a few real optimizer steps -> (steps that fit in ``share`` of the budget, seconds per step)."""
+def probe_step_seconds(cfg, probe_steps: int = 4) -> float:
+    """Time a few real optimizer steps -> seconds per step (median step + one item's data time)."""
     from uq4r.lit.datamodule import UQ4RDataModule, collate
     from uq4r.lit.module import UQ4RModule
 
@@ -63,8 +59,7 @@ def calibrate_steps(cfg, budget_minutes: float, probe_steps: int = 4, share: flo
     # data time counts too, it runs in the training loop's process
     t_data = time.perf_counter()
     collate([train_set[probe_steps + 1]])
-    per_step = sorted(times)[len(times) // 2] + (time.perf_counter() - t_data)
-    return max(10, int(share * budget_minutes * 60 / per_step)), per_step
+    return sorted(times)[len(times) // 2] + (time.perf_counter() - t_data)
 
 
 def training_minutes(budget_minutes: float, elapsed_s: float, eval_s: float) -> float:
@@ -111,7 +106,7 @@ def run_quickstart(
 
         shutil.rmtree(out_dir)  # checked above: a folder an earlier uq4r run wrote (its marker)
     out_dir.mkdir(parents=True, exist_ok=True)
-    _, per_step = calibrate_steps(cfg, budget_minutes, share=1.0)
+    per_step = probe_step_seconds(cfg)
     # The wall clock alone ends training (max_time; the LR schedule anneals against it): any
     # probe-derived step cap ends the run early when the probe's steps were slow (another
     # process on the CPU: 220 steps in 1 of 8 minutes). A max_steps the user gave still holds.
