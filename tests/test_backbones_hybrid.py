@@ -53,3 +53,14 @@ def test_quickstart_model_uses_it_and_decodes_any_level():
         assert out.flow.shape == (1, 5, 3) and torch.isfinite(out.depth).all()
     with pytest.raises(ValueError, match="target_level"):
         uq4r.create_model("quickstart", **cfg, target_level=4)
+
+
+def test_channels_last_is_a_layout_not_a_different_model():
+    torch.manual_seed(0)
+    b = HybridViT(stem_dims=(8, 8, 16), embed_dim=16, depth=2, num_heads=2, out_dim=12).eval()
+    x = torch.rand(1, 2, 3, 28, 42)
+    nhwc = b(x).layers
+    b.channels_last = False
+    nchw = b(x).layers
+    for a, c in zip(nhwc, nchw, strict=True):
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5)

@@ -33,6 +33,7 @@ def test_optimizer_groups_follow_the_paper():
     assert (
         opt.defaults["eps"] == 1e-10 and opt.defaults["weight_decay"] == 1e-3 and opt.defaults["betas"] == (0.9, 0.999)
     )
+    assert opt.defaults["fused"]  # CPU parameters: one fused kernel, the same update rule
     n_backbone = sum(p.numel() for p in groups["backbone"]["params"])
     assert n_backbone == sum(p.numel() for p in module.model.backbone.parameters())
     assert n_backbone + sum(p.numel() for p in groups["new"]["params"]) == sum(p.numel() for p in module.parameters())

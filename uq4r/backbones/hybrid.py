@@ -70,6 +70,7 @@ class HybridViT(Backbone):
         patch_size: int = 14,
         qk_norm: bool = True,
         init_values: float | None = 0.1,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
         if len(stem_dims) != 3:
@@ -81,6 +82,7 @@ class HybridViT(Backbone):
         if not 0 <= self.mid_layer < depth:
             raise ValueError(f"mid_layer must lie in [0, {depth}), got {mid_layer}")
         self.patch_size = int(patch_size)
+        self.channels_last = bool(channels_last)
         self.embed_dim = embed_dim
         self.layer_dims = (out_dim,) * 4
         self.camera_dim = embed_dim
@@ -112,6 +114,10 @@ class HybridViT(Backbone):
         check_images(images, self.patch_size)
         B, T, _, H, W = images.shape
         x = (images.reshape(B * T, 3, H, W) - self.mean) / self.std
+        if self.channels_last:
+            # oneDNN's convolutions and their backward are faster on NHWC than on NCHW at these
+            # widths; the layout follows the input through every conv (numbers: benchmarks/README.md)
+            x = x.contiguous(memory_format=torch.channels_last)
         f2 = self.stem2(x)
         f4 = self.stem4(f2)
         f8 = self.stem8(f4)

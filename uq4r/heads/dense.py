@@ -41,7 +41,8 @@ class DenseDepthHead(DenseHead):
         """pyramid levels (B, D, T, H_l, W_l) -> {"depth": (B, T, H_l, W_l)} from level ``self.level``."""
         x = pyramid[self.level]
         B, D, T, H, W = x.shape
-        y = self.net(x.permute(0, 2, 1, 3, 4).reshape(B * T, D, H, W))
+        # NHWC: oneDNN's convolutions are faster on it (see backbones/hybrid.py)
+        y = self.net(x.permute(0, 2, 1, 3, 4).reshape(B * T, D, H, W).contiguous(memory_format=torch.channels_last))
         return {"depth": torch.exp(y.reshape(B, T, H, W))}
 
 
