@@ -180,3 +180,18 @@ def test_model_reads_the_backbones_declared_level_count(monkeypatch):
     monkeypatch.setattr(TinyViT, "num_levels", 3, raising=False)
     with pytest.raises(ValueError, match="declares 3 feature levels"):
         uq4r.create_model("uq4r_tiny")
+
+
+def test_fourier_position_angles_stay_float32_under_low_precision_weights():
+    from uq4r.decoders.position import FourierPosition
+
+    torch.manual_seed(0)
+    pos = FourierPosition(16, num_freqs=8)
+    uv = torch.rand(2, 9, 2) * 2 - 1
+    ref = pos(uv)
+    low = FourierPosition(16, num_freqs=8)
+    low.load_state_dict(pos.state_dict())
+    low = low.to(torch.bfloat16)  # float32 uv into bf16 weights: the 2^7 pi angles are taken in float32
+    out = low(uv)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, atol=0.05, rtol=0.05)

@@ -158,6 +158,23 @@ def test_fused_epilogues_equal_the_plain_ops_and_run_only_where_exact():
             assert not fused.fusable(x, lin)
 
 
+def test_linear_of_concat_is_the_linear_of_the_concatenation():
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(24, 16)
+    a, b = torch.randn(3, 7, 10), torch.randn(3, 7, 14)
+    ref = lin(torch.cat([a, b], -1))
+    torch.testing.assert_close(fused.linear_of_concat(lin, a, b), ref, rtol=1e-5, atol=1e-5)
+    # bf16 inference on CPU: the bias and the second product are the first GEMM's epilogue
+    lb = torch.nn.Linear(24, 16).to(torch.bfloat16)
+    ab, bb = a.to(torch.bfloat16), b.to(torch.bfloat16)
+    with torch.inference_mode():
+        assert fused.fusable(ab, lb)
+        out = fused.linear_of_concat(lb, ab, bb)
+    ref = F.linear(torch.cat([ab, bb], -1).float(), lb.weight.float(), lb.bias.float())
+    assert out.shape == (3, 7, 16) and out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, atol=0.05, rtol=0.02)
+
+
 def test_mlp_residual_argument_adds_after_fc2():
     torch.manual_seed(0)
     mlp = Mlp(8, 32, 4)

@@ -88,6 +88,10 @@ def test_region_casts_the_per_query_modules_once_and_restores_their_weights():
             out = model.query(enc, uv, s, t)
     assert w.dtype == torch.float32 and w.data_ptr() == ptr and torch.equal(w.detach(), before)
     assert out.point.dtype == torch.float32
+    # the pyramid stays bf16 (sampled and fused without casts); outside the region it is refused by name
+    assert enc.pyramid[0].dtype == torch.bfloat16 and enc.cameras[-1].dtype == torch.float32
+    with torch.inference_mode(), pytest.raises(ValueError, match="encoded with a torch.bfloat16 pyramid"):
+        model.query(enc, uv, s, t)
     if fused._FUSED_OP is not None:  # the decoder's GELU and residual adds ran in oneDNN's GEMM epilogues
         assert any("_linear_pointwise" in e.key for e in prof.key_averages())
 

@@ -182,8 +182,11 @@ def test_chunking_respects_memory_budget(room):
 
     small.model.query = spy
     small.predict(frames)
-    enc = small.model.encode(frames[None])
-    eb = sum(x.numel() * 4 for x in enc.pyramid) + enc.targets.numel() * 4
+    from uq4r.precision import inference_precision
+
+    with torch.inference_mode(), inference_precision(small.dtype, "cpu", small.model):
+        enc = small.model.encode(frames[None])  # in the predictor's precision: a bf16 pyramid is half the bytes
+    eb = sum(x.numel() * x.element_size() for x in enc.pyramid) + enc.targets.numel() * enc.targets.element_size()
     limit = small.chunk_size(tuple(frames.shape[-2:]), eb)
     assert max(sizes) <= limit < 2 * frames.shape[-2] * frames.shape[-1], (max(sizes), limit)
     assert len(sizes) > 3  # depth and flow really were split

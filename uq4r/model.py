@@ -311,7 +311,7 @@ class UniQuery4R(nn.Module):
         targets = level.permute(0, 2, 3, 4, 1).reshape(B, T, h * w, D)
         if self.target_position:
             assert self.position is not None  # built when query_position or target_position is set
-            targets = targets + self.position(token_centres(h, w, targets.device, targets.dtype))
+            targets = targets + self.position(token_centres(h, w, targets.device)).to(targets.dtype)
         cameras = self.camera_head(feats.camera) if self.camera_head is not None and not dense_only else []
         dense: dict[str, Tensor] = {}
         for dname, head in self.dense_heads.items():
@@ -347,6 +347,7 @@ class UniQuery4R(nn.Module):
         """
         uv, s, t = self._check_query(enc, uv, s, t)
         heads = self._check_heads(heads)
+        self._check_encoding_dtype(enc)
         Q = uv.shape[1]
         if Q == 0:
             # run one dummy query so every head reports its keys, then keep none
@@ -440,7 +441,7 @@ class UniQuery4R(nn.Module):
         q_s = self.fusion([sample_views(level, uv, s) for level in enc.pyramid])
         if self.query_position:
             assert self.position is not None  # built when query_position or target_position is set
-            q_s = q_s + self.position(uv.to(q_s.dtype))
+            q_s = q_s + self.position(uv).to(q_s.dtype)
         return q_s
 
     def _run_heads(
@@ -492,6 +493,20 @@ class UniQuery4R(nn.Module):
         raise ValueError(
             f"{name} for dense queries must be an int, a scalar or (B,)={B} tensor, got shape {tuple(idx.shape)}"
         )
+
+    def _check_encoding_dtype(self, enc: EncodedClip) -> None:
+        # a bf16 region keeps the pyramid in bf16 (uq4r.precision); a plain call cannot read it
+        if not enc.pyramid or torch.is_autocast_enabled(enc.pyramid[0].device.type):
+            return
+        have = enc.pyramid[0].dtype
+        from uq4r.inputs import param_dtype
+
+        want = param_dtype(self.fusion)
+        if have != want:
+            raise ValueError(
+                f"the clip was encoded with a {have} pyramid but the model's fusion weights are {want}: query a clip "
+                f"in the precision it was encoded in (inside the same uq4r.precision.inference_precision region)"
+            )
 
     def _check_query(
         self, enc: EncodedClip, uv: Tensor, s: Tensor | int, t: Tensor | int

@@ -10,13 +10,14 @@ autocast (matmuls, convolutions and attention in bf16, weights fp32, layer norms
 pyramid, fusion, decoder and refiner -- the per-query work -- have their weights cast to bf16
 once per region (``bf16_weights``) and run with autocast off, so no op casts activations and
 the decoder's GEMM epilogues fuse (``uq4r.layers.fused``): at width 256 this took bf16 from
-2.76x to 3.25x fp32 (docs/precision.md). A checkpoint never needs converting: the float32
-weights are restored on exit.
+2.76x to 3.25x fp32 (docs/precision.md). The pyramid is kept in bf16 (sampled in bf16, fused
+in bf16, q_s handed to the decoder in bf16); the decoder hands float32 on. A checkpoint never
+needs converting: the float32 weights are restored on exit.
 
 Kept fp32 inside the region: the camera head (quaternion / field-of-view encodings feed
 geometry), the query heads' output layers (confidences are ``1 + exp(logit)``; points, flow,
 depth are geometry; their hidden layers run in bf16, ``head_trunks``), the dense heads, the
-position embedding and backbones too narrow to gain; the bf16 parts hand float32 on.
+position embedding and backbones too narrow to gain; the decoder and refiner hand them float32.
 Alignment and metrics run outside the region; code that must call them inside one wraps them
 in ``fp32_region(device)``.
 """
@@ -120,16 +121,17 @@ def fp32_region(device: str | torch.device) -> contextlib.AbstractContextManager
 
 
 def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
-    """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "fp32_out": [...]}.
+    """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "bf16_out": [...], "fp32_out": [...]}.
 
     "fp32" (autocast off, float32 inputs): camera head, query heads (whose hidden layers
-    ``head_trunks`` runs in bf16), dense heads, position embedding, and a backbone narrower
-    than ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). "fp32_out" (weights cast to bf16,
-    bf16 inside, float32 results): the pyramid, the source fusion, the
-    decoder and the refiner, so that the model's ``uv.to(q_s.dtype)`` /
-    ``token_centres(..., targets.dtype)`` stay float32 (bf16 coordinates are off by up to 1/256,
-    which the 2^7 pi Fourier frequency turns into ~1.6 rad), sampling reads float32 maps, and
-    each stage sees one dtype inside (the decoder's tiles write into a buffer of its input's dtype).
+    ``head_trunks`` runs in bf16), dense heads, position embedding (its angles are float32
+    whatever the input, see ``FourierPosition``), and a backbone narrower than
+    ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). The rest run with their weights cast to
+    bf16 and every op in bf16: "bf16_out" (the pyramid and the source fusion) hand bf16 on, so
+    the pyramid is sampled in bf16 and q_s reaches the decoder without a cast either way;
+    "fp32_out" (the decoder and the refiner) return float32, which the heads and the matcher
+    take (each stage sees one dtype inside: the decoder's tiles write into a buffer of its
+    input's dtype).
     """
     full: list[nn.Module] = []
     backbone = getattr(model, "backbone", None)
@@ -146,12 +148,11 @@ def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
     position = getattr(model, "position", None)
     if isinstance(position, nn.Module):
         full.append(position)
-    out = [
-        getattr(model, n)
-        for n in ("pyramid", "fusion", "decoder", "refiner")
-        if isinstance(getattr(model, n, None), nn.Module)
-    ]
-    return {"fp32": full, "fp32_out": out}
+
+    def present(*names: str) -> list[nn.Module]:
+        return [getattr(model, n) for n in names if isinstance(getattr(model, n, None), nn.Module)]
+
+    return {"fp32": full, "bf16_out": present("pyramid", "fusion"), "fp32_out": present("decoder", "refiner")}
 
 
 def head_trunks(model: nn.Module) -> list[nn.Sequential]:
@@ -224,12 +225,15 @@ def bf16_trunks(mlps: list[nn.Sequential]) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: bool = False) -> Iterator[None]:
-    """While open, each module's forward returns float32 tensors; restored on exit.
+def fp32_modules(
+    modules: list[nn.Module], device: str | torch.device, inside: bool = False, out: torch.dtype = torch.float32
+) -> Iterator[None]:
+    """While open, each module's forward returns ``out`` (float32) tensors; restored on exit.
 
     ``inside=False``: the forward itself runs with autocast off on float32 inputs.
     ``inside=True``: the forward runs in bf16 with autocast off (floating inputs cast to bf16;
-    the module's weights must be bf16 too, see ``bf16_weights``) and only its results are cast.
+    the module's weights must be bf16 too, see ``bf16_weights``) and only its results are cast
+    to ``out`` (``out=torch.bfloat16``: they stay bf16).
     """
     dev_type = torch.device(device).type
     dtype = torch.bfloat16 if inside else torch.float32
@@ -239,7 +243,7 @@ def fp32_modules(modules: list[nn.Module], device: str | torch.device, inside: b
 
         def forward(*args: Any, **kwargs: Any) -> Any:
             with torch.autocast(dev_type, enabled=False):
-                return _cast(inner(*_cast(args, dtype), **_cast(kwargs, dtype)), torch.float32)
+                return _cast(inner(*_cast(args, dtype), **_cast(kwargs, dtype)), out)
 
         return forward
 
@@ -288,11 +292,12 @@ def inference_precision(
     dev_type = torch.device(device).type
     if dev_type not in ("cpu", "cuda"):
         raise ValueError(f"bf16 autocast is supported on cpu and cuda devices, not '{dev_type}'")
-    keep = sensitive_modules(model) if model is not None else {"fp32": [], "fp32_out": []}
+    keep = sensitive_modules(model) if model is not None else {"fp32": [], "bf16_out": [], "fp32_out": []}
     with (
         fp32_modules(keep["fp32"], device),
         bf16_trunks(head_trunks(model) if model is not None else []),
-        bf16_weights(keep["fp32_out"]),
+        bf16_weights(keep["bf16_out"] + keep["fp32_out"]),
+        fp32_modules(keep["bf16_out"], device, inside=True, out=torch.bfloat16),
         fp32_modules(keep["fp32_out"], device, inside=True),
         torch.autocast(dev_type, dtype=torch.bfloat16),
     ):

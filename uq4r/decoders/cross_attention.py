@@ -136,4 +136,4 @@ class CrossAttentionDecoder(nn.Module):
     def _stack(self, x: Tensor, kvs: list[tuple[Tensor, Tensor]]) -> Tensor:
         for blk, (k, v) in zip(self._blocks(), kvs):
             x = blk.attend(x, k, v)
-        return self.readout(self.norm(x))
+        return linear_bias(self.norm(x), self.readout)

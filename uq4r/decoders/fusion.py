@@ -8,20 +8,12 @@ import torch
 from torch import Tensor, nn
 
 from uq4r.decoders.ffn import FFN
-from uq4r.layers.fused import linear_bias
+from uq4r.layers.fused import linear_bias, linear_of_concat
 from uq4r.registry import FUSIONS
 
 __all__ = ["GatedFusion", "SingleScaleFusion", "ConcatMLPFusion"]
 
 _TEST = {"in_dims": (16, 16, 16, 16), "dim": 16}
-
-
-def _linear_of_concat(lin: nn.Linear, a: Tensor, b: Tensor) -> Tensor:
-    """lin(cat([a, b], -1)) for a (..., Ca), b (..., Cb) as two accumulating matmuls (no concatenated copy)."""
-    ca = a.shape[-1]
-    out = torch.addmm(lin.bias, a.reshape(-1, ca), lin.weight[:, :ca].t())
-    out = torch.addmm(out, b.reshape(-1, b.shape[-1]), lin.weight[:, ca:].t())
-    return out.reshape(*a.shape[:-1], -1)
 
 
 def _example(in_dims, batch_size: int) -> tuple[list[Tensor]]:
@@ -61,7 +53,7 @@ class GatedFusion(nn.Module):
         for k in range(1, len(feats)):
             h_t = linear_bias(h, cast(nn.Linear, self.w_h[k - 1]))
             w_g = cast(nn.Linear, self.w_g[k - 1])  # w_g holds only Linears
-            g = torch.sigmoid(_linear_of_concat(w_g, h_t, feats[k]))
+            g = torch.sigmoid(linear_of_concat(w_g, h_t, feats[k]))
             z = torch.lerp(feats[k], h_t, g)  # g * h_t + (1 - g) * f_k in one pass
             h = self.ffns[k - 1](self.norms[k - 1](z))
         return self.out(h)

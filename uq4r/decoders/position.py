@@ -45,6 +45,8 @@ class FourierPosition(nn.Module):
         """uv (..., 2) -> (..., dim)."""
         if uv.shape[-1] != 2:
             raise ValueError(f"uv must be (..., 2), got {tuple(uv.shape)}")
-        ang = uv[..., None] * self.freqs.to(uv.dtype)  # (..., 2, F)
+        # angles in at least float32: a bf16 uv is off by up to 1/256, ~1.6 rad at the 2^7 pi frequency
+        work = torch.promote_types(uv.dtype, torch.float32)
+        ang = uv.to(work)[..., None] * self.freqs.to(work)  # (..., 2, F)
         feats = torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(-2)
-        return self.proj(feats)
+        return self.proj(feats.to(self.proj.weight.dtype))

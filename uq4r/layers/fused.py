@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-__all__ = ["fusable", "linear_bias", "linear_gelu", "linear_add", "run_layers"]
+__all__ = ["fusable", "linear_bias", "linear_gelu", "linear_add", "linear_of_concat", "run_layers"]
 
 # oneDNN's fused linear (the op torch.compile's CPU backend emits): absent in builds without mkldnn
 _FUSED_OP: Any = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
@@ -93,3 +93,20 @@ def linear_add(x: Tensor, linear: nn.Linear, residual: Tensor) -> Tensor:
     # not its output), saving one (..., out) buffer
     y += residual
     return y
+
+
+def linear_of_concat(lin: nn.Linear, a: Tensor, b: Tensor) -> Tensor:
+    """a (..., Ca), b (..., Cb) -> lin(cat([a, b], -1)) (..., out) as two accumulating GEMMs (no concatenated copy).
+
+    On CPU bf16 inference the bias and the second product are the first GEMM's epilogue
+    (oneDNN's binary add), where two ``addmm`` calls copied the bias into every row and then the
+    first product into a new output.
+    """
+    ca = a.shape[-1]
+    if fusable(a, lin) and b.dtype == torch.bfloat16:
+        wa, wb = lin.weight[:, :ca].contiguous(), lin.weight[:, ca:].contiguous()
+        part = _FUSED_OP(_flat(b), wb, lin.bias, "none", [], "")
+        return _FUSED_OP.binary(_flat(a), part, wa, None, "add").reshape(*a.shape[:-1], -1)
+    out = torch.addmm(lin.bias, a.reshape(-1, ca), lin.weight[:, :ca].t())
+    out = torch.addmm(out, b.reshape(-1, b.shape[-1]), lin.weight[:, ca:].t())
+    return out.reshape(*a.shape[:-1], -1)
