@@ -116,7 +116,7 @@ class HybridViT(Backbone):
         x = (images.reshape(B * T, 3, H, W) - self.mean) / self.std
         if self.channels_last:
             # oneDNN's convolutions and their backward are faster on NHWC than on NCHW at these
-            # widths; the layout follows the input through every conv (numbers: benchmarks/README.md)
+            # widths; the layout follows the input through every conv (docs/small_scale.md, "Steps per minute")
             x = x.contiguous(memory_format=torch.channels_last)
         f2 = self.stem2(x)
         f4 = self.stem4(f2)
