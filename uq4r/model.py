@@ -459,8 +459,9 @@ class UniQuery4R(nn.Module):
                 out = self.heads[name](q_c, match)
             elif src == "qc_depth_cue":  # q_c + dense log depth at (uv, s), at the match in view t, their change
                 assert match is not None  # __init__ checked that the model has a matcher
-                d_s = self._sample_dense(enc, uv, s)["depth"]
-                d_t = self._sample_dense(enc, match["uv"], t)["depth"]
+                # one log of the dense maps and one sampling pass for both ends of the match
+                both = self._sample_dense(enc, torch.cat([uv, match["uv"].to(uv.dtype)], 1), torch.cat([s, t], 1))
+                d_s, d_t = both["depth"].split(uv.shape[1], dim=1)
                 out = self.heads[name](q_c, torch.stack([d_s, d_t, d_t - d_s], dim=-1))
             elif src == "qc_uv":  # q_c plus the query's source position (the head predicts the 2D displacement)
                 out = self.heads[name](q_c, uv)
