@@ -25,6 +25,10 @@ model:
   # model.refiner {name: local_correlation} is not part of it: no gain in the leave-one-out sweep
 loss:
   terms:
+    # no depth term on the dataset's queries (3/4 of them on moving objects, below): query depth is
+    # supervised on uniform pixels and on the dense map only. With it, depth r fell 0.844 -> 0.807 at
+    # 30 minutes when the queries moved onto objects; without it 0.866 (docs/small_scale.md)
+    depth: null
     flow_direction: {weight: 10.0}
     depth_uniform: {name: depth_silog, queries: uniform, weight: 1.0}  # scale-invariant log depth on uniform pixels
     # ... and on every pixel of the dense map, at weight 30: at weight 1 its gradient on the backbone was
@@ -41,7 +45,9 @@ data:
       # so that their motion is visible to a model of this size: median 7.7 px of object motion per
       # frame at 112 px (2.3 px at the default speed; 30 generator clips, docs/small_scale.md).
       # The held-out clips of quickstart follow it; the default-speed figures are in README.
-      synthetic: {object_speed: [0.15, 0.4]}
+      # 3/4 of each clip's queries on moving tracks (uq4r_tiny: 1/2): flow learns from more moving
+      # queries per step; 30-minute flow EPE 0.62x -> 0.57-0.58x zero motion (docs/small_scale.md)
+      synthetic: {object_speed: [0.15, 0.4], dynamic_query_fraction: 0.75}
     # single views of other scenes per step for the dense depth loss: scene diversity per step
     # (ablations/depth_images.yaml); one view has no motion, so no object_speed; seeds apart from the clips'
     depth_images:

@@ -5,8 +5,8 @@
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
-# 10 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
-# about 45 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
+# 12 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
+# about 50 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: small_scale_recipe
 base: quickstart
@@ -39,6 +39,14 @@ variants:
     overrides: ["loss.terms.dense_depth.weight=1.0", "loss.terms.dense_depth_images.weight=1.0"]
   - {name: lr_5e-4, label: "peak LR 5e-4 (not 1e-3)", overrides: ["train.lr=5.0e-4"]}
   - {name: match_weight_1, label: "match_nll at weight 1 (not 3)", overrides: ["loss.terms.match_nll.weight=1.0"]}
+  # the two below act at the 30-minute budget (docs/small_scale.md has those rows); at 400 steps
+  # the flow's axial part, which they improve, is not learned by any variant
+  - name: dynamic_half
+    label: "1/2 of the queries on moving tracks (not 3/4)"
+    overrides: ["data.train.datasets.synthetic.dynamic_query_fraction=0.5"]
+  - name: query_depth_term
+    label: "+ the paper's depth term on the dataset's queries"
+    overrides: ["loss.terms.depth={name: depth, weight: 1.0}"]
   - name: paper_tiny
     label: "none (paper-faithful tiny, old quickstart)"
     overrides: ["model.backbone={name: tiny_vit, embed_dim: 64, depth: 8, num_heads: 4, patch_size: 14, out_layers: [1, 3, 5, 7]}",
@@ -46,7 +54,8 @@ variants:
                 "model.heads.depth={name: depth, input: qs}", "loss.terms.dense_depth_images=null",
                 "data.train.depth_images.num=0", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
                 "model.query_position=true", "model.matcher=null", "loss.terms.match_nll=null",
-                "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}", "train.lr=5.0e-4"]
+                "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}", "train.lr=5.0e-4",
+                "data.train.datasets.synthetic.dynamic_query_fraction=0.5", "loss.terms.depth={name: depth, weight: 1.0}"]
 seeds: [2024, 12024]
 budget_minutes: 30            # a safety cap only: max_steps ends every run
 eval: {num_clips: 6, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
