@@ -22,6 +22,10 @@ overrides:
   - train.warmup_steps=40
   - train.checkpoint_every=50
   - train.log_every=10
+  # the paper's depth term (the "local depth" this block toggles) and query mix: quickstart drops
+  # the term and puts 3/4 of the queries on moving tracks (docs/small_scale.md)
+  - "loss.terms.depth={name: depth, weight: 1.0}"
+  - data.train.datasets.synthetic.dynamic_query_fraction=0.5
 variants:
   - name: points_flow
     label: Dynamic points + scene flow
