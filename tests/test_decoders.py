@@ -93,6 +93,31 @@ def test_cross_attention_tiling_does_not_change_results(tile):
     torch.testing.assert_close(g1, g2, atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("tile", [None, 7])
+def test_cross_attention_in_order_groups_skip_the_scatter_and_match_it(tile, monkeypatch):
+    """Each batch item's queries on one view are their own layout; the result equals the scattered path's."""
+    torch.manual_seed(0)
+    dec = CrossAttentionDecoder(dim=16, num_blocks=2, num_heads=2).double()
+    B, Q, T, N = 2, 20, 3, 6
+    q_s = torch.randn(B, Q, 16, dtype=torch.float64)
+    t = torch.tensor([[1], [2]]).expand(B, Q)
+    targets = torch.randn(B, T, N, 16, dtype=torch.float64)
+    scatters = []
+    real_zeros = torch.Tensor.new_zeros
+    monkeypatch.setattr(
+        torch.Tensor, "new_zeros", lambda self, *a, **k: scatters.append(a) or real_zeros(self, *a, **k)
+    )
+    got = dec(q_s, t, targets, tile_size=tile)
+    assert scatters == []  # in order: no padded copy of the queries was made
+    # one extra query on another view first breaks the order; queries never interact, so the
+    # others' results must be the same
+    q2 = torch.cat([torch.randn(B, 1, 16, dtype=torch.float64), q_s], 1)
+    t2 = torch.cat([torch.zeros(B, 1, dtype=torch.long), t], 1)
+    ref = dec(q2, t2, targets, tile_size=tile)
+    assert len(scatters) == 1
+    torch.testing.assert_close(got, ref[:, 1:], atol=1e-12, rtol=0)
+
+
 def test_ffn_inplace_gelu_only_without_autograd():
     torch.manual_seed(0)
     ffn = FFN(8, 32, 4)

@@ -111,15 +111,23 @@ class CrossAttentionDecoder(nn.Module):
         key = (torch.arange(B, device=t.device)[:, None] * T + t).reshape(-1)
         groups, inverse, rank, qmax = group_by_key(key)
         G = groups.numel()
-        x = q_s.new_zeros(G, qmax, D)
-        x[inverse, rank] = q_s.reshape(B * Q, D)
+        # Queries that already come as whole groups in order (each batch item's chunk targets one
+        # view, as predict's and eval's chunks do) are their own padded layout: no scatter in, no
+        # gather out. Equal group sizes (G * qmax == B * Q) and sorted keys imply exactly that.
+        in_order = G * qmax == B * Q and bool((inverse[1:] >= inverse[:-1]).all())
+        if in_order:
+            x = q_s.reshape(G, qmax, D)
+        else:
+            x = q_s.new_zeros(G, qmax, D)
+            x[inverse, rank] = q_s.reshape(B * Q, D)
         m = targets.reshape(B * T, N, D)[groups]
         kvs = [blk.keys_values(m) for blk in self._blocks()]
         if tile_size is None or G * qmax <= int(tile_size):
             out = self._stack(x, kvs)
         else:
             counts = torch.bincount(inverse, minlength=G).tolist()
-            out = x.new_zeros(G, qmax, D)
+            # every row a query occupies is written below; padding rows are never read back
+            out = x.new_empty(G, qmax, D)
             i = 0
             while i < qmax:
                 active = [g for g in range(G) if counts[g] > i]
@@ -131,7 +139,7 @@ class CrossAttentionDecoder(nn.Module):
                     sub = [(k[sel], v[sel]) for k, v in kvs]
                     out[sel, i : i + rows] = self._stack(x[sel, i : i + rows], sub)
                 i += rows
-        return out[inverse, rank].reshape(B, Q, D)
+        return out.reshape(B, Q, D) if in_order else out[inverse, rank].reshape(B, Q, D)
 
     def _stack(self, x: Tensor, kvs: list[tuple[Tensor, Tensor]]) -> Tensor:
         for blk, (k, v) in zip(self._blocks(), kvs):
