@@ -6,7 +6,7 @@
 #     uq4r sweep uq4r/configs/ablations/small_scale_recipe.yaml --max-parallel 2
 #
 # 12 variants x 2 seeds at 400 steps (fair steps; the wall clock is only a cap),
-# about 50 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
+# 36 minutes on 2 cores with two runs at a time (one thread each). Paper-scale
 # configs are not affected: every change is a registered component or a config value.
 name: small_scale_recipe
 base: quickstart
@@ -39,8 +39,8 @@ variants:
     overrides: ["loss.terms.dense_depth.weight=1.0", "loss.terms.dense_depth_images.weight=1.0"]
   - {name: lr_5e-4, label: "peak LR 5e-4 (not 1e-3)", overrides: ["train.lr=5.0e-4"]}
   - {name: match_weight_1, label: "match_nll at weight 1 (not 3)", overrides: ["loss.terms.match_nll.weight=1.0"]}
-  # the two below act at the 30-minute budget (docs/small_scale.md has those rows); at 400 steps
-  # the flow's axial part, which they improve, is not learned by any variant
+  # the query mix: the depth term's cost shows at 400 steps; the moving-query share's flow gain
+  # only at the 30-minute budget (docs/small_scale.md has both tables)
   - name: dynamic_half
     label: "1/2 of the queries on moving tracks (not 3/4)"
     overrides: ["data.train.datasets.synthetic.dynamic_query_fraction=0.5"]
