@@ -54,14 +54,21 @@ class CrossAttentionBlock(nn.Module):
         return self.attend(x, *self.keys_values(m))
 
 
-def group_by_key(key: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
-    """Flat group keys (Q,) -> (unique keys (G,), group index (Q,), rank in group (Q,), max group size)."""
+def group_by_key(key: Tensor) -> tuple[Tensor, Tensor, Tensor, int, bool]:
+    """Flat group keys (Q,) -> (unique keys (G,), group index (Q,), rank in group (Q,), max group size, in order).
+
+    "In order": the keys come sorted in groups of equal size, so the flat order already is the
+    padded (G, max size) layout (query i sits at group i // size, rank i % size).
+    """
     groups, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    qmax = int(counts.max())
+    if groups.numel() * qmax == key.numel() and bool((inverse[1:] >= inverse[:-1]).all()):
+        return groups, inverse, torch.arange(key.numel(), device=key.device) % qmax, qmax, True
     order = torch.argsort(inverse, stable=True)
     starts = torch.cumsum(counts, 0) - counts
     rank = torch.empty_like(inverse)
     rank[order] = torch.arange(key.numel(), device=key.device) - starts[inverse[order]]
-    return groups, inverse, rank, int(counts.max())
+    return groups, inverse, rank, qmax, False
 
 
 @DECODERS.register("cross_attention", test_config={"dim": 16, "num_blocks": 1, "num_heads": 2})
@@ -109,12 +116,10 @@ class CrossAttentionDecoder(nn.Module):
         B, Q, D = q_s.shape
         T, N = targets.shape[1], targets.shape[2]
         key = (torch.arange(B, device=t.device)[:, None] * T + t).reshape(-1)
-        groups, inverse, rank, qmax = group_by_key(key)
+        groups, inverse, rank, qmax, in_order = group_by_key(key)
         G = groups.numel()
-        # Queries that already come as whole groups in order (each batch item's chunk targets one
-        # view, as predict's and eval's chunks do) are their own padded layout: no scatter in, no
-        # gather out. Equal group sizes (G * qmax == B * Q) and sorted keys imply exactly that.
-        in_order = G * qmax == B * Q and bool((inverse[1:] >= inverse[:-1]).all())
+        # queries that already come as whole groups in order (each batch item's chunk targets one
+        # view, as predict's and eval's chunks do) are their own padded layout: no scatter, no gather
         if in_order:
             x = q_s.reshape(G, qmax, D)
         else:
