@@ -4,7 +4,7 @@
 # view or a window around uv), with the paper's kernel, an L1-like kernel, or a cross-entropy on
 # the match logits (match_nll). Rows name every corr-related key, so they hold whatever the
 # quickstart recipe ships.
-# docs/small_scale.md has the measured table.
+# docs/small_scale_history.md has the measured table.
 #
 #     uq4r sweep uq4r/configs/ablations/correspondence.yaml --max-parallel 2
 #

@@ -2,7 +2,7 @@
 # backbone was 10-50x smaller than the point and flow terms' (diag/grad_norm/<term> in the training
 # logs), so AdamW's steps on the shared parameters followed the other tasks. Rows scale both dense
 # depth terms (the clip's and the extra single-view images'); the recipe uses 30.
-# docs/small_scale.md has the measured table.
+# docs/small_scale_history.md has the measured table.
 #
 #     uq4r sweep uq4r/configs/ablations/dense_depth_weight.yaml --max-parallel 2
 #

@@ -2,8 +2,8 @@
 # scenes (data.train.depth_images), encoded as one-view clips through the backbone and the dense
 # depth head only and trained by the dense scale-invariant log loss (queries: images). One clip of
 # 4 correlated views per step gave the backbone's depth r 0.58 at 600 steps where 4 single images
-# of 4 scenes gave 0.69 (docs/small_scale.md, iso1 / iso2).
-# docs/small_scale.md has the measured table.
+# of 4 scenes gave 0.69 (docs/small_scale_history.md, iso1 / iso2).
+# docs/small_scale_history.md has the measured table.
 #
 #     uq4r sweep uq4r/configs/ablations/depth_images.yaml --max-parallel 2
 #

@@ -1,6 +1,6 @@
 # Peak learning rate and the matching term's weight of the small-scale recipe at a fixed step
 # budget. The recipe (configs/quickstart.yaml) takes LR 1e-3 and match_nll weight 3; every row
-# names both, so the table does not depend on what the base holds. docs/small_scale.md has the
+# names both, so the table does not depend on what the base holds. docs/small_scale_history.md has the
 # measured table (the "previous recipe" row is dense_depth_weight.yaml's w30 row, same seeds).
 #
 #     uq4r sweep uq4r/configs/ablations/learning_rate.yaml --max-parallel 2

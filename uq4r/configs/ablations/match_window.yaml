@@ -1,7 +1,7 @@
 # How far the matcher searches in view t, on the small-scale recipe at a fixed step budget.
 # The recipe (configs/quickstart.yaml) searches +-4 cells of the stride-4 level (+-16 px at
 # 112 px) around the source uv; on the fast regime's held-out clips 18 % of the visible tracks
-# at t = 3 move farther than that (docs/small_scale.md, "What limits the flow EPE"). Every row
+# at t = 3 move farther than that (docs/small_scale_history.md, "What limits the flow EPE"). Every row
 # names the window, so the table does not depend on what the base holds.
 #
 #     uq4r sweep uq4r/configs/ablations/match_window.yaml --max-parallel 2

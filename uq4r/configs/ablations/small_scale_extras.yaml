@@ -3,7 +3,7 @@
 # paper's Fourier uv on q_s, the matcher on its own conv features, the dense depth terms at
 # weight 100, and three flow / optimizer changes tried on today's recipe (a weaker static-magnitude
 # penalty, a log-magnitude term, AdamW beta2 0.95) and the flow head's depth-change cue with and
-# without its gradient. docs/small_scale.md has the measured rows.
+# without its gradient. docs/small_scale_history.md has the measured rows.
 #
 #     uq4r sweep uq4r/configs/ablations/small_scale_extras.yaml --max-parallel 2
 #
