@@ -257,3 +257,38 @@ def test_dense_only_encoding_skips_cameras_and_matching():
         full, dense = model.encode(images), model.encode(images, dense_only=True)
     assert full.cameras and full.match and not dense.cameras and not dense.match
     torch.testing.assert_close(dense.dense["depth"], full.dense["depth"])
+
+
+def test_head_input_is_an_enum_built_from_its_yaml_value_and_rejects_others_in_one_line():
+    from uq4r.contracts import HeadInput
+
+    m = uq4r.create_model("uq4r_tiny", **{"decoder.num_blocks": 1})
+    assert m.head_inputs["depth"] is HeadInput.QS and m.head_inputs["point"] is HeadInput.QC  # YAML `input: qs`
+    assert HeadInput("qs_dense") is HeadInput.QS_DENSE and HeadInput.QS_DENSE == "qs_dense"  # a str: configs keep it
+    assert f"{HeadInput.QC_MATCH}" == "qc_match" and str(HeadInput.QS) == "qs"
+    assert [h.value for h in HeadInput if not h.needs_qc] == ["qs", "qs_dense"]
+    with pytest.raises(ValueError) as err:
+        uq4r.create_model("uq4r_tiny", **{"heads.depth.input": "qs_dens"})
+    msg = str(err.value)
+    assert "\n" not in msg and "model.heads.depth" in msg and "'qs_dens'" in msg
+    assert all(h.value in msg for h in HeadInput)  # lists every valid value
+
+
+def test_heads_are_routed_by_their_input_kind(clip):
+    from uq4r.contracts import HeadInput
+    from uq4r.model import _HEAD_READERS
+
+    assert set(_HEAD_READERS) == set(HeadInput)  # every kind has a reader
+    torch.manual_seed(0)
+    m = uq4r.create_model("uq4r_tiny", **{"decoder.num_blocks": 1}).eval()
+    seen = {}
+    for name in ("depth", "point"):
+        m.heads[name].register_forward_hook(lambda mod, args, out, name=name: seen.update({name: args}))
+    with torch.no_grad():
+        enc = m.encode(clip[:1, :2])
+        uv = torch.rand(1, 5, 2) * 2 - 1
+        s, t = torch.zeros(1, 5, dtype=torch.long), torch.ones(1, 5, dtype=torch.long)
+        q_s = m._source_query(enc, uv, s)
+        m.query(enc, uv, s, t)
+    torch.testing.assert_close(seen["depth"][0], q_s)  # qs: q_s itself
+    assert len(seen["point"]) == 1 and not torch.allclose(seen["point"][0], q_s)  # qc: the decoder's output

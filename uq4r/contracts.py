@@ -11,6 +11,7 @@ any leading dimensions (flow parameterizations act on ``(..., C)``).
 - A loss term (``uq4r.losses.base.LossTerm``) lists :class:`Requirement` s: the model outputs it
   reads, each with the head config that provides it.
 - A query decoder declares ``supports_tiling = True`` when its forward takes ``tile_size``.
+- :class:`HeadInput`: what a query head reads (its config's ``input``), the one list of them.
 
 Naming rule for raw outputs: the pre-activation value of an output ``<key>`` is ``<key>_raw``
 (``point_conf_raw``, ``depth_conf_raw``, ``flow_raw``). :data:`RAW_KEY_ALIASES` maps former
@@ -26,6 +27,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import Enum
 from typing import Any, ClassVar
 
 from torch import nn
@@ -36,6 +38,7 @@ __all__ = [
     "FlowParam",
     "QueryHead",
     "DenseHead",
+    "HeadInput",
     "Requirement",
     "FLOW_KEYS",
     "QUERY_FIELDS",
@@ -55,8 +58,6 @@ QUERY_FIELDS = ("point", "flow", "corr", "point_conf", "corr_conf", "depth", "de
 # only code and saved prediction dicts can still name them)
 RAW_KEY_ALIASES: dict[str, str] = {"depth_conf_logit": "depth_conf_raw"}
 
-# head inputs that need no cross-attention: the only heads an extra (uniform) query set decodes
-SOURCE_INPUTS = ("qs", "qs_dense")
 
 # what every flow parameterization returns: the flow and the direction / magnitude the losses read
 FLOW_KEYS: dict[str, Shape] = {"flow": ("...", 3), "flow_dir": ("...", 3), "flow_mag": ("...",)}
@@ -64,6 +65,48 @@ FLOW_KEYS: dict[str, Shape] = {"flow": ("...", 3), "flow_dir": ("...", 3), "flow
 
 class ContractError(ValueError):
     """A component or a composition does not meet its declared contract (missing key, wrong shape)."""
+
+
+class HeadInput(str, Enum):
+    """What a query head reads: its config's ``input`` (a str enum, so YAML and stored configs name the value).
+
+    ``qc*`` inputs need the cross-attention decoder's q_c (B, Q, D); ``qs*`` ones only q_s, so
+    an extra query set (``uniform``) decodes them without cross-attention.
+    """
+
+    QC = "qc"  # q_c
+    QC_MATCH = "qc_match"  # q_c and the matcher's output {"uv", "logits", ...} in view t
+    QC_UV = "qc_uv"  # q_c and the query's source uv (B, Q, 2)
+    QC_DEPTH_CUE = "qc_depth_cue"  # q_c and (B, Q, 3) dense log depth at (uv, s), at the match in t, their change
+    QS = "qs"  # q_s
+    QS_DENSE = "qs_dense"  # q_s and the dense maps' logs sampled at (uv, s): {key: (B, Q)}
+
+    def __str__(self) -> str:
+        return str(self.value)  # messages and YAML dumps name the value ("qs_dense"), not HeadInput.QS_DENSE
+
+    def __format__(self, spec: str) -> str:
+        return format(str(self.value), spec)
+
+    @classmethod
+    def parse(cls, value: Any, where: str) -> HeadInput:
+        """``value`` ("qs_dense", a HeadInput) -> the member; ValueError naming ``where`` and the valid values."""
+        try:
+            return cls(value)
+        except ValueError:
+            raise ValueError(f"{where}: input must be one of {[m.value for m in cls]}, got {value!r}") from None
+
+    @property
+    def needs_qc(self) -> bool:
+        """Whether the head reads the decoder's q_c (so the cross-attention must run)."""
+        return self in _QC_INPUTS
+
+    @property
+    def needs_matcher(self) -> bool:
+        """Whether the head reads the matcher's output (``model.matcher`` must be set)."""
+        return self in (HeadInput.QC_MATCH, HeadInput.QC_DEPTH_CUE)
+
+
+_QC_INPUTS = frozenset({HeadInput.QC, HeadInput.QC_MATCH, HeadInput.QC_UV, HeadInput.QC_DEPTH_CUE})
 
 
 def canonical_raw_key(key: str, warn: bool = True) -> str:
@@ -175,7 +218,7 @@ def _provided(model: Any, query_set: str) -> tuple[dict[str, tuple[str, Shape | 
     out: dict[str, tuple[str, Shape | None]] = {}
     undeclared: list[str] = []
     for name, head in model.heads.items():
-        if query_set != "sampled" and model.head_inputs[name] not in SOURCE_INPUTS:
+        if query_set != "sampled" and HeadInput(model.head_inputs[name]).needs_qc:
             continue  # extra query sets (uniform) decode only the heads that read q_s
         if not hasattr(head, "provides"):
             undeclared.append(name)
@@ -229,7 +272,8 @@ def check_composition(model: Any, loss: Any) -> None:
                     continue
                 have = sorted(table)
                 extra = (
-                    " (the uniform query set decodes only the heads with input qs / qs_dense)"
+                    " (the uniform query set decodes only the heads whose input reads q_s: "
+                    f"{[h.value for h in HeadInput if not h.needs_qc]})"
                     if term.queries != "sampled"
                     else ""
                 )

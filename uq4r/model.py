@@ -24,17 +24,20 @@ from torch import Tensor, nn
 
 from uq4r import geometry
 from uq4r.backbones.base import BackboneOutput
-from uq4r.contracts import QUERY_FIELDS, RAW_KEY_ALIASES, canonical_raw_key
+from uq4r.contracts import QUERY_FIELDS, RAW_KEY_ALIASES, HeadInput, canonical_raw_key
 from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
+from uq4r.heads.camera import encoding_to_matrices, rebase_to_first_view
+from uq4r.inputs import param_dtype, prepare_images
 from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIONS, PYRAMIDS, REFINERS, _to_plain
+from uq4r.weights import apply_published_weights, pop_weights
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
 
     from uq4r.weights import WeightsReport
 
-__all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS"]
+__all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS", "HeadInput"]
 
 
 class RawOutputs(dict):
@@ -102,8 +105,6 @@ class EncodedClip:
         """
         if not self.cameras:
             raise ValueError("this model has no camera head; no cameras were predicted")
-        from uq4r.heads.camera import encoding_to_matrices
-
         H, W = self.image_size
         return encoding_to_matrices(self.cameras[step], H, W)
 
@@ -173,20 +174,15 @@ def _accepts(fn: Callable, name: str) -> bool:
     return name in sig.parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values())
 
 
-# what a query head reads (its config's ``input``); the first four need the cross-attention decoder's q_c
-QC_INPUTS = ("qc", "qc_match", "qc_uv", "qc_depth_cue")
-HEAD_INPUTS = (*QC_INPUTS, "qs", "qs_dense")
-
-
 class UniQuery4R(nn.Module):
     """Backbone + pyramid + source fusion + cross-attention decoder + query heads + camera head.
 
     Every part is a registered component addressed by a config node ``{name: ..., **kwargs}``;
     the model fills in the widths that follow from its neighbours (``in_dims``, ``dim``).
-    Heads read ``q_c`` unless their node says ``input: qs`` (the depth head does).
-    ``position`` is the uv embedding component (default ``{name: fourier, num_freqs:
-    position_freqs}``, the only one before it was configurable); ``position_freqs`` is kept
-    for configs and checkpoints that predate ``position``.
+    Heads read ``q_c`` unless their node names another ``input`` (:class:`uq4r.contracts.HeadInput`;
+    the depth head reads ``qs``). ``position`` is the uv embedding component (default
+    ``{name: fourier, num_freqs: position_freqs}``); ``position_freqs`` stays accepted because
+    configs and checkpoints written without ``position`` store it.
     """
 
     config: DictConfig  # set by create_model (the full config)
@@ -213,15 +209,25 @@ class UniQuery4R(nn.Module):
         matcher: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        from uq4r.weights import apply_published_weights, pop_weights  # `weights: PATH` keys of the two nodes
-
-        backbone, camera_head, published = pop_weights(backbone, camera_head)
+        backbone, camera_head, published = pop_weights(backbone, camera_head)  # `weights: PATH` of the two nodes
         self.dim = dim
         self.chunk_size = int(chunk_size)
         if tile_size is not None and int(tile_size) < 1:
             raise ValueError(f"tile_size must be >= 1 or null, got {tile_size}")
         self.tile_size = None if tile_size is None else int(tile_size)
-        self.target_level = int(target_level)
+        self._build_encoder(backbone, pyramid, fusion, int(target_level))
+        self._build_decoder(decoder, query_position, target_position, position, position_freqs)
+        self._build_heads(heads, dense_heads)
+        self._build_refiner(refiner)
+        self._build_matcher(matcher)
+        self._build_camera_head(camera_head)
+        self.published_weights = apply_published_weights(self, published)
+
+    # -- construction steps ---------------------------------------------------------------
+    def _build_encoder(
+        self, backbone: Mapping[str, Any], pyramid: Mapping[str, Any], fusion: Mapping[str, Any], target_level: int
+    ) -> None:
+        """Backbone, pyramid and source fusion, with the widths that follow from the backbone's levels."""
         self.backbone = BACKBONES.build(backbone)
         layer_dims = tuple(self.backbone.layer_dims)
         levels = getattr(self.backbone, "num_levels", None)  # declared by backbones that return a variable number
@@ -229,31 +235,44 @@ class UniQuery4R(nn.Module):
             raise ValueError(
                 f"backbone declares {levels} feature levels but {len(layer_dims)} layer widths {layer_dims}"
             )
-        self.pyramid = PYRAMIDS.build(_with_defaults(PYRAMIDS, pyramid, in_dims=layer_dims, dim=dim))
-        self.fusion = FUSIONS.build(_with_defaults(FUSIONS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=dim))
-        if not -len(self.pyramid.out_dims) <= self.target_level < len(self.pyramid.out_dims):
+        self.pyramid = PYRAMIDS.build(_with_defaults(PYRAMIDS, pyramid, in_dims=layer_dims, dim=self.dim))
+        self.fusion = FUSIONS.build(_with_defaults(FUSIONS, fusion, in_dims=tuple(self.pyramid.out_dims), dim=self.dim))
+        if not -len(self.pyramid.out_dims) <= target_level < len(self.pyramid.out_dims):
             raise ValueError(
                 f"target_level {target_level} does not name one of the {len(self.pyramid.out_dims)} pyramid levels"
             )
-        self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=dim))
+        self.target_level = target_level
+
+    def _build_decoder(
+        self,
+        decoder: Mapping[str, Any],
+        query_position: bool,
+        target_position: bool,
+        position: Mapping[str, Any] | str | None,
+        position_freqs: int,
+    ) -> None:
+        """The cross-attention decoder and the uv position embedding (built when queries or targets use it)."""
+        self.decoder = DECODERS.build(_with_defaults(DECODERS, decoder, dim=self.dim))
         self._decoder_tiles = bool(getattr(self.decoder, "supports_tiling", False))
         self.position: nn.Module | None = None
         if query_position or target_position:
             pos = position if position is not None else {"name": "fourier", "num_freqs": position_freqs}
-            self.position = POSITIONS.build(_with_defaults(POSITIONS, pos, dim=dim))
+            self.position = POSITIONS.build(_with_defaults(POSITIONS, pos, dim=self.dim))
         self.query_position = query_position
         self.target_position = target_position
+
+    def _build_heads(
+        self, heads: Mapping[str, Mapping[str, Any]], dense_heads: Mapping[str, Mapping[str, Any] | None] | None
+    ) -> None:
+        """Query heads with what each reads (``head_inputs``), and the dense heads computed in ``encode``."""
         self.heads = nn.ModuleDict()
-        self.head_inputs: dict[str, str] = {}
+        self.head_inputs: dict[str, HeadInput] = {}
         for hname, hcfg in _to_plain(dict(heads)).items():
             if hcfg is None:  # a head switched off by an override (heads.corr=null)
                 continue
             hcfg = dict(hcfg)
-            src = hcfg.pop("input", "qc")
-            if src not in HEAD_INPUTS:
-                raise ValueError(f"head '{hname}': input must be one of {list(HEAD_INPUTS)}, got '{src}'")
-            self.head_inputs[hname] = src
-            extra = {"dim": dim}
+            self.head_inputs[hname] = HeadInput.parse(hcfg.pop("input", HeadInput.QC), f"model.heads.{hname}")
+            extra: dict[str, Any] = {"dim": self.dim}
             ctor = HEADS.get(hcfg.get("name", ""))
             if _accepts(ctor, "key") and "key" not in hcfg:
                 extra["key"] = hname
@@ -261,46 +280,73 @@ class UniQuery4R(nn.Module):
         self.dense_heads = nn.ModuleDict()
         for dname, dcfg in (_to_plain(dict(dense_heads or {}))).items():
             if dcfg is not None:
-                self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=dim))
+                self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=self.dim))
+
+    def _build_refiner(self, refiner: Mapping[str, Any] | None) -> None:
+        """The optional refiner; it reads the correspondence of a configured head that reads q_c alone."""
         self.refiner: nn.Module | None = None
-        if refiner:
-            built = REFINERS.build(_with_defaults(REFINERS, refiner, dim=dim, level_dims=tuple(self.pyramid.out_dims)))
-            corr_head = getattr(built, "corr_head", None)
-            if not isinstance(corr_head, str) or corr_head not in self.heads:
-                raise ValueError(
-                    f"model.refiner reads the correspondence of head '{corr_head}', "
-                    f"which this model does not have (heads: {list(self.heads)})"
-                )
-            if self.head_inputs[corr_head] != "qc":
-                raise ValueError(
-                    f"model.refiner reads head '{corr_head}' from q_c alone, but its input is "
-                    f"'{self.head_inputs[corr_head]}'"
-                )
-            self.refiner = built
-        self.matcher = None
+        if not refiner:
+            return
+        built = REFINERS.build(_with_defaults(REFINERS, refiner, dim=self.dim, level_dims=tuple(self.pyramid.out_dims)))
+        corr_head = getattr(built, "corr_head", None)
+        if not isinstance(corr_head, str) or corr_head not in self.heads:
+            raise ValueError(
+                f"model.refiner reads the correspondence of head '{corr_head}', "
+                f"which this model does not have (heads: {list(self.heads)})"
+            )
+        if self.head_inputs[corr_head] is not HeadInput.QC:
+            raise ValueError(
+                f"model.refiner reads head '{corr_head}' from q_c alone, but its input is "
+                f"'{self.head_inputs[corr_head]}'"
+            )
+        self.refiner = built
+
+    def _build_matcher(self, matcher: Mapping[str, Any] | None) -> None:
+        """The optional matcher, checked against the heads that read its output (and the dense depth cue)."""
+        self.matcher: Any = None  # a MATCHERS component (duck-typed: level, log_scale, embed_targets)
         if matcher:
             self.matcher = MATCHERS.build(
-                _with_defaults(MATCHERS, matcher, dim=dim, level_dims=tuple(self.pyramid.out_dims))
+                _with_defaults(MATCHERS, matcher, dim=self.dim, level_dims=tuple(self.pyramid.out_dims))
             )
-        wants_match = [h for h, src in self.head_inputs.items() if src in ("qc_match", "qc_depth_cue")]
+        wants_match = [h for h, src in self.head_inputs.items() if src.needs_matcher]
         if wants_match and self.matcher is None:
             raise ValueError(
-                f"head(s) {wants_match} read the match (qc_match / qc_depth_cue) but the model has no matcher: "
-                f"set model.matcher "
-                f"(e.g. {{name: global_match}}) or give the head another input"
+                f"head(s) {wants_match} read the match ({HeadInput.QC_MATCH} / {HeadInput.QC_DEPTH_CUE}) but the "
+                f"model has no matcher: set model.matcher (e.g. {{name: global_match}}) or give the head another input"
             )
-        wants_cue = [h for h, src in self.head_inputs.items() if src == "qc_depth_cue"]
+        wants_cue = [h for h, src in self.head_inputs.items() if src is HeadInput.QC_DEPTH_CUE]
         if wants_cue and "depth" not in self.dense_heads:
             raise ValueError(
-                f"head(s) {wants_cue} read 'qc_depth_cue' (the dense depth map at the match) but the model has no "
-                f"dense head 'depth': set model.dense_heads.depth={{name: dense_depth}}"
+                f"head(s) {wants_cue} read '{HeadInput.QC_DEPTH_CUE}' (the dense depth map at the match) but the "
+                f"model has no dense head 'depth': set model.dense_heads.depth={{name: dense_depth}}"
             )
+
+    def _build_camera_head(self, camera_head: Mapping[str, Any] | None) -> None:
+        """The optional camera head on the backbone's camera tokens."""
         self.camera_head = (
             HEADS.build(_with_defaults(HEADS, camera_head, dim_in=self.backbone.camera_dim)) if camera_head else None
         )
         if getattr(self.camera_head, "match_motion", None) is not None and self.matcher is None:
             raise ValueError("model.camera_head.match_motion reads the matcher's keys, but model.matcher is null")
-        self.published_weights = apply_published_weights(self, published)
+
+    def precision_groups(self) -> dict[str, list[nn.Module]]:
+        """How the parts run in a bf16 region (``uq4r.precision.inference_precision``): group -> modules.
+
+        "backbone": run under autocast, or kept fp32 when too narrow to gain (the backbone's
+        ``embed_dim``, see ``uq4r.precision``); "fp32": autocast off, float32 in and out (camera head,
+        dense heads, position embedding); "query_heads": float32 out, their MLP trunks' hidden
+        layers in bf16; "bf16_out": bf16 weights, bf16 results (pyramid, fusion); "fp32_out": bf16
+        weights, float32 results (decoder, refiner). Parts in no group (the matcher) run under autocast.
+        """
+        fp32: list[nn.Module] = [*self.dense_heads.values()]
+        fp32 += [m for m in (self.camera_head, self.position) if m is not None]
+        return {
+            "backbone": [self.backbone],
+            "fp32": fp32,
+            "query_heads": list(self.heads.values()),
+            "bf16_out": [self.pyramid, self.fusion],
+            "fp32_out": [m for m in (self.decoder, self.refiner) if m is not None],
+        }
 
     # -- encoding -----------------------------------------------------------------------
     def _camera_match_inputs(self, pyramid: list[Tensor], match: dict[str, Tensor]) -> dict[str, Any]:
@@ -317,8 +363,6 @@ class UniQuery4R(nn.Module):
         ``dense_only`` skips the camera head and the matcher's target embedding (no cameras, no
         ``match``): the training step's extra single-view depth images need only the dense heads.
         """
-        from uq4r.inputs import param_dtype, prepare_images
-
         images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/inputs.py
         feats: BackboneOutput = self.backbone(images)
         pyramid = self.pyramid(feats.layers)
@@ -336,8 +380,6 @@ class UniQuery4R(nn.Module):
             else []
         )
         if cameras:  # view 0's camera is the world: the identity by construction (heads/camera.py says why)
-            from uq4r.heads.camera import rebase_to_first_view
-
             cameras = [rebase_to_first_view(c) for c in cameras]
         dense: dict[str, Tensor] = {}
         for dname, head in self.dense_heads.items():
@@ -385,7 +427,7 @@ class UniQuery4R(nn.Module):
         if chunk < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk}")
         # peak = the earlier chunks' outputs + one chunk's working set (or the outputs twice
-        # while concatenating); measured lower than writing into full-size buffers up front
+        # while concatenating), lower than writing into full-size buffers up front
         outs = [
             self._query_chunk(enc, uv[:, i : i + chunk], s[:, i : i + chunk], t[:, i : i + chunk], heads)
             for i in range(0, Q, chunk)
@@ -434,7 +476,7 @@ class UniQuery4R(nn.Module):
         # take the chunk whole: small tiles would only add kernel launches. Results never change.
         tile = self.tile_size if uv.device.type == "cpu" else None
         q_s = self._tiled(tile, lambda u, v: self._source_query(enc, u, v), uv, s)
-        needs_qc = any(self.head_inputs[h] in QC_INPUTS for h in heads)
+        needs_qc = any(self.head_inputs[h].needs_qc for h in heads)
         q_c = None
         if needs_qc:
             extra = {"tile_size": tile} if self._decoder_tiles else {}
@@ -458,7 +500,9 @@ class UniQuery4R(nn.Module):
     def _sample_dense(enc: EncodedClip, uv: Tensor, s: Tensor) -> dict[str, Tensor]:
         """enc.dense maps (B, T, h, w) -> their logs bilinearly sampled at (uv, s): {key: (B, Q)}."""
         if not enc.dense:
-            raise ValueError("a head reads 'qs_dense' but the model has no dense heads (model.dense_heads)")
+            raise ValueError(
+                f"a head reads '{HeadInput.QS_DENSE}' but the model has no dense heads (model.dense_heads)"
+            )
         return {k: sample_views(torch.log(v.clamp_min(1e-6))[:, None], uv, s)[..., 0] for k, v in enc.dense.items()}
 
     def _source_query(self, enc: EncodedClip, uv: Tensor, s: Tensor) -> Tensor:
@@ -472,26 +516,14 @@ class UniQuery4R(nn.Module):
     def _run_heads(
         self, q_s: Tensor, q_c: Tensor | None, heads: list[str], enc: EncodedClip, uv: Tensor, s: Tensor, t: Tensor
     ) -> QueryOutput:
-        results: dict[str, Tensor] = {}
+        """Each named head on what its ``input`` reads (``_HEAD_READERS``) -> QueryOutput of their outputs."""
         match = None
         if q_c is not None and self.matcher is not None:
             q_c, match = self.matcher(q_c, enc.pyramid, uv, s, t, enc.match or None)
+        ctx = _HeadContext(self, enc, q_s, q_c, match, uv, s, t)
+        results: dict[str, Tensor] = {}
         for name in heads:
-            src = self.head_inputs[name]
-            if src == "qs_dense":  # q_s plus the dense maps (log values) sampled at (uv, view s)
-                out = self.heads[name](q_s, self._sample_dense(enc, uv, s))
-            elif src == "qc_match":  # q_c plus the matcher's soft-argmax position in view t
-                out = self.heads[name](q_c, match)
-            elif src == "qc_depth_cue":  # q_c + dense log depth at (uv, s), at the match in view t, their change
-                assert match is not None  # __init__ checked that the model has a matcher
-                # one log of the dense maps and one sampling pass for both ends of the match
-                both = self._sample_dense(enc, torch.cat([uv, match["uv"].to(uv.dtype)], 1), torch.cat([s, t], 1))
-                d_s, d_t = both["depth"].split(uv.shape[1], dim=1)
-                out = self.heads[name](q_c, torch.stack([d_s, d_t, d_t - d_s], dim=-1))
-            elif src == "qc_uv":  # q_c plus the query's source position (the head predicts the 2D displacement)
-                out = self.heads[name](q_c, uv)
-            else:
-                out = self.heads[name](q_c if src == "qc" else q_s)
+            out = self.heads[name](*_HEAD_READERS[self.head_inputs[name]](ctx))
             results.update({name: out} if isinstance(out, Tensor) else out)
         return QueryOutput.from_dict(results)
 
@@ -525,8 +557,6 @@ class UniQuery4R(nn.Module):
         if not enc.pyramid or torch.is_autocast_enabled(enc.pyramid[0].device.type):
             return
         have = enc.pyramid[0].dtype
-        from uq4r.inputs import param_dtype
-
         want = param_dtype(self.fusion)
         if have != want:
             raise ValueError(
@@ -576,6 +606,40 @@ class UniQuery4R(nn.Module):
     def num_parameters(self, trainable_only: bool = False) -> int:
         """Number of (trainable) parameters."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+@dataclass(frozen=True)
+class _HeadContext:
+    """What one tile's heads may read: q_s, q_c (None when no head needs it), the match, the queries."""
+
+    model: UniQuery4R
+    enc: EncodedClip
+    q_s: Tensor
+    q_c: Tensor | None
+    match: dict[str, Tensor] | None
+    uv: Tensor
+    s: Tensor
+    t: Tensor
+
+
+def _depth_cue(c: _HeadContext) -> Tensor:
+    """(B, Q, 3): dense log depth at (uv, view s), at the match in view t, and their change."""
+    assert c.match is not None  # _build_matcher checked that the model has a matcher
+    # one log of the dense maps and one sampling pass for both ends of the match
+    both = c.model._sample_dense(c.enc, torch.cat([c.uv, c.match["uv"].to(c.uv.dtype)], 1), torch.cat([c.s, c.t], 1))
+    d_s, d_t = both["depth"].split(c.uv.shape[1], dim=1)
+    return torch.stack([d_s, d_t, d_t - d_s], dim=-1)
+
+
+# the positional arguments a head gets for each input kind (HeadInput documents them)
+_HEAD_READERS: dict[HeadInput, Callable[[_HeadContext], tuple[Any, ...]]] = {
+    HeadInput.QC: lambda c: (c.q_c,),
+    HeadInput.QC_MATCH: lambda c: (c.q_c, c.match),
+    HeadInput.QC_UV: lambda c: (c.q_c, c.uv),
+    HeadInput.QC_DEPTH_CUE: lambda c: (c.q_c, _depth_cue(c)),
+    HeadInput.QS: lambda c: (c.q_s,),
+    HeadInput.QS_DENSE: lambda c: (c.q_s, c.model._sample_dense(c.enc, c.uv, c.s)),
+}
 
 
 def _with_defaults(registry, cfg: Mapping[str, Any] | str, **defaults: Any) -> dict[str, Any]:

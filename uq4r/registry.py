@@ -17,6 +17,7 @@ explicit match in the target view).
 from __future__ import annotations
 
 import builtins
+import dataclasses
 import difflib
 import fnmatch
 import importlib
@@ -226,7 +227,7 @@ def _same_definition(a: Any, b: Any) -> bool:
 def _to_plain(cfg: Any) -> Any:
     """OmegaConf containers -> plain dict/list, anything else unchanged."""
     try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
+        from omegaconf import DictConfig, ListConfig, OmegaConf  # here: `uq4r --help` loads the registry, not yaml
 
         if isinstance(cfg, (DictConfig, ListConfig)):
             return OmegaConf.to_container(cfg, resolve=True)
@@ -408,7 +409,7 @@ def load_entry_point_plugins(group: str = "uq4r.plugins") -> builtins.list[str]:
     if _ENTRY_POINTS_LOADED:
         return []
     _ENTRY_POINTS_LOADED = True
-    from importlib.metadata import entry_points
+    from importlib.metadata import entry_points  # here: `uq4r --help` loads the registry, not importlib.metadata
 
     loaded = []
     for ep in entry_points(group=group):
@@ -433,8 +434,6 @@ def load_entry_point_plugins(group: str = "uq4r.plugins") -> builtins.list[str]:
 
 def _shapes(x: Any) -> Any:
     """Tensors -> their shapes (tuples), through dicts, lists, tuples and dataclasses; other values as repr."""
-    import dataclasses
-
     if hasattr(x, "shape") and hasattr(x, "dtype"):
         return tuple(int(d) for d in x.shape)
     if isinstance(x, Mapping):
@@ -519,7 +518,7 @@ def _fill_io(card: dict[str, Any], key: str, obj: Any) -> None:
         ins["raw"] = f"(..., {obj.num_channels})"
     if key == "heads" and type(obj).__name__ != "CameraHead" and "dim" in card["arguments"]:
         ins["features"] = (
-            "(B, Q, dim): its node's `input:` (qc by default; qs, qs_dense, qc_match, qc_uv, qc_depth_cue); the model fills in dim"
+            "(B, Q, dim): what its node's `input:` names (uq4r.contracts.HeadInput; qc by default); the model fills in dim"
         )
     if hasattr(obj, "provides"):
         try:
@@ -528,7 +527,7 @@ def _fill_io(card: dict[str, Any], key: str, obj: Any) -> None:
             pass
     if hasattr(obj, "example_inputs"):
         try:
-            import torch
+            import torch  # here, not at the top: the registry stays stdlib-only so `uq4r --help` skips torch
 
             example = obj.example_inputs()
             ins["example call"] = _shapes(list(example))
