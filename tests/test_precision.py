@@ -6,6 +6,7 @@ import argparse
 
 import pytest
 import torch
+from torch import nn
 
 from uq4r import precision as P
 from uq4r.config import load_config
@@ -117,6 +118,54 @@ def test_head_trunks_share_one_bf16_copy_of_their_input():
         assert got.dtype == torch.float32
         torch.testing.assert_close(got, want, rtol=0, atol=0)
     assert "forward" not in a.__dict__ and a[0].weight.dtype == torch.float32  # restored on exit
+
+
+class _Toy(nn.Module):
+    """A model that declares its precision groups; ``camera_head`` is named like a sensitive part but undeclared."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cast, self.kept, self.camera_head = nn.Linear(8, 8), nn.Linear(8, 8), nn.Linear(8, 8)
+        self.trunk = nn.Sequential(nn.Linear(8, 8), nn.ReLU(), nn.Linear(8, 3))
+        self.head = nn.Sequential(self.trunk)  # a query head holding an MLP trunk
+
+    def precision_groups(self) -> dict[str, list[nn.Module]]:
+        return {"bf16_out": [self.cast], "fp32": [self.kept], "query_heads": [self.head]}
+
+
+def test_a_declared_group_is_cast_and_undeclared_parts_are_not_guessed_by_name():
+    toy = _Toy().eval()
+    x = torch.randn(4, 8)
+    with torch.inference_mode():
+        ref_kept = toy.kept(x)
+        with P.inference_precision(torch.bfloat16, "cpu", toy):
+            assert toy.cast.weight.dtype == torch.bfloat16  # declared bf16_out: weights cast once
+            assert toy.cast(x).dtype == torch.bfloat16
+            assert toy.kept.weight.dtype == torch.float32 and torch.equal(toy.kept(x), ref_kept)  # declared fp32
+            assert toy.head(x).dtype == torch.float32 and toy.trunk[0].weight.dtype == torch.bfloat16  # its trunk
+            assert toy.camera_head.weight.dtype == torch.float32  # undeclared: plain autocast, whatever its name
+            assert toy.camera_head(x).dtype == torch.bfloat16
+    assert toy.cast.weight.dtype == torch.float32 and "forward" not in toy.kept.__dict__
+    assert P.head_trunks(toy) == [toy.trunk]
+
+
+def test_a_model_without_declared_groups_or_with_unknown_ones_is_refused():
+    with pytest.raises(TypeError, match="Linear declares no precision_groups"):
+        with P.inference_precision(torch.bfloat16, "cpu", nn.Linear(2, 2)):
+            pass
+    toy = _Toy()
+    toy.precision_groups = lambda: {"heads": [toy.cast]}  # type: ignore[method-assign]
+    with pytest.raises(ValueError, match=r"unknown group\(s\) \['heads'\]"):
+        P.sensitive_modules(toy)
+
+
+def test_the_model_declares_every_part_in_one_group():
+    model = create_model("uq4r_tiny")
+    groups = model.precision_groups()
+    declared = [m for ms in groups.values() for m in ms]
+    assert len(declared) == len({id(m) for m in declared})  # no part in two groups
+    assert groups["bf16_out"] == [model.pyramid, model.fusion] and groups["fp32_out"] == [model.decoder]
+    assert model.camera_head in groups["fp32"] and set(groups["query_heads"]) == set(model.heads.values())
 
 
 def _outputs(model, precision: torch.dtype):

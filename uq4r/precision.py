@@ -4,15 +4,15 @@
 reporting AMX or AVX-512 BF16, a CUDA GPU with bf16 support) and fp32 elsewhere: without those
 instructions bf16 on a CPU is emulated and slower than fp32.
 
-``inference_precision(dtype, device, model)`` applies bf16 two ways, per part of the model
-(``sensitive_modules``): the backbone (when wide enough to gain) and the matcher run under
-autocast (matmuls, convolutions and attention in bf16, weights fp32, layer norms fp32); the
-pyramid, fusion, decoder and refiner -- the per-query work -- have their weights cast to bf16
-once per region (``bf16_weights``) and run with autocast off, so no op casts activations and
-the decoder's GEMM epilogues fuse (``uq4r.layers.fused``): at width 256 this took bf16 from
-2.76x to 3.25x fp32 (docs/precision.md). The pyramid is kept in bf16 (sampled in bf16, fused
-in bf16, q_s handed to the decoder in bf16); the decoder hands float32 on. A checkpoint never
-needs converting: the float32 weights are restored on exit.
+``inference_precision(dtype, device, model)`` applies bf16 two ways, per precision group the
+model declares (``model.precision_groups()``, read by ``sensitive_modules``): the backbone (when
+wide enough to gain) and parts in no group (the matcher) run under autocast (matmuls,
+convolutions and attention in bf16, weights fp32, layer norms fp32); the pyramid, fusion,
+decoder and refiner -- the per-query work -- have their weights cast to bf16 once per region
+(``bf16_weights``) and run with autocast off, so no op casts activations and the decoder's GEMM
+epilogues fuse (``uq4r.layers.fused``; the speed-ups are in docs/precision.md). The pyramid is
+kept in bf16 (sampled in bf16, fused in bf16, q_s handed to the decoder in bf16); the decoder
+hands float32 on. A checkpoint never needs converting: the float32 weights are restored on exit.
 
 Kept fp32 inside the region: the camera head (quaternion / field-of-view encodings feed
 geometry), the query heads' output layers (confidences are ``1 + exp(logit)``; points, flow,
@@ -49,6 +49,8 @@ __all__ = [
     "bf16_trunks",
     "head_trunks",
     "sensitive_modules",
+    "declared_groups",
+    "PRECISION_GROUPS",
     "add_precision_argument",
 ]
 
@@ -56,9 +58,11 @@ PRECISIONS = ("auto", "fp32", "bf16")
 _NAMES = {torch.float32: "fp32", torch.bfloat16: "bf16"}
 # /proc/cpuinfo flags of the instructions that make bf16 matmuls faster than fp32 ones
 _FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
-# Backbones narrower than this encode in fp32 inside a bf16 region: narrow GEMMs lose more to
-# the casts than bf16 gains (measured per width in docs/precision.md and benchmarks/results/).
+# Backbones narrower than this (their ``embed_dim``) encode in fp32 inside a bf16 region: narrow
+# GEMMs lose more to the casts than bf16 gains (docs/precision.md has the figures per width).
 BF16_MIN_BACKBONE_WIDTH = 256
+# the groups a model's ``precision_groups()`` may declare (UniQuery4R.precision_groups says which part is where)
+PRECISION_GROUPS = ("backbone", "fp32", "query_heads", "bf16_out", "fp32_out")
 
 
 @functools.lru_cache(maxsize=4)
@@ -119,54 +123,66 @@ def fp32_region(device: str | torch.device) -> contextlib.AbstractContextManager
     return torch.autocast(torch.device(device).type, enabled=False)
 
 
-def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
-    """A UniQuery4R's submodules by how they run under bf16 -> {"fp32": [...], "bf16_out": [...], "fp32_out": [...]}.
+def declared_groups(model: nn.Module) -> dict[str, list[nn.Module]]:
+    """``model.precision_groups()`` checked: every group of PRECISION_GROUPS present (maybe empty), modules only.
 
-    "fp32" (autocast off, float32 inputs): camera head, query heads (whose hidden layers
-    ``head_trunks`` runs in bf16), dense heads, position embedding (its angles are float32
-    whatever the input, see ``FourierPosition``), and a backbone narrower than
-    ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). The rest run with their weights cast to
-    bf16 and every op in bf16: "bf16_out" (the pyramid and the source fusion) hand bf16 on, so
-    the pyramid is sampled in bf16 and q_s reaches the decoder without a cast either way;
-    "fp32_out" (the decoder and the refiner) return float32, which the heads and the matcher
-    take (each stage sees one dtype inside: the decoder's tiles write into a buffer of its
-    input's dtype).
+    TypeError when the model declares none: a bf16 region does not guess which parts are sensitive.
     """
-    full: list[nn.Module] = []
-    backbone = getattr(model, "backbone", None)
-    width = getattr(backbone, "embed_dim", None)
-    if isinstance(backbone, nn.Module) and isinstance(width, int) and width < BF16_MIN_BACKBONE_WIDTH:
-        full.append(backbone)
-    camera = getattr(model, "camera_head", None)
-    if isinstance(camera, nn.Module):
-        full.append(camera)
-    for name in ("heads", "dense_heads"):
-        group = getattr(model, name, None)
-        if isinstance(group, nn.ModuleDict):
-            full.extend(group.values())
-    position = getattr(model, "position", None)
-    if isinstance(position, nn.Module):
-        full.append(position)
+    declare = getattr(model, "precision_groups", None)
+    if not callable(declare):
+        raise TypeError(f"{type(model).__name__} declares no precision_groups(); pass model=None for plain autocast")
+    groups = dict(declare())
+    unknown = sorted(set(groups) - set(PRECISION_GROUPS))
+    if unknown:
+        raise ValueError(
+            f"{type(model).__name__}.precision_groups() names unknown group(s) {unknown}; known: {list(PRECISION_GROUPS)}"
+        )
+    out = {g: list(groups.get(g, ())) for g in PRECISION_GROUPS}
+    for g, modules in out.items():
+        bad = [type(m).__name__ for m in modules if not isinstance(m, nn.Module)]
+        if bad:
+            raise TypeError(f"{type(model).__name__}.precision_groups()['{g}'] holds non-modules {bad}")
+    return out
 
-    def present(*names: str) -> list[nn.Module]:
-        return [getattr(model, n) for n in names if isinstance(getattr(model, n, None), nn.Module)]
 
-    return {"fp32": full, "bf16_out": present("pyramid", "fusion"), "fp32_out": present("decoder", "refiner")}
+def _narrow(backbone: nn.Module) -> bool:
+    """Whether a backbone is too narrow to gain from bf16 (``embed_dim`` < BF16_MIN_BACKBONE_WIDTH)."""
+    width = getattr(backbone, "embed_dim", 0)  # the Backbone contract's declared width (0: undeclared)
+    return isinstance(width, int) and 0 < width < BF16_MIN_BACKBONE_WIDTH
+
+
+def sensitive_modules(model: nn.Module) -> dict[str, list[nn.Module]]:
+    """A model's declared precision groups -> how they run under bf16: {"fp32": [...], "bf16_out": [...], "fp32_out": [...]}.
+
+    "fp32" (autocast off, float32 inputs): the declared "fp32" group (camera head, dense heads,
+    position embedding, whose angles are float32 whatever the input, see ``FourierPosition``),
+    the "query_heads" (whose hidden layers ``head_trunks`` runs in bf16) and a "backbone"
+    narrower than ``BF16_MIN_BACKBONE_WIDTH`` (no faster in bf16). The rest run with their
+    weights cast to bf16 and every op in bf16: "bf16_out" (the pyramid and the source fusion)
+    hand bf16 on, so the pyramid is sampled in bf16 and q_s reaches the decoder without a cast
+    either way; "fp32_out" (the decoder and the refiner) return float32, which the heads and the
+    matcher take (each stage sees one dtype inside: the decoder's tiles write into a buffer of
+    its input's dtype).
+    """
+    groups = declared_groups(model)
+    narrow = [b for b in groups["backbone"] if _narrow(b)]
+    return {
+        "fp32": narrow + groups["fp32"] + groups["query_heads"],
+        "bf16_out": groups["bf16_out"],
+        "fp32_out": groups["fp32_out"],
+    }
 
 
 def head_trunks(model: nn.Module) -> list[nn.Sequential]:
-    """The query heads' MLPs (an ``nn.Sequential`` from a Linear to a Linear, ``heads.mlp.mlp2``) -> list.
+    """The declared query heads' MLPs (an ``nn.Sequential`` from a Linear to a Linear, ``heads.mlp.mlp2``) -> list.
 
     In a bf16 region their hidden layers run in bf16 and their output layer in float32
     (``bf16_trunks``): the raw outputs (logits of confidences, points, flow, depth) stay float32
     computations, from hidden features that carry one bf16 rounding as the decoder's do.
     """
-    group = getattr(model, "heads", None)
-    if not isinstance(group, nn.ModuleDict):
-        return []
     return [
         m
-        for head in group.values()
+        for head in declared_groups(model)["query_heads"]
         for m in head.modules()
         if isinstance(m, nn.Sequential) and len(m) >= 3 and isinstance(m[0], nn.Linear) and isinstance(m[-1], nn.Linear)
     ]
@@ -280,7 +296,8 @@ def inference_precision(
 ) -> Iterator[None]:
     """Run the enclosed model calls in ``dtype`` on ``device``: bf16 by autocast, fp32 as is.
 
-    With ``model`` given, its ``sensitive_modules`` keep float32 inside the region (see there).
+    With ``model`` given, the precision groups it declares (``precision_groups()``) decide what
+    keeps float32 inside the region (``sensitive_modules``); a model that declares none is refused.
     Without it only autocast applies (any model; nothing kept fp32 beyond autocast's own list).
     """
     if dtype == torch.float32:

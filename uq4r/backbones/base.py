@@ -49,11 +49,14 @@ class BackboneOutput:
 
 
 class Backbone(nn.Module):
-    """Base class: subclasses set the three attributes and implement ``forward``."""
+    """Base class: subclasses set ``patch_size``, ``layer_dims``, ``camera_dim`` (and ``embed_dim``) and implement ``forward``."""
 
     patch_size: int = 14
     layer_dims: tuple[int, ...] = ()
     camera_dim: int = 0
+    # trunk width: a bf16 region keeps a backbone narrower than uq4r.precision.BF16_MIN_BACKBONE_WIDTH
+    # in fp32 (no gain there); 0 (undeclared) runs under autocast
+    embed_dim: int = 0
 
     @property
     def num_levels(self) -> int:
