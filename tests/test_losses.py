@@ -18,7 +18,14 @@ from uq4r.geometry import (
     invert_extrinsics,
     quaternion_xyzw_to_matrix,
 )
-from uq4r.losses.base import LossValue, TotalLoss, confidence_weighted, discard_outliers, normalize_dataset_name
+from uq4r.losses.base import (
+    LossValue,
+    QuerySet,
+    TotalLoss,
+    confidence_weighted,
+    discard_outliers,
+    normalize_dataset_name,
+)
 from uq4r.losses.camera import CameraLoss, quaternion_multiply_xyzw
 from uq4r.losses.confidence_l1 import DepthLoss, PointLoss, gather_source_depth
 from uq4r.losses.correspondence import CorrespondenceLoss, robust_kernel
@@ -562,12 +569,28 @@ def test_total_loss_routes_terms_to_their_query_set():
     assert total.query_sets() == {"uniform"}
     with pytest.raises(KeyError, match="uniform"):
         total(out, None, batch)
-    _, logs_a = total(out, None, batch, {"uniform": (out, batch)})
-    _, logs_b = total(out, None, batch, {"uniform": (other, batch)})
+    _, logs_a = total(out, None, batch, [QuerySet("uniform", out, batch)])
+    _, logs_b = total(out, None, batch, [QuerySet("uniform", other, batch)])
     assert logs_a["loss/depth"] == logs_b["loss/depth"]  # the sampled-set term ignores the extra set
     assert logs_a["loss/depth_uniform"] != logs_b["loss/depth_uniform"]
     with pytest.raises(ValueError, match="queries"):
         TotalLoss({"depth": {"name": "depth", "queries": ""}})
+
+
+def test_an_extra_query_set_is_a_frozen_named_set_with_its_own_encoding():
+    batch = fake_batch()
+    out, other = fake_output(batch), fake_output(batch, noise=0.5)
+    clip_enc, own_enc = SimpleNamespace(image_size=(8, 8)), SimpleNamespace(image_size=(4, 4))
+    qs = QuerySet("uniform", out, batch)
+    assert qs.term_args(clip_enc) == (out, clip_enc, batch)  # no encoding of its own: the clip's
+    assert QuerySet("images", None, batch, own_enc).term_args(clip_enc)[1] is own_enc
+    with pytest.raises(AttributeError):
+        qs.out = other  # frozen
+    total = TotalLoss({"depth_uniform": {"name": "depth_silog", "queries": "uniform"}})
+    with pytest.raises(TypeError, match="must be a uq4r.losses.base.QuerySet, got tuple"):
+        total(out, None, batch, [(out, batch)])
+    with pytest.raises(ValueError, match="'uniform' is given twice"):
+        total(out, None, batch, [qs, QuerySet("uniform", other, batch)])
 
 
 def test_an_extra_set_with_k_samples_per_clip_is_averaged_back_to_the_clips():

@@ -17,9 +17,12 @@ import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from uq4r._version import __version__
 from uq4r.config import to_dict
 from uq4r.factory import create_model
+from uq4r.geometry import pixel_to_normalized
 from uq4r.lit.diagnostics import FlowCollapseMonitor, flow_stats, log_at_step, term_grad_norms
+from uq4r.losses.base import QuerySet, TotalLoss
 
 __all__ = ["UQ4RModule", "warmup_cosine"]
 
@@ -48,8 +51,6 @@ class UQ4RModule(pl.LightningModule):
         # hparams as plain YAML so Lightning's own checkpoint carries the resolved config too
         self.save_hyperparameters({"config_yaml": OmegaConf.to_yaml(cfg, resolve=True)})
         self.model = create_model(cfg)
-        from uq4r.losses.base import TotalLoss
-
         loss_cfg = to_dict(cfg.loss) if "loss" in cfg else {}
         self.loss = TotalLoss(**loss_cfg).prepare(self.model)  # heads must provide what the terms read
         self.uniform_queries = int(cfg.train.get("uniform_depth_queries", 0) or 0) if "train" in cfg else 0
@@ -74,7 +75,7 @@ class UQ4RModule(pl.LightningModule):
         unknown = sorted(wanted - {"uniform", "images"})
         if unknown:
             raise ValueError(f"loss terms read unknown query set(s) {unknown}; known: 'sampled', 'uniform', 'images'")
-        self._uniform_heads = [h for h, src in self.model.head_inputs.items() if src in ("qs", "qs_dense")]
+        self._uniform_heads = [h for h, src in self.model.head_inputs.items() if not src.needs_qc]
         t = cfg.get("train", {})
         self.grad_norm_every = int(t.get("grad_norm_every", 0) or 0)
         self.collapse = FlowCollapseMonitor()
@@ -86,19 +87,19 @@ class UQ4RModule(pl.LightningModule):
         """Encode the clip once, decode every sampled query, weigh the loss terms -> (total, logs)."""
         enc = self.model.encode(batch["images"])
         out = self.model.query(enc, batch["query_uv"], batch["query_s"], batch["query_t"])
-        extra: dict[str, tuple] = {}
+        extra: list[QuerySet] = []
         if self.uniform_queries and "uniform" in self.loss.query_sets():
             uv, s = self.uniform_query_set(batch)
             out_u = self.model.query(enc, uv, s, s, heads=self._uniform_heads)  # q_s heads only: no cross-attention
-            extra["uniform"] = (out_u, {**batch, "query_uv": uv, "query_s": s, "query_t": s})
+            extra.append(QuerySet("uniform", out_u, {**batch, "query_uv": uv, "query_s": s, "query_t": s}))
         if self.depth_images:  # __init__ checked that a term reads them
-            extra["images"] = self.depth_image_set(batch)
+            extra.append(self.depth_image_set(batch))
         total, logs = self.loss(out, enc, batch, extra)
         logs.update(flow_stats(out, batch))
         return total, logs
 
-    def depth_image_set(self, batch: dict) -> tuple[None, dict, Any]:
-        """batch["depth_images"] {images (B, N, 3, H, W), depth/depth_valid (B, N, H, W)} -> (None, batch, enc).
+    def depth_image_set(self, batch: dict) -> QuerySet:
+        """batch["depth_images"] {images (B, N, 3, H, W), depth/depth_valid (B, N, H, W)} -> the ``images`` QuerySet.
 
         Each extra image is encoded as its own one-view clip (no cross-view attention between
         unrelated scenes), dense heads only; the dense terms read them as B * N samples.
@@ -110,7 +111,8 @@ class UQ4RModule(pl.LightningModule):
         # (B, N, ...) -> (B * N, 1, ...): clip-major, as TotalLoss averages them back per clip
         one_view = {k: v.flatten(0, 1)[:, None] for k, v in batch["depth_images"].items()}
         enc = self.model.encode(one_view["images"], dense_only=True)
-        return None, {"depth": one_view["depth"], "depth_valid": one_view["depth_valid"]}, enc
+        depth = {"depth": one_view["depth"], "depth_valid": one_view["depth_valid"]}
+        return QuerySet("images", None, depth, enc)  # no per-query outputs: its terms read enc.dense
 
     def uniform_query_set(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Pixel-centre queries spread uniformly over every view -> uv (B, N, 2), s (B, N).
@@ -119,8 +121,6 @@ class UQ4RModule(pl.LightningModule):
         its queries (half on moving objects, near the image centre): that bias teaches a
         position prior. Drawn from a generator seeded by the step so resumed runs repeat them.
         """
-        from uq4r.geometry import pixel_to_normalized
-
         B, T, _, H, W = batch["images"].shape
         n = self.uniform_queries
         g = torch.Generator().manual_seed(int(self.cfg.get("seed", 0)) * 1_000_003 + int(self.global_step))
@@ -212,7 +212,5 @@ class UQ4RModule(pl.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Keep the resolved config and version beside Lightning's state (uq4r.checkpoint format)."""
-        from uq4r._version import __version__
-
         checkpoint["config_yaml"] = OmegaConf.to_yaml(self.cfg, resolve=True)
         checkpoint["uq4r_version"] = __version__

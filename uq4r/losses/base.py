@@ -28,7 +28,7 @@ from __future__ import annotations
 import abc
 import copy
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -41,6 +41,7 @@ from uq4r.registry import LOSSES, _to_plain
 __all__ = [
     "LossValue",
     "LossTerm",
+    "QuerySet",
     "TotalLoss",
     "normalize_dataset_name",
     "masked_mean",
@@ -228,11 +229,36 @@ def _device_type(batch: Mapping[str, Any]) -> str:
 
 
 # -- the weighted total ----------------------------------------------------------------------
-def _extra_args(entry: tuple, enc: Any) -> tuple[Any, Any, Any]:
-    """An extra set's (out, batch[, enc]) -> the term's (out, enc, batch): its own encoding if it has one."""
-    if len(entry) not in (2, 3):
-        raise ValueError(f"an extra query set is (out, batch) or (out, batch, enc), got {len(entry)} items")
-    return entry[0], (entry[2] if len(entry) == 3 else enc), entry[1]
+@dataclass(frozen=True)
+class QuerySet:
+    """An extra query set the training step decoded for the loss terms with ``queries: <name>``.
+
+    name: the set's name (``uniform``, ``images``). out: its QueryOutput, or None for a set
+    that has no per-query outputs (``images`` is read through ``enc.dense``). batch: the
+    batch view its terms read (its own query_uv / query_s / query_t, or depth maps). enc: its
+    own EncodedClip (the extra depth images), or None to read the clip's.
+    """
+
+    name: str
+    out: Any
+    batch: Mapping[str, Any]
+    enc: Any = None
+
+    def term_args(self, clip_enc: Any) -> tuple[Any, Any, Mapping[str, Any]]:
+        """The term's (out, enc, batch): this set's own encoding when it has one, else ``clip_enc``."""
+        return self.out, (clip_enc if self.enc is None else self.enc), self.batch
+
+
+def _by_name(extra: Iterable[QuerySet] | None) -> dict[str, QuerySet]:
+    """Extra query sets -> {name: set}; TypeError for anything but a QuerySet, ValueError for a repeated name."""
+    sets: dict[str, QuerySet] = {}
+    for qs in extra or ():
+        if not isinstance(qs, QuerySet):
+            raise TypeError(f"an extra query set must be a uq4r.losses.base.QuerySet, got {type(qs).__name__}")
+        if qs.name in sets:
+            raise ValueError(f"extra query set '{qs.name}' is given twice")
+        sets[qs.name] = qs
+    return sets
 
 
 def per_clip(value: LossValue, B: int) -> LossValue:
@@ -298,9 +324,9 @@ class TotalLoss(nn.Module):
         out: Any,
         enc: Any,
         batch: Mapping[str, Any],
-        extra: Mapping[str, tuple[Any, Mapping[str, Any]]] | None = None,
+        extra: Iterable[QuerySet] | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """(QueryOutput, EncodedClip, batch[, {set: (QueryOutput, batch[, EncodedClip])}]) -> (total (), logs).
+        """(QueryOutput, EncodedClip, batch[, extra QuerySets]) -> (total (), logs).
 
         An extra set may bring its own encoding (the extra depth images) and B * k samples; its
         per-sample values are then averaged back to the B clips they were drawn for.
@@ -310,6 +336,7 @@ class TotalLoss(nn.Module):
         B = batch["query_uv"].shape[0]
         device = batch["query_uv"].device
         datasets = batch_datasets(batch, B)
+        sets = _by_name(extra)
         total = torch.zeros((), device=device)
         logs: dict[str, Tensor] = {}
         self.last_weighted: dict[str, Tensor] = {}
@@ -317,12 +344,12 @@ class TotalLoss(nn.Module):
             if term.queries == "sampled":
                 value = term(out, enc, batch)
             else:
-                if not extra or term.queries not in extra:
+                if term.queries not in sets:
                     raise KeyError(
                         f"loss term '{key}' reads the '{term.queries}' query set, which this step did not decode "
-                        f"(sets given: {sorted(extra or {})}; set train.uniform_depth_queries > 0 for 'uniform')"
+                        f"(sets given: {sorted(sets)}; set train.uniform_depth_queries > 0 for 'uniform')"
                     )
-                value = per_clip(term(*_extra_args(extra[term.queries], enc)), B)
+                value = per_clip(term(*sets[term.queries].term_args(enc)), B)
             if value.per_sample.shape != (B,):
                 raise ValueError(
                     f"loss term '{key}' returned per_sample {tuple(value.per_sample.shape)}, expected ({B},)"
