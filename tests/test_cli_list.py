@@ -26,11 +26,11 @@ def test_list_a_role_shows_that_roles_components_not_a_name_glob(capsys):
 
 
 def test_list_metrics_shows_every_reported_key(capsys):
-    from uq4r.eval.directions import HIGHER_IS_BETTER
+    from uq4r.eval.scoring import CAMERA_KEYS, TRACK_KEYS
 
     assert main(["list", "metrics", "--json"]) == 0
     table = json.loads(capsys.readouterr().out)
-    assert set(HIGHER_IS_BETTER) <= set(table["metrics"])  # the registry is not empty any more
+    assert set(TRACK_KEYS) | set(CAMERA_KEYS) <= set(table["metrics"])  # every reported key is listed
     assert "higher is better" in table["metrics"]["flow_tau"] and "lower is better" in table["metrics"]["flow_epe"]
 
 

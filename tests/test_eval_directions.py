@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from uq4r.eval.directions import (
-    HIGHER_IS_BETTER,
+    BuiltinMetric,
     Metric,
+    builtin_metric_names,
     format_registered_table,
     higher_is_better,
     plugin_metric_names,
@@ -37,15 +38,30 @@ def hit_rate(monkeypatch):
     return "test_hit_rate"
 
 
-def test_every_builtin_key_is_a_registered_metric_with_its_direction():
-    for key, up in HIGHER_IS_BETTER.items():
-        assert key in METRICS and higher_is_better(key) is up
+# what each reported number means, written out here independently of uq4r.eval.directions
+UP = ("dyn_point_apd", "point_apd", "flow_tau", "flow_tau_t1", "auc@5", "auc@30", "depth_delta1", "depth_pearson")
+UP += ("flow_cos_t1", "flow_cos_t1_lateral", "flow_axial_r_t1")
+DOWN = ("dyn_point_epe", "point_epe", "point_epe_unaligned", "flow_epe", "flow_epe_unaligned", "flow_epe_t1")
+DOWN += ("flow_epe_t1_unaligned", "ate", "rpe_trans", "rpe_rot", "depth_abs_rel", "corr_px_median")
+
+
+def test_every_builtin_key_is_a_registered_metric_class_carrying_its_direction():
+    assert set(builtin_metric_names()) == set(UP) | set(DOWN)
+    for key in UP + DOWN:
+        cls = METRICS.get(key)
+        assert isinstance(cls, type) and issubclass(cls, BuiltinMetric), key
+        assert "higher_is_better" in vars(cls) and cls.higher_is_better is (key in UP), key  # on the class itself
+        assert higher_is_better(key) is (key in UP)
+    import uq4r.eval.directions as D
+
+    tables = [n for n, v in vars(D).items() if isinstance(v, dict) and n.isupper()]
+    assert not tables, f"directions.py keeps a side table {tables}: the direction lives on the classes"
     assert higher_is_better("synthetic/flow_tau") and not higher_is_better("kubric/ate")
     assert higher_is_better("auc@30|dolly")  # a per-motion group takes its key's direction
     assert not higher_is_better("synthetic/rpe_rot|orbit")
     with pytest.raises(KeyError, match="no declared direction"):
         higher_is_better("flow_taus")
-    assert not [n for n in plugin_metric_names() if n in HIGHER_IS_BETTER]  # built-ins are not recomputed
+    assert not set(plugin_metric_names()) & set(UP + DOWN)  # built-ins are not recomputed
 
 
 def test_a_plugin_metric_declares_its_direction_and_is_computed_on_the_tracks(hit_rate):

@@ -268,11 +268,11 @@ def test_depth_metrics_alignments():
 # ----------------------------------------------------------------------------- directions
 def test_every_reported_metric_has_one_declared_direction():
     from uq4r.eval.diagnostics import DIAGNOSTIC_KEYS
-    from uq4r.eval.directions import HIGHER_IS_BETTER, higher_is_better
+    from uq4r.eval.directions import builtin_metric_names, higher_is_better
     from uq4r.eval.scoring import CAMERA_KEYS, DEPTH_KEYS, TRACK_KEYS
 
     reported = set(TRACK_KEYS) | set(CAMERA_KEYS) | set(DEPTH_KEYS) | set(DIAGNOSTIC_KEYS)
-    assert reported == set(HIGHER_IS_BETTER)
+    assert reported == set(builtin_metric_names())
     assert higher_is_better("synthetic/flow_tau") and not higher_is_better("kubric/ate")
     with pytest.raises(KeyError, match="no declared direction"):
         higher_is_better("flow_taus")

@@ -7,67 +7,49 @@ video depth, diagnostics) are registered as :class:`BuiltinMetric` entries: ``uq
 computes them, the registry only declares them. Any other registered metric is computed by
 :func:`registered_metrics` on every evaluation clip with tracks whose model provides what it
 reads, so a new head's metric lands in ``eval.json`` / ``eval.md`` (and sweep tables) beside the
-built-in ones. Sweeps and reports ask :func:`higher_is_better`.
+built-in ones. Sweeps and reports ask :func:`higher_is_better`, which reads the registered class's
+``higher_is_better``: the direction lives on the class, nowhere else.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
+import torch
+
+from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask
 from uq4r.registry import METRICS
 
 __all__ = [
-    "HIGHER_IS_BETTER",
     "Metric",
     "BuiltinMetric",
+    "PercentWithin",
+    "EndPointError",
+    "PoseAUC",
+    "TrajectoryError",
+    "DepthRelativeError",
+    "DepthAccuracy",
+    "Agreement",
+    "PixelError",
+    "builtin_metric_names",
     "higher_is_better",
     "registered_metrics",
     "plugin_metric_names",
     "format_registered_table",
 ]
 
-# every metric key ``uq4r.eval.evaluate`` reports itself (tests tie this table to the key tuples)
-HIGHER_IS_BETTER: dict[str, bool] = {
-    # WorldTrack points and scene flow: APD / tau in percent (up), EPE in metres (down)
-    "dyn_point_apd": True,
-    "dyn_point_epe": False,
-    "point_apd": True,
-    "point_epe": False,
-    "point_epe_unaligned": False,
-    "flow_tau": True,
-    "flow_epe": False,
-    "flow_epe_unaligned": False,
-    "flow_tau_t1": True,
-    "flow_epe_t1": False,
-    # camera pose: AUC fraction (up), trajectory errors (down)
-    "auc@5": True,
-    "auc@30": True,
-    "ate": False,
-    "rpe_trans": False,
-    "rpe_rot": False,
-    # video depth
-    "depth_abs_rel": False,
-    "depth_delta1": True,
-    "depth_pearson": True,
-    # alignment-free diagnostics
-    "corr_px_median": False,
-    "flow_cos_t1": True,
-    "flow_epe_t1_unaligned": False,
-    "flow_cos_t1_lateral": True,
-    "flow_axial_r_t1": True,
-}
-
 
 class Metric:
     """Base of a registered metric (``METRICS``): one number per evaluation clip, averaged like the built-in ones.
 
-    Subclasses set ``higher_is_better`` and ``requires`` (the model outputs read, on the
-    frame-0 track queries) and implement :meth:`compute`. ``requires_clip`` lists the clip keys
-    it reads (default: the ground-truth tracks). The reported key is the registered name.
-    A ValueError from ``compute`` (undefined on this clip) reports NaN with a warning.
+    Subclasses set ``higher_is_better`` (torchmetrics' name for the direction) and ``requires``
+    (the model outputs read, on the frame-0 track queries) and implement :meth:`compute`.
+    ``requires_clip`` lists the clip keys it reads (default: the ground-truth tracks). The
+    reported key is the registered name. A ValueError from ``compute`` (undefined on this
+    clip) reports NaN with a warning.
     """
 
     higher_is_better: ClassVar[bool]
@@ -86,16 +68,84 @@ class BuiltinMetric(Metric):
     builtin: ClassVar[bool] = True
 
 
-def _register_builtins() -> None:
-    """One METRICS entry per key of HIGHER_IS_BETTER (a declaration: the protocol computes the value)."""
-    for key, up in HIGHER_IS_BETTER.items():
-        doc = f"Built-in evaluation number '{key}' ({'higher' if up else 'lower'} is better; uq4r.eval.scoring)."
-        cls = type(f"Builtin_{key.replace('@', '_at_')}", (BuiltinMetric,), {"higher_is_better": up, "__doc__": doc})
-        cls.__module__ = __name__
-        METRICS.register(key)(cls)
+def _builtin(*keys: str) -> Callable[[type[BuiltinMetric]], type[BuiltinMetric]]:
+    """Register a BuiltinMetric class under every key ``uq4r.eval.evaluate`` reports with its meaning."""
+
+    def deco(cls: type[BuiltinMetric]) -> type[BuiltinMetric]:
+        for key in keys:
+            METRICS.register(key)(cls)
+        return cls
+
+    return deco
 
 
-_register_builtins()
+@_builtin("dyn_point_apd", "point_apd", "flow_tau", "flow_tau_t1")
+class PercentWithin(BuiltinMetric):
+    """WorldTrack APD / tau: percent of points or flows within the distance thresholds (higher is better)."""
+
+    higher_is_better = True
+
+
+@_builtin(
+    "dyn_point_epe",
+    "point_epe",
+    "point_epe_unaligned",
+    "flow_epe",
+    "flow_epe_unaligned",
+    "flow_epe_t1",
+    "flow_epe_t1_unaligned",
+)
+class EndPointError(BuiltinMetric):
+    """End-point error of points or scene flow in metres (lower is better)."""
+
+    higher_is_better = False
+
+
+@_builtin("auc@5", "auc@30")
+class PoseAUC(BuiltinMetric):
+    """Camera pose AUC fraction at an angle threshold (higher is better)."""
+
+    higher_is_better = True
+
+
+@_builtin("ate", "rpe_trans", "rpe_rot")
+class TrajectoryError(BuiltinMetric):
+    """Camera trajectory error: ATE, relative translation / rotation error (lower is better)."""
+
+    higher_is_better = False
+
+
+@_builtin("depth_abs_rel")
+class DepthRelativeError(BuiltinMetric):
+    """Video depth absolute relative error (lower is better)."""
+
+    higher_is_better = False
+
+
+@_builtin("depth_delta1")
+class DepthAccuracy(BuiltinMetric):
+    """Video depth share within 1.25x of the truth (higher is better)."""
+
+    higher_is_better = True
+
+
+@_builtin("depth_pearson", "flow_cos_t1", "flow_cos_t1_lateral", "flow_axial_r_t1")
+class Agreement(BuiltinMetric):
+    """Alignment-free diagnostics: correlation or cosine with the truth (higher is better)."""
+
+    higher_is_better = True
+
+
+@_builtin("corr_px_median")
+class PixelError(BuiltinMetric):
+    """Median 2D correspondence error in pixels, an alignment-free diagnostic (lower is better)."""
+
+    higher_is_better = False
+
+
+def builtin_metric_names() -> list[str]:
+    """Registered metrics that the evaluation protocol computes itself (``uq4r.eval.scoring``)."""
+    return [n for n in METRICS.list() if _is_builtin(n)]
 
 
 def _is_builtin(name: str) -> bool:
@@ -127,10 +177,6 @@ def registered_metrics(out: Any, clip: Mapping[str, Any], n_frames: int, who: st
     A metric runs when the model gives every output it ``requires`` and the clip has its
     ``requires_clip`` keys; outputs are folded to (T, N, ...) for it.
     """
-    import torch
-
-    from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask
-
     names = plugin_metric_names()
     if not names:
         return {}
