@@ -1,5 +1,7 @@
-"""eval: registered components (every module here is imported so it registers)."""
+"""eval: the evaluation protocol, the released benchmarks and the metrics (``uq4r eval``).
 
-from uq4r._autoimport import import_submodules
+Only ``directions`` registers components (the ``METRICS`` entries); it is imported here because
+``uq4r.register_components`` fills the registries by importing this package.
+"""
 
-__all__ = import_submodules(__name__, __path__)
+from uq4r.eval import directions  # noqa: F401  (registers METRICS)

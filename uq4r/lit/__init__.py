@@ -1,5 +1,1 @@
-"""lit: registered components (every module here is imported so it registers)."""
-
-from uq4r._autoimport import import_submodules
-
-__all__ = import_submodules(__name__, __path__)
+"""lit: training (LightningModule, DataModule, ``uq4r train``, ``fit_eval``, ``uq4r quickstart``); nothing here registers."""
