@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from uq4r.checkpoint import load_model, read_checkpoint, save_model_checkpoint
 from uq4r.errors import UserError
 from uq4r.factory import create_model
-from uq4r.state_dict import CheckpointError
+from uq4r.io.checkpoint import load_model, read_checkpoint, save_model_checkpoint
+from uq4r.io.state_dict import CheckpointError
 
 SMALL = {"dim": 32, "backbone.embed_dim": 32}
 

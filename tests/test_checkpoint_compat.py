@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from uq4r.checkpoint import load_model, read_checkpoint
+from uq4r.io.checkpoint import load_model, read_checkpoint
 
 DATA = Path(__file__).parent / "data"
 

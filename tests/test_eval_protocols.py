@@ -280,8 +280,8 @@ def test_report_layout_and_files(tmp_path):
 # ----------------------------------------------------------------------------- end to end
 def test_uq4r_eval_cli_synthetic_with_checkpoint(tmp_path):
     import uq4r
-    from uq4r.checkpoint import save_model_checkpoint
     from uq4r.cli import main as cli
+    from uq4r.io.checkpoint import save_model_checkpoint
 
     model = uq4r.create_model("uq4r_tiny")
     ckpt = save_model_checkpoint(model, tmp_path / "tiny.ckpt")

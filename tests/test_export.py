@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from uq4r import geometry
-from uq4r.export import NPZ_KEYS, check_predictions, read_ply, world_points, write_ply
+from uq4r.io.export import NPZ_KEYS, check_predictions, read_ply, world_points, write_ply
 
 
 def test_ply_round_trip_binary(tmp_path):

@@ -22,10 +22,10 @@ import pytest
 import torch
 from test_lit_train import TINY, _cfg
 
-from uq4r import safety
-from uq4r.checkpoint import read_checkpoint
 from uq4r.cli import main as cli
 from uq4r.errors import UserError
+from uq4r.io import safety
+from uq4r.io.checkpoint import read_checkpoint
 
 PREDICT = [
     "--config",
@@ -494,9 +494,9 @@ def test_predict_max_side_below_one_patch_is_refused(frames, tmp_path, capsys, s
 
 
 def test_eval_override_on_a_checkpoint_applies_or_fails_clearly(tmp_path, capsys):
-    from uq4r.checkpoint import save_model_checkpoint
     from uq4r.eval.protocols import _build_model
     from uq4r.factory import create_model
+    from uq4r.io.checkpoint import save_model_checkpoint
 
     ckpt = save_model_checkpoint(create_model("uq4r_tiny"), tmp_path / "tiny.pt")
     err = _cli_fail(
@@ -628,8 +628,8 @@ def test_failed_runs_leave_no_run_like_folder(tmp_path, capsys):
 def test_quickstart_overwrite_replaces_only_an_earlier_uq4r_folder(tmp_path):
     from uq4r.config import load_config
     from uq4r.errors import UserError
+    from uq4r.io.safety import write_marker
     from uq4r.lit.validate import check_quickstart
-    from uq4r.safety import write_marker
 
     cfg = load_config("quickstart")
     out = tmp_path / "qs"

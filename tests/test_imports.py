@@ -145,7 +145,7 @@ def test_graph_sees_nested_and_relative_imports() -> None:
     """The walker finds imports inside functions (config -> registry is at the top, checkpoint nests)."""
     graph = import_graph()
     assert "uq4r.registry" in graph["uq4r.config"]
-    assert "uq4r.state_dict" in graph["uq4r.checkpoint"]  # imported inside load_model
+    assert "uq4r.io.state_dict" in graph["uq4r.io.checkpoint"]  # imported inside load_model
     assert len(MODULES) > 40
 
 

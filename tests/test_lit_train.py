@@ -3,8 +3,8 @@ import os
 import pytest
 import torch
 
-from uq4r.checkpoint import load_model, read_checkpoint
 from uq4r.config import load_config
+from uq4r.io.checkpoint import load_model, read_checkpoint
 from uq4r.lit.train import FrozenBackboneEval, fit, prepare
 
 TINY = [

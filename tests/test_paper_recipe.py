@@ -14,11 +14,11 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from uq4r.checkpoint import model_state_dict, read_checkpoint
 from uq4r.cli import main as uq4r
 from uq4r.config import load_config
 from uq4r.data import exporters
 from uq4r.factory import create_model
+from uq4r.io.checkpoint import model_state_dict, read_checkpoint
 
 # the tiny model and CPU settings on top of paper_mixture; the roots come from the command line
 TINY_YAML = """\

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from uq4r import geometry
-from uq4r.export import NPZ_KEYS, load_predictions, read_ply
+from uq4r.io.export import NPZ_KEYS, load_predictions, read_ply
 from uq4r.predict import PredictOptions, Predictor, main, parse_frame_slice, read_input_frames
 
 ARGS = [
@@ -195,8 +195,8 @@ def test_chunking_respects_memory_budget(room):
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
     from uq4r.backbones.pretrained import CheckpointError
-    from uq4r.checkpoint import save_model_checkpoint
     from uq4r.factory import create_model
+    from uq4r.io.checkpoint import save_model_checkpoint
 
     torch.manual_seed(1)
     model = create_model("uq4r_tiny")
@@ -456,7 +456,7 @@ def test_parse_and_scale_intrinsics(tmp_path):
 
 
 def test_cli_known_intrinsics_used_for_every_output(tmp_path, room):
-    from uq4r.export import world_points
+    from uq4r.io.export import world_points
     from uq4r.predict import parse_intrinsics, scale_intrinsics
 
     out = tmp_path / "k"

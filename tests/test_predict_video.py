@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from uq4r.export import load_predictions, read_ply
+from uq4r.io.export import load_predictions, read_ply
 from uq4r.predict import Predictor, main, open_frames, read_input_frames, write_outputs
 from uq4r.windows import WindowStream, predict_windows
 

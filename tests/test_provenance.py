@@ -6,7 +6,7 @@ import subprocess
 
 import pytest
 
-from uq4r import provenance as prov
+from uq4r.io import provenance as prov
 
 
 def _git(cwd, *args):

@@ -7,7 +7,7 @@ import torch
 from omegaconf import OmegaConf
 from test_lit_train import TINY as _TRAIN_TINY
 
-from uq4r.checkpoint import read_checkpoint
+from uq4r.io.checkpoint import read_checkpoint
 from uq4r.lit.train import fit
 from uq4r.sweep import (
     collect,
@@ -226,7 +226,7 @@ def test_budget_measures_steps_once_on_the_reference(tmp_path, monkeypatch, caps
     assert calls == ["cartesian"] and "12 steps for every variant" in text and "cap 1.0 min" in text
     assert "max_steps 12" in text and not out.exists()
     # a measurement stored in the folder (same budget, reference and config) is reused, not probed again
-    from uq4r.provenance import config_hash
+    from uq4r.io.provenance import config_hash
 
     ref_cfg = validate(load_spec(spec_path))[("cartesian", 0)]
     key = {"budget_minutes": 0.5, "reference": "cartesian", "config_hash": config_hash(ref_cfg)}
@@ -239,7 +239,7 @@ def test_budget_measures_steps_once_on_the_reference(tmp_path, monkeypatch, caps
 
 
 def test_resume_skips_only_runs_of_the_same_commit_and_config(tmp_path):
-    from uq4r.provenance import git_info
+    from uq4r.io.provenance import git_info
     from uq4r.sweep.cli import _split_finished
     from uq4r.sweep.state import read_job
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uq4r.export import save_predictions, write_ply
+from uq4r.io.export import save_predictions, write_ply
 
 
 def _free_port() -> int:

@@ -9,8 +9,8 @@ import torch
 from safetensors.torch import save_file
 
 from uq4r.factory import create_model
-from uq4r.state_dict import CheckpointError
-from uq4r.weights import (
+from uq4r.io.state_dict import CheckpointError
+from uq4r.io.weights import (
     LAYOUTS,
     detect_layout,
     freeze_backbone,
@@ -195,8 +195,8 @@ def test_load_part_weights_on_a_module(tmp_path):
 )
 def test_published_full_size_layouts_fit_the_shipped_configs(shared_dir, config, manifest, parts):
     """The released files' {key: shape} manifests select onto our full-size modules (meta device, no data)."""
-    from uq4r.state_dict import check_state_dict
-    from uq4r.weights import select_part
+    from uq4r.io.state_dict import check_state_dict
+    from uq4r.io.weights import select_part
 
     shapes = json.loads((shared_dir / "fixtures" / manifest).read_text())
     sd = {k: torch.empty(v, device="meta") for k, v in shapes.items()}

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from uq4r.export import world_points
+from uq4r.io.export import world_points
 from uq4r.predict import PredictOptions, Predictor
 from uq4r.windows import fit_overlap_sim3, predict_windows, sim3_matrix, transform_prediction, window_ranges
 

@@ -32,7 +32,7 @@ from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIO
 if TYPE_CHECKING:
     from omegaconf import DictConfig
 
-    from uq4r.weights import WeightsReport
+    from uq4r.io.weights import WeightsReport
 
 __all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS"]
 
@@ -213,7 +213,7 @@ class UniQuery4R(nn.Module):
         matcher: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        from uq4r.weights import apply_published_weights, pop_weights  # `weights: PATH` keys of the two nodes
+        from uq4r.io.weights import apply_published_weights, pop_weights  # `weights: PATH` keys of the two nodes
 
         backbone, camera_head, published = pop_weights(backbone, camera_head)
         self.dim = dim

@@ -43,7 +43,7 @@ VGGT_OUTPUT_KEYS = ("aggregated_tokens", "patch_start_idx", "pose_enc_list", "ex
 
 def load_fixture(path: str | os.PathLike) -> dict[str, Any]:
     """Read a parity fixture (torch file, ``weights_only``) into a dict; clear errors for bad files."""
-    from uq4r.checkpoint import load_torch_file
+    from uq4r.io.checkpoint import load_torch_file
 
     fixture = load_torch_file(path, "parity fixture")
     if not isinstance(fixture, Mapping):
@@ -200,7 +200,7 @@ def run_vggt_fixture(fixture: Mapping[str, Any]) -> dict[str, Tensor]:
     (scalar), ``pose_enc_list.<i>`` (B, S, 9) and ``extrinsic_last`` (B, S, 3, 4).
     """
     from uq4r.geometry import quaternion_xyzw_to_matrix
-    from uq4r.state_dict import check_state_dict
+    from uq4r.io.state_dict import check_state_dict
 
     for key in ("config", "state_dict", "images"):
         if key not in fixture:

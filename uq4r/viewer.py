@@ -94,7 +94,7 @@ def build_scene(
     server: Any, out_dir: str | Path, max_points: int = 300_000, point_size: float | None = None
 ) -> dict[str, Any]:
     """Populate a viser server from a predict folder -> handles {"static", "dynamic": [T], "cameras": [T], "tracks": [T], "slider"}."""
-    from uq4r.export import load_predictions, read_ply
+    from uq4r.io.export import load_predictions, read_ply
 
     out_dir = Path(out_dir)
     pred = load_predictions(out_dir)

@@ -52,7 +52,7 @@ import torch
 
 from uq4r.eval.align import umeyama
 from uq4r.eval.motion import motion_masks_from_flow
-from uq4r.export import world_points
+from uq4r.io.export import world_points
 
 __all__ = [
     "window_ranges",

@@ -16,7 +16,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from uq4r.state_dict import CheckpointError, check_state_dict
+from uq4r.io.state_dict import CheckpointError, check_state_dict
 
 __all__ = [
     "PretrainedCfg",
@@ -75,7 +75,7 @@ def read_state_dict(path: str | os.PathLike, shapes_only: bool = False) -> State
         if suffix == ".safetensors":
             sd = _read_safetensors(path, shapes_only)
         elif suffix in (".pt", ".pth", ".bin", ".ckpt"):
-            from uq4r.torch_io import load_torch_file
+            from uq4r.io.torch_files import load_torch_file
 
             sd = load_torch_file(path, "checkpoint file", mmap=shapes_only)
         else:

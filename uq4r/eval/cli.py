@@ -46,7 +46,7 @@ def _build_model(
     from uq4r.factory import create_model
 
     if checkpoint:
-        from uq4r.checkpoint import load_model
+        from uq4r.io.checkpoint import load_model
 
         # overrides apply to the checkpoint's own config; one that changes its architecture fails, named
         model = load_model(checkpoint, device, overrides=overrides)
@@ -125,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run_eval(a: argparse.Namespace) -> int:
     """The body of ``uq4r eval`` after parsing (user errors raise; ``main`` reports them)."""
-    from uq4r import safety
     from uq4r.errors import UserError, check_at_least
+    from uq4r.io import safety
 
     check_at_least(
         (
@@ -162,7 +162,7 @@ def _run_eval(a: argparse.Namespace) -> int:
         out_dir, "eval", a.overwrite, inputs=[a.checkpoint, None if a.data == "synthetic" else a.data]
     )
     with safety.sigterm_as_exit(), output as tmp:
-        from uq4r.provenance import write_eval_run_json
+        from uq4r.io.provenance import write_eval_run_json
 
         write_eval_run_json(tmp, model, a)  # run.json: which code, machine and model config made this folder
         if a.data == "synthetic":
@@ -202,8 +202,8 @@ def _run_eval(a: argparse.Namespace) -> int:
 
 def _run_benchmark(a: argparse.Namespace) -> int:
     """``uq4r eval --benchmark NAME --data-root DIR``: build the model, score, write OUT/eval.{md,json}."""
-    from uq4r import safety
     from uq4r.errors import UserError
+    from uq4r.io import safety
 
     if not a.data_root or not Path(a.data_root).is_dir():
         raise UserError(f"--benchmark {a.benchmark} needs --data-root DIR (a folder), got {a.data_root!r}")
@@ -215,7 +215,7 @@ def _run_benchmark(a: argparse.Namespace) -> int:
     out_dir = Path(a.out) if a.out else Path("runs") / "eval" / f"{model_name}-{a.benchmark}"
     output = safety.AtomicOutput(out_dir, "eval", a.overwrite, inputs=[a.checkpoint, a.data_root])
     with safety.sigterm_as_exit(), output as tmp:
-        from uq4r.provenance import write_eval_run_json
+        from uq4r.io.provenance import write_eval_run_json
 
         write_eval_run_json(tmp, model, a)  # run.json: which code, machine and model config made this folder
         md = module.run_benchmark(model, model_name, a, tmp)

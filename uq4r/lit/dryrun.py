@@ -114,10 +114,10 @@ def forward_check(cfg: DictConfig, sample: dict[str, Any]) -> list[str]:
     Every head call is held to the head's ``provides()``; the first mismatch raises a UserError
     naming the head, its config node, the key and both shapes. The loss must be finite.
     """
+    from uq4r.io.weights import published_weights_skipped
     from uq4r.lit.datamodule import collate
     from uq4r.lit.freezing import apply_freezing
     from uq4r.lit.module import UQ4RModule
-    from uq4r.weights import published_weights_skipped
 
     torch.manual_seed(int(cfg.get("seed", 0)))
     with published_weights_skipped():  # the meta build checked the weights files; values do not matter here

@@ -45,8 +45,8 @@ def fit_and_evaluate(
     to ``uq4r.eval.evaluate`` (``max_targets``, ``chunk_size``, ``depth_stride``); ``anneal_to_budget``
     as in ``train.fit``.
     """
-    from uq4r.checkpoint import load_model, read_checkpoint
     from uq4r.eval.evaluation import evaluate
+    from uq4r.io.checkpoint import load_model, read_checkpoint
     from uq4r.lit import train  # looked up at call time: tests stand in for train.fit
 
     t0 = time.perf_counter()

@@ -39,7 +39,7 @@ def apply_freezing(cfg: DictConfig, module: UQ4RModule) -> None:
     t = cfg.train
     if not t.get("freeze_backbone", False):
         return
-    from uq4r.weights import freeze_backbone
+    from uq4r.io.weights import freeze_backbone
 
     frozen, trainable = freeze_backbone(module.model.backbone, int(t.get("unfreeze_last_blocks", 0) or 0))
     if trainable == 0:

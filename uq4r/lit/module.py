@@ -211,7 +211,7 @@ class UQ4RModule(pl.LightningModule):
         return min(1.0, (time.monotonic() - self._t0) / budget_s)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        """Keep the resolved config and version beside Lightning's state (uq4r.checkpoint format)."""
+        """Keep the resolved config and version beside Lightning's state (uq4r.io.checkpoint format)."""
         from uq4r._version import __version__
 
         checkpoint["config_yaml"] = OmegaConf.to_yaml(self.cfg, resolve=True)

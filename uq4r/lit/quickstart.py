@@ -144,7 +144,7 @@ def run_quickstart(
         "budget (the rest: probe, evaluation and pictures)"
     )
 
-    from uq4r.provenance import write_run_json
+    from uq4r.io.provenance import write_run_json
 
     write_run_json(out_dir, cfg, kind="quickstart", base=config)  # fit() refreshes it and prints its line
     run = fit_and_evaluate(cfg, out_dir, clips, budget_minutes=train_minutes, progress=progress, **ev)

@@ -41,10 +41,10 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from uq4r import safety
-from uq4r.checkpoint import atomic_torch_save, load_torch_file
 from uq4r.config import load_config
 from uq4r.errors import NonFiniteLossError, RunStopped, UserError, run_cli
+from uq4r.io import safety
+from uq4r.io.checkpoint import atomic_torch_save, load_torch_file
 from uq4r.lit.freezing import FrozenBackboneEval, apply_freezing
 from uq4r.lit.freezing import is_primary_process as _is_primary_process
 from uq4r.lit.validate import check_budget_minutes, validate_train_config
@@ -82,7 +82,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def load_checkpoint(
         self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None
     ) -> dict[str, Any]:
-        # weights_only is forced: Lightning's loop state is plain containers (see uq4r.checkpoint.SAFE_GLOBALS)
+        # weights_only is forced: Lightning's loop state is plain containers (see uq4r.io.checkpoint.SAFE_GLOBALS)
         return load_torch_file(path, "checkpoint")
 
 
@@ -408,7 +408,7 @@ def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
 
 def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: UQ4RModule) -> int:
     """UserError unless the checkpoint's model config and weight shapes match ``cfg`` / ``module`` -> its step."""
-    from uq4r.checkpoint import checkpoint_config, model_state_dict, read_checkpoint
+    from uq4r.io.checkpoint import checkpoint_config, model_state_dict, read_checkpoint
 
     ckpt = read_checkpoint(ckpt_path, mmap=True)  # mapped lazily: only the config and the shapes are read
     step = int(ckpt.get("global_step", -1))
@@ -425,7 +425,7 @@ def check_resume(ckpt_path: str | os.PathLike, cfg: DictConfig, module: UQ4RModu
             "the run's own config.yaml, or train into another --out"
         )
     sd = model_state_dict(ckpt)
-    from uq4r.state_dict import mismatched_keys
+    from uq4r.io.state_dict import mismatched_keys
 
     bad = mismatched_keys(module.model.state_dict(), sd)
     if bad:
@@ -494,7 +494,7 @@ def fit(
         if primary:
             _start_folder(out_dir, overwrite, fresh=ckpt is None)
             (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-            from uq4r.provenance import summary_line, write_run_json
+            from uq4r.io.provenance import summary_line, write_run_json
 
             # stdout: stderr carries only warnings and the one-line errors
             print(summary_line(write_run_json(out_dir, cfg)), flush=True)

@@ -110,7 +110,7 @@ def check_quickstart(cfg: DictConfig, out_dir: str | os.PathLike, budget_minutes
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file, not a folder")
     if overwrite and out.is_dir():
-        from uq4r.safety import check_destination
+        from uq4r.io.safety import check_destination
 
         check_destination(out, overwrite=True)  # only a folder uq4r wrote (its marker) may be replaced
         return

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uq4r import safety
 from uq4r.errors import UserError, check_at_least, run_cli
+from uq4r.io import safety
 from uq4r.precision import add_precision_argument
 from uq4r.predict.frames import FrameSource, open_frames, parse_frame_slice, parse_intrinsics, scale_intrinsics
 from uq4r.predict.loading import free_cpu_threads

@@ -141,7 +141,8 @@ class PredictionWriter:
 
         Frame-independent keys in the chunk (``flow_stride``, ...) are read, not written (``close`` does).
         """
-        from uq4r import export, viz
+        from uq4r import viz
+        from uq4r.io import export
 
         start = int(chunk["start"])
         if start != self.done:
@@ -234,7 +235,8 @@ class PredictionWriter:
 
     def close(self, static: Mapping[str, Any]) -> dict[str, Any]:
         """Finish every file (``static``: the frame-independent keys) -> summary of written files."""
-        from uq4r import export, viz
+        from uq4r import viz
+        from uq4r.io import export
 
         if self.done != self.T:
             raise ValueError(f"the chunks covered {self.done} of the {self.T} frames announced")

@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import contextlib
 
-    from uq4r import safety
+    from uq4r.io import safety
 
     with contextlib.ExitStack() as stack:
         try:
@@ -175,7 +175,7 @@ def _measured_steps(
     import math
     import os
 
-    from uq4r.provenance import config_hash
+    from uq4r.io.provenance import config_hash
 
     ref_cfg = cfgs[(spec.reference, spec.seeds[0])]
     key = {"budget_minutes": budget_minutes, "reference": spec.reference, "config_hash": config_hash(ref_cfg)}
@@ -212,7 +212,7 @@ def _measured_steps(
 
 def _split_finished(runs: Sequence[Run], keep_finished: bool) -> tuple[list[Run], list[str]]:
     """(runs to train, one line per run skipped or set aside): finished = same config hash and commit."""
-    from uq4r.provenance import git_info
+    from uq4r.io.provenance import git_info
 
     commit = git_info().get("commit")
     todo, notes = [], []

@@ -180,7 +180,7 @@ def _fmt(x: Any) -> str:
 
 def compare(cols: Sequence[Column], level: float = 0.95, metrics: Sequence[str] | None = None) -> dict[str, Any]:
     """{"provenance": rows, "config": rows, "metrics": rows}: each row (key, [value per column], extras)."""
-    from uq4r.provenance import flatten
+    from uq4r.io.provenance import flatten
     from uq4r.sweep.stats import paired_difference
 
     prov_rows = []

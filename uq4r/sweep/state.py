@@ -1,6 +1,6 @@
 """Run folders on disk: ``job.json`` (what to run) / ``status.json`` / ``metrics.json``, written atomically.
 
-``run.json`` (provenance: code, machine, config; ``uq4r.provenance``) is written by the worker when the
+``run.json`` (provenance: code, machine, config; ``uq4r.io.provenance``) is written by the worker when the
 run starts. Folders made before ``job.json`` existed kept the job in ``run.json``; they still read.
 """
 
@@ -73,8 +73,8 @@ def read_job(run_dir: str | os.PathLike) -> dict[str, Any] | None:
 
 def prepare_runs(spec: SweepSpec, out_dir: str | os.PathLike, cfgs: Mapping[tuple[str, int], DictConfig]) -> list[Run]:
     """Create run folders with ``job.json`` (config + hash + eval + cap); refuses a folder holding another config."""
-    from uq4r import safety
-    from uq4r.provenance import config_hash
+    from uq4r.io import safety
+    from uq4r.io.provenance import config_hash
 
     out_dir = Path(out_dir)
     if (

@@ -30,8 +30,8 @@ def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, 
     try:
         import torch
 
-        from uq4r.checkpoint import read_checkpoint
         from uq4r.eval.clips import synthetic_eval_clips
+        from uq4r.io.checkpoint import read_checkpoint
         from uq4r.lit.fit_eval import fit_and_evaluate
 
         torch.set_float32_matmul_precision("high")
@@ -40,7 +40,7 @@ def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, 
         resumed_from = int(read_checkpoint(ckpt)["global_step"]) if ckpt.is_file() else None
         prov: dict = {}
         if rank == 0:
-            from uq4r.provenance import write_run_json
+            from uq4r.io.provenance import write_run_json
 
             (run_dir / "error.txt").unlink(missing_ok=True)
             set_status(run_dir, "running", resumed_from_step=resumed_from, pid=os.getpid())

@@ -29,7 +29,7 @@ from typing import Any
 from torch import Tensor, nn
 
 from uq4r.backbones.pretrained import read_state_dict
-from uq4r.state_dict import CheckpointError, check_state_dict
+from uq4r.io.state_dict import CheckpointError, check_state_dict
 
 __all__ = [
     "LAYOUTS",

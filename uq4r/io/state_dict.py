@@ -1,6 +1,6 @@
 """Strict state-dict matching shared by checkpoints, pretrained weights and parity fixtures.
 
-Its own module (below both ``uq4r.checkpoint`` and ``uq4r.backbones.pretrained``) so that
+Its own module (below both ``uq4r.io.checkpoint`` and ``uq4r.backbones.pretrained``) so that
 neither imports the other for it.
 """
 

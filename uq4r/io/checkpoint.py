@@ -21,7 +21,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from uq4r.errors import UserError
-from uq4r.torch_io import SAFE_GLOBALS, atomic_torch_save, load_torch_file
+from uq4r.io.torch_files import SAFE_GLOBALS, atomic_torch_save, load_torch_file
 
 __all__ = [
     "SAFE_GLOBALS",
@@ -88,17 +88,17 @@ def load_model(
     """
     from uq4r.config import load_config
     from uq4r.factory import create_model
-    from uq4r.state_dict import check_state_dict
+    from uq4r.io.state_dict import check_state_dict
 
     ckpt = read_checkpoint(path)
-    from uq4r.weights import published_weights_skipped
+    from uq4r.io.weights import published_weights_skipped
 
     cfg = load_config(checkpoint_config(ckpt) if config is None else config, list(overrides))
     with published_weights_skipped():  # the checkpoint's weights replace any `weights:` file
         model = create_model(cfg)
     sd = model_state_dict(ckpt)
     if overrides:
-        from uq4r.state_dict import mismatched_keys
+        from uq4r.io.state_dict import mismatched_keys
 
         bad = mismatched_keys(model.state_dict(), sd)
         if bad:
