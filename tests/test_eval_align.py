@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from uq4r.eval.align import align_trajectory, check_poses, median, median_scale, umeyama
+from uq4r.geometry.align import align_trajectory, check_poses, median, median_scale, umeyama
 
 
 def _random_rotation(g: torch.Generator) -> torch.Tensor:

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from uq4r.eval import metrics as M
-from uq4r.eval.motion import dynamic_track_mask
+from uq4r.geometry.motion import dynamic_track_mask
 
 TRAJ = "data/trajectories"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from uq4r.eval.motion import (
+from uq4r.geometry.motion import (
     dynamic_track_mask,
     frame0_track_queries,
     motion_mask_pairs,

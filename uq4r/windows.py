@@ -2,7 +2,7 @@
 
 Every window is a separate clip for the model, so its outputs live in *its* first frame's
 camera and at *its* scale. Window k is mapped into the frame (and scale) of the first
-window by the Sim(3) ``X_0 = s R X_k + t`` fitted with Umeyama (``uq4r.eval.align.umeyama``)
+window by the Sim(3) ``X_0 = s R X_k + t`` fitted with Umeyama (``uq4r.geometry.align.umeyama``)
 on the overlapping frames' dense world points: the same pixel of the same frame is one
 correspondence, so no matching is needed. Points with low depth confidence (below the
 ``conf_percentile`` of either window) are left out of the fit.
@@ -50,8 +50,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from uq4r.eval.align import umeyama
-from uq4r.eval.motion import motion_masks_from_flow
+from uq4r.geometry.align import umeyama
+from uq4r.geometry.motion import motion_masks_from_flow
 from uq4r.io.export import world_points
 
 __all__ = [

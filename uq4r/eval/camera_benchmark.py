@@ -44,9 +44,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.eval.align import ALIGN_MODES, static_sim3_limit
 from uq4r.eval.metrics import ate, auc_from_errors, camera_pair_errors, rpe
 from uq4r.geometry import invert_extrinsics
+from uq4r.geometry.align import ALIGN_MODES, static_sim3_limit
 
 __all__ = [
     "SINTEL_CAMERA_SEQUENCES",

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.eval.align import align_trajectory
 from uq4r.geometry import invert_extrinsics
+from uq4r.geometry.align import align_trajectory
 
 __all__ = ["camera_trajectories", "camera_trajectories_figure"]
 

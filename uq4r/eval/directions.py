@@ -129,7 +129,7 @@ def registered_metrics(out: Any, clip: Mapping[str, Any], n_frames: int, who: st
     """
     import torch
 
-    from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask
+    from uq4r.geometry.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask
 
     names = plugin_metric_names()
     if not names:

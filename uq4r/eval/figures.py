@@ -45,11 +45,16 @@ def comparison_figure(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from uq4r.eval.align import align_trajectory
     from uq4r.eval.diagnostics import gt_track_uv
-    from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
     from uq4r.eval.scoring import dense_source_depth
     from uq4r.geometry import invert_extrinsics, normalized_to_pixel, pixel_grid
+    from uq4r.geometry.align import align_trajectory
+    from uq4r.geometry.motion import (
+        DYNAMIC_PATH_THRESHOLD_M,
+        dynamic_track_mask,
+        frame0_track_queries,
+        tracks_from_queries,
+    )
 
     images = clip["images"]
     T, _, H, W = images.shape

@@ -26,7 +26,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from uq4r.eval.align import (
+from uq4r.geometry import invert_extrinsics
+from uq4r.geometry.align import (
     _flatten_points,
     _median_scale,
     align_trajectory,
@@ -35,7 +36,6 @@ from uq4r.eval.align import (
     median,
     median_scale,
 )
-from uq4r.geometry import invert_extrinsics
 
 __all__ = [
     "median_scale",

@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING, Any, cast
 import torch
 from torch import Tensor
 
-from uq4r.eval.align import static_sim3_limit
 from uq4r.eval.clips import first_frames
 from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, flow_in_views, gt_track_uv, pearson
 from uq4r.eval.metrics import (
@@ -28,9 +27,10 @@ from uq4r.eval.metrics import (
     scene_flow_metrics,
     worldtrack_points,
 )
-from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
 from uq4r.eval.validation import clip_name, validate_eval_clip
 from uq4r.geometry import invert_extrinsics, pixel_grid
+from uq4r.geometry.align import static_sim3_limit
+from uq4r.geometry.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask, frame0_track_queries, tracks_from_queries
 
 if TYPE_CHECKING:
     from uq4r.model import UniQuery4R

@@ -100,8 +100,8 @@ def predict_tracks(
     model: Any, images: torch.Tensor, pixels: np.ndarray, chunk_size: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """One encode of images (T, 3, h, w), queries (source 0, every target) at pixels (M, 2) -> points, flow (T, M, 3)."""
-    from uq4r.eval.motion import frame0_track_queries, tracks_from_queries
     from uq4r.geometry import pixel_to_normalized
+    from uq4r.geometry.motion import frame0_track_queries, tracks_from_queries
 
     T, _, h, w = images.shape
     device = next(model.parameters()).device

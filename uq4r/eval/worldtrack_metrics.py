@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, MOVING_THRESHOLD_M
+from uq4r.geometry.motion import DYNAMIC_PATH_THRESHOLD_M, MOVING_THRESHOLD_M
 
 __all__ = [
     "PROTOCOLS",

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
-from uq4r.eval.motion import MOVING_THRESHOLD_M
+from uq4r.geometry.motion import MOVING_THRESHOLD_M
 from uq4r.precision import PRECISIONS
 
 __all__ = [

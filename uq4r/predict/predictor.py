@@ -10,7 +10,7 @@ Products (all in the frame of camera 0, OpenCV axes, model units; see docs/predi
 - tracks: a grid (or given pixels) of the source frame queried against every frame
   (``point`` -> 3D, ``corr`` -> 2D, visibility logit -> visibility);
 - scene flow and motion masks: queries on a grid of stride ``options.stride_for(H, W)`` on the
-  pairs (0,1), ..., (T-2,T-1) and the reverse (T-1,T-2) (``uq4r.eval.motion``), thresholded
+  pairs (0,1), ..., (T-2,T-1) and the reverse (T-1,T-2) (``uq4r.geometry.motion``), thresholded
   at ``motion_threshold_m`` after multiplying by ``metres_per_unit``;
 - every other head's output (a plugin head: keys no product above reads) on the track queries
   (``heads.<key>.tracks`` (T, Q, ...)) and on the flow grid and pairs (``heads.<key>.flow``
@@ -47,7 +47,7 @@ import torch
 from torch import Tensor
 
 from uq4r import geometry
-from uq4r.eval.motion import motion_mask_pairs, motion_masks_from_flow
+from uq4r.geometry.motion import motion_mask_pairs, motion_masks_from_flow
 from uq4r.inputs import to_unit_range
 from uq4r.precision import inference_precision, precision_name, resolve_precision
 from uq4r.predict.loading import load_predict_model

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from uq4r.eval.align import as_tensor64
+from uq4r.geometry.align import as_tensor64
 
 __all__ = [
     "MOVING_THRESHOLD_M",
