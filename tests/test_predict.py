@@ -300,7 +300,7 @@ def test_frame_slice_and_options():
 
 
 def test_read_input_frames_video_and_selection(tmp_path, room):
-    from uq4r.viz import write_video
+    from uq4r.predict.viz import write_video
 
     frames = [np.full((50, 60, 3), 20 * i, np.uint8) for i in range(6)]
     write_video(tmp_path / "v.mp4", frames, fps=5)

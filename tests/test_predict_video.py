@@ -11,7 +11,7 @@ import torch
 
 from uq4r.io.export import load_predictions, read_ply
 from uq4r.predict import Predictor, main, open_frames, read_input_frames, write_outputs
-from uq4r.windows import WindowStream, predict_windows
+from uq4r.predict.windows import WindowStream, predict_windows
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from uq4r.viz import (
+from uq4r.predict.viz import (
     colorize_depth,
     draw_tracks,
     overlay_mask,

@@ -8,7 +8,7 @@ import torch
 
 from uq4r.io.export import world_points
 from uq4r.predict import PredictOptions, Predictor
-from uq4r.windows import fit_overlap_sim3, predict_windows, sim3_matrix, transform_prediction, window_ranges
+from uq4r.predict.windows import fit_overlap_sim3, predict_windows, sim3_matrix, transform_prediction, window_ranges
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:

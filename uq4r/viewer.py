@@ -125,7 +125,7 @@ def build_scene(
     c2w_R = np.transpose(R, (0, 2, 1))
     wxyz = _rot_to_wxyz(c2w_R)
     thumbs = pred["images"][:, :: max(1, H // 96), :: max(1, W // 96)]
-    from uq4r.viz import track_colors
+    from uq4r.predict.viz import track_colors
 
     tr = pred["tracks_3d"].astype(np.float32)  # (T, Q, 3)
     vis = pred["track_visibility"]

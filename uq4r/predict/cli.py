@@ -310,7 +310,7 @@ def _run(a: argparse.Namespace) -> int:
             K = None if K_input is None else scale_intrinsics(K_input, src.original_size, src.image_size)
             t1 = time.perf_counter()
             estimate = _announce(predictor, src, threads, not a.no_progress, long_default)
-            from uq4r.windows import WindowStream
+            from uq4r.predict.windows import WindowStream
 
             stream = WindowStream(predictor, src, opt.window, opt.window_overlap, intrinsics=K)
             progress = Progress(T, len(stream.ranges), estimate, enabled=not a.no_progress)

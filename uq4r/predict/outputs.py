@@ -1,6 +1,6 @@
 """Output of ``uq4r predict``: predictions.npz, PLY point clouds and pictures (docs/predict.md lists them).
 
-``PredictionWriter`` writes them chunk by chunk (``uq4r.windows.WindowStream`` hands out chunks
+``PredictionWriter`` writes them chunk by chunk (``uq4r.predict.windows.WindowStream`` hands out chunks
 of final frames), so a long video never holds more than a window in memory: every per-frame
 array of predictions.npz is appended to its own ``.npy`` file and the files are stored into the
 (uncompressed) ``.npz`` at the end; per-frame pictures and dynamic clouds are written as their
@@ -141,8 +141,8 @@ class PredictionWriter:
 
         Frame-independent keys in the chunk (``flow_stride``, ...) are read, not written (``close`` does).
         """
-        from uq4r import viz
         from uq4r.io import export
+        from uq4r.predict import viz
 
         start = int(chunk["start"])
         if start != self.done:
@@ -235,8 +235,8 @@ class PredictionWriter:
 
     def close(self, static: Mapping[str, Any]) -> dict[str, Any]:
         """Finish every file (``static``: the frame-independent keys) -> summary of written files."""
-        from uq4r import viz
         from uq4r.io import export
+        from uq4r.predict import viz
 
         if self.done != self.T:
             raise ValueError(f"the chunks covered {self.done} of the {self.T} frames announced")

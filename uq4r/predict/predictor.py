@@ -16,7 +16,7 @@ Products (all in the frame of camera 0, OpenCV axes, model units; see docs/predi
   (``heads.<key>.tracks`` (T, Q, ...)) and on the flow grid and pairs (``heads.<key>.flow``
   (T, Hf, Wf, ...)), decoded in the same passes; every dense head's map as ``dense.<key>``
   (T, h, w) at its own resolution. These are the model's values as they come (not moved into
-  another window's frame by ``uq4r.windows``).
+  another window's frame by ``uq4r.predict.windows``).
 
 Intrinsics: the camera head's (FoV clamped, always finite), or the ``intrinsics`` passed to
 ``predict`` (a known camera, in pixels of the frames given) for every frame.
@@ -25,7 +25,7 @@ Memory: queries are decoded in chunks whose size follows from ``memory_budget_mb
 budget minus the kept encoding, divided by an upper estimate of the working bytes per
 query (``bytes_per_query``), capped by the model's ``chunk_size``. Chunk results move to the
 CPU at once, so device memory after encoding is bounded by the budget. The backbone's own
-peak during ``encode`` is not covered (use windows, ``uq4r.windows``, for long clips).
+peak during ``encode`` is not covered (use windows, ``uq4r.predict.windows``, for long clips).
 
 Precision: ``options.precision`` (``uq4r.precision``); encode and query run inside
 ``inference_precision``, everything else (cameras to matrices, thresholds) in float32.
@@ -399,7 +399,7 @@ class Predictor:
 
         Windows (``options.window``) repeat the encode and the products of their overlap frames.
         """
-        from uq4r.windows import window_ranges
+        from uq4r.predict.windows import window_ranges
 
         H, W = image_size
         st = self.options.stride_for((H, W))
@@ -464,9 +464,9 @@ class Predictor:
         """Like ``predict`` but splits clips longer than ``options.window`` into aligned overlapping windows.
 
         ``intrinsics`` K (3, 3) in pixels of these frames: a known camera for every frame. For
-        long videos ``uq4r predict`` streams windows to disk instead (``uq4r.windows.WindowStream``).
+        long videos ``uq4r predict`` streams windows to disk instead (``uq4r.predict.windows.WindowStream``).
         """
-        from uq4r.windows import predict_windows
+        from uq4r.predict.windows import predict_windows
 
         x = self._as_frames(frames)
         return predict_windows(
