@@ -220,9 +220,9 @@ def _cpu_model() -> str:
 
 
 def _malloc_state() -> str:
-    from uq4r.malloc import tuned_settings
+    from uq4r.runtime.malloc import tuned_settings
 
-    return "tuned (uq4r.malloc)" if tuned_settings() else "default"
+    return "tuned (uq4r.runtime.malloc)" if tuned_settings() else "default"
 
 
 def add_common_args(ap: Any) -> None:
@@ -243,14 +243,14 @@ def add_common_args(ap: Any) -> None:
     ap.add_argument(
         "--precision",
         default="fp32,bf16",
-        help="comma-separated inference precisions compared in one run (fp32, bf16, auto: uq4r.precision's "
+        help="comma-separated inference precisions compared in one run (fp32, bf16, auto: uq4r.runtime.precision's "
         "autocast region with the sensitive parts fp32; default fp32,bf16)",
     )
     ap.add_argument(
         "--malloc",
         choices=("tuned", "default"),
         default="tuned",
-        help="CPU only: keep freed memory for reuse (uq4r.malloc.tune_cpu_malloc) or glibc's defaults",
+        help="CPU only: keep freed memory for reuse (uq4r.runtime.malloc.tune_cpu_malloc) or glibc's defaults",
     )
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--markdown", metavar="PATH")
@@ -258,7 +258,7 @@ def add_common_args(ap: Any) -> None:
 
 def precision_list(spec: str, device: torch.device) -> list[str]:
     """'fp32,bf16' / 'auto' ... -> resolved precision names in order, duplicates dropped (ValueError for unknown names)."""
-    from uq4r.precision import precision_name, resolve_precision
+    from uq4r.runtime.precision import precision_name, resolve_precision
 
     names: list[str] = []
     for part in str(spec).split(","):
@@ -273,7 +273,7 @@ def precision_list(spec: str, device: torch.device) -> list[str]:
 
 def precision_region(name: str, device: torch.device, model: torch.nn.Module | None = None) -> Any:
     """The region that runs ``model`` calls in precision ``name`` ('fp32' | 'bf16')."""
-    from uq4r.precision import inference_precision, resolve_precision
+    from uq4r.runtime.precision import inference_precision, resolve_precision
 
     return inference_precision(resolve_precision(name, device), device, model)
 
@@ -401,7 +401,7 @@ def setup(args: Any) -> tuple[torch.device, torch.dtype, str]:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     if getattr(args, "malloc", "tuned") == "tuned" and device.type == "cpu":
-        from uq4r.malloc import tune_cpu_malloc
+        from uq4r.runtime.malloc import tune_cpu_malloc
 
         tune_cpu_malloc()
     dtype = resolve_dtype(args.dtype)

@@ -15,7 +15,7 @@ from ``torch.profiler`` (self time, calls, share).
 
 The machine's best limit is the best square matmul over fp32 and bf16 (``best_matmul_dtype``,
 ``best_matmul_gflops``; bf16 is ~8x fp32 on CPUs with AMX); every ``--precision`` (default
-fp32 and bf16, ``uq4r.precision``'s region) times the decoder against it, and
+fp32 and bf16, ``uq4r.runtime.precision``'s region) times the decoder against it, and
 ``decoder_flops_ratio_best[Q]`` is the decoder in its fastest precision over that limit.
 
     python benchmarks/limit.py [--quick | --smoke] [--q-list 4096,30000] [--dtype fp32]

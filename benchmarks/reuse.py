@@ -210,7 +210,7 @@ def to_markdown(res: dict[str, Any]) -> str:
             for p, r in res.get("per_precision", {}).items()
         ],
     )
-    return "\n\n".join([head, table, tail, "Per precision (uq4r.precision regions)", per])
+    return "\n\n".join([head, table, tail, "Per precision (uq4r.runtime.precision regions)", per])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -471,7 +471,7 @@ def to_markdown(res: dict[str, Any]) -> str:
             "Peak memory of decoding",
             t4,
             tail,
-            "Precisions (uq4r.precision regions, interleaved)",
+            "Precisions (uq4r.runtime.precision regions, interleaved)",
             t5,
         ]
     )

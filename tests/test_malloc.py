@@ -1,4 +1,4 @@
-"""uq4r.malloc: glibc thresholds are applied once, or the function says it did nothing."""
+"""uq4r.runtime.malloc: glibc thresholds are applied once, or the function says it did nothing."""
 
 from __future__ import annotations
 
@@ -7,9 +7,7 @@ import sys
 
 import pytest
 
-CODE = (
-    "import uq4r.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b == m.tuned_settings(), a)"
-)
+CODE = "import uq4r.runtime.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b == m.tuned_settings(), a)"
 
 
 def _run(env_extra: dict[str, str]) -> str:

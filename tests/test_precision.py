@@ -1,4 +1,4 @@
-"""uq4r.precision: choosing bf16 / fp32, the bf16 region, and how far bf16 outputs stray from fp32."""
+"""uq4r.runtime.precision: choosing bf16 / fp32, the bf16 region, and how far bf16 outputs stray from fp32."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import argparse
 import pytest
 import torch
 
-from uq4r import precision as P
 from uq4r.config import load_config
 from uq4r.factory import create_model
 from uq4r.heads.mlp import mlp2
 from uq4r.layers import fused
 from uq4r.model import QUERY_FIELDS
+from uq4r.runtime import precision as P
 
 # Bounds on |bf16 - fp32| per output (tiny and paper-width models, docs/precision.md): measured medians
 # are 2e-4 .. 2e-3 and maxima 1e-3 .. 1e-2 (bf16 keeps 8 mantissa bits: 4e-3 relative per rounding,
@@ -174,7 +174,7 @@ def test_eval_metrics_of_a_checkpoint_agree_in_bf16_and_fp32(tmp_path) -> None:
     from uq4r.eval.cli import main as eval_main
     from uq4r.eval.protocols import evaluate, synthetic_eval_clips
     from uq4r.io.checkpoint import load_model
-    from uq4r.precision import PrecisionModel
+    from uq4r.runtime.precision import PrecisionModel
 
     ckpt = Path(__file__).parent / "data" / "compat_v0_1_0.ckpt"
     model = load_model(ckpt)

@@ -182,7 +182,7 @@ def test_chunking_respects_memory_budget(room):
 
     small.model.query = spy
     small.predict(frames)
-    from uq4r.precision import inference_precision
+    from uq4r.runtime.precision import inference_precision
 
     with torch.inference_mode(), inference_precision(small.dtype, "cpu", small.model):
         enc = small.model.encode(frames[None])  # in the predictor's precision: a bf16 pyramid is half the bytes
@@ -365,8 +365,8 @@ def test_full_density_with_a_stride_is_refused(tmp_path, room, capsys):
 
 
 def test_default_precision_and_threads(room):
-    from uq4r.precision import cpu_has_fast_bf16
     from uq4r.predict import free_cpu_threads
+    from uq4r.runtime.precision import cpu_has_fast_bf16
 
     p = Predictor("uq4r_tiny", device="cpu")
     assert p.precision == ("bf16" if cpu_has_fast_bf16() else "fp32")

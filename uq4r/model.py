@@ -317,9 +317,9 @@ class UniQuery4R(nn.Module):
         ``dense_only`` skips the camera head and the matcher's target embedding (no cameras, no
         ``match``): the training step's extra single-view depth images need only the dense heads.
         """
-        from uq4r.inputs import param_dtype, prepare_images
+        from uq4r.runtime.inputs import param_dtype, prepare_images
 
-        images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/inputs.py
+        images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/runtime/inputs.py
         feats: BackboneOutput = self.backbone(images)
         pyramid = self.pyramid(feats.layers)
         # M_t: the deepest level (the paper's); tiny configs may attend to a finer one
@@ -521,17 +521,17 @@ class UniQuery4R(nn.Module):
         )
 
     def _check_encoding_dtype(self, enc: EncodedClip) -> None:
-        # a bf16 region keeps the pyramid in bf16 (uq4r.precision); a plain call cannot read it
+        # a bf16 region keeps the pyramid in bf16 (uq4r.runtime.precision); a plain call cannot read it
         if not enc.pyramid or torch.is_autocast_enabled(enc.pyramid[0].device.type):
             return
         have = enc.pyramid[0].dtype
-        from uq4r.inputs import param_dtype
+        from uq4r.runtime.inputs import param_dtype
 
         want = param_dtype(self.fusion)
         if have != want:
             raise ValueError(
                 f"the clip was encoded with a {have} pyramid but the model's fusion weights are {want}: query a clip "
-                f"in the precision it was encoded in (inside the same uq4r.precision.inference_precision region)"
+                f"in the precision it was encoded in (inside the same uq4r.runtime.precision.inference_precision region)"
             )
 
     def _check_query(

@@ -13,7 +13,7 @@ import torch
 
 from uq4r.eval.clips import EVAL_SEED, load_folder_clips, synthetic_eval_clips
 from uq4r.eval.evaluation import evaluate, write_report
-from uq4r.precision import PrecisionModel, add_precision_argument, precision_name, resolve_precision
+from uq4r.runtime.precision import PrecisionModel, add_precision_argument, precision_name, resolve_precision
 
 __all__ = ["main", "BENCHMARKS"]
 

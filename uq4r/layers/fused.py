@@ -6,7 +6,7 @@ one, docs/precision.md); oneDNN applies both as post-ops of the GEMM while its o
 still in cache. Even with no post-op, oneDNN adds the bias in its epilogue, where ``addmm``
 first copies the bias into every output row (a tenth of the bf16 decoder's copies). The fused
 path runs only when it computes what the plain one does: CPU, bf16 input *and* bf16 weights
-(weights cast once, ``uq4r.precision``), no autograd recording, no autocast; everywhere else
+(weights cast once, ``uq4r.runtime.precision``), no autograd recording, no autocast; everywhere else
 the plain ops run (training, fp32, CUDA, autocast regions).
 """
 

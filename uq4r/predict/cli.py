@@ -17,12 +17,12 @@ import torch
 
 from uq4r.errors import UserError, check_at_least, run_cli
 from uq4r.io import safety
-from uq4r.precision import add_precision_argument
 from uq4r.predict.frames import FrameSource, open_frames, parse_frame_slice, parse_intrinsics, scale_intrinsics
 from uq4r.predict.loading import free_cpu_threads
 from uq4r.predict.options import DEFAULT_DEPTH_POINTS, LONG_INPUT_DEPTH_POINTS, LONG_INPUT_MAX_SIDE
 from uq4r.predict.outputs import PredictionWriter
 from uq4r.predict.predictor import Predictor
+from uq4r.runtime.precision import add_precision_argument
 
 __all__ = ["main", "build_parser", "Progress"]
 
@@ -293,7 +293,7 @@ def _run(a: argparse.Namespace) -> int:
                 predictor = Predictor(a.config, device=a.device, **opts)
             threads = None
             if predictor.device.type == "cpu":
-                from uq4r.malloc import tune_cpu_malloc
+                from uq4r.runtime.malloc import tune_cpu_malloc
 
                 tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
                 threads = a.threads or free_cpu_threads()

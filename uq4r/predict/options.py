@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from uq4r.geometry.motion import MOVING_THRESHOLD_M
-from uq4r.precision import PRECISIONS
+from uq4r.runtime.precision import PRECISIONS
 
 __all__ = [
     "PredictOptions",
@@ -60,7 +60,7 @@ class PredictOptions:
     conf_percentile: float = 30.0  # point clouds drop this lowest percentile of depth confidence
     max_fused_points: int = 2_000_000
     fps: float = 10.0  # of the track video
-    precision: str = "auto"  # auto | fp32 | bf16 (uq4r.precision)
+    precision: str = "auto"  # auto | fp32 | bf16 (uq4r.runtime.precision)
 
     def __post_init__(self) -> None:
         if self.track_grid < 1:

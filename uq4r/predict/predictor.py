@@ -27,7 +27,7 @@ query (``bytes_per_query``), capped by the model's ``chunk_size``. Chunk results
 CPU at once, so device memory after encoding is bounded by the budget. The backbone's own
 peak during ``encode`` is not covered (use windows, ``uq4r.predict.windows``, for long clips).
 
-Precision: ``options.precision`` (``uq4r.precision``); encode and query run inside
+Precision: ``options.precision`` (``uq4r.runtime.precision``); encode and query run inside
 ``inference_precision``, everything else (cameras to matrices, thresholds) in float32.
 
 Options come from ``PredictOptions`` defaults, then the config's ``predict:`` section
@@ -48,10 +48,10 @@ from torch import Tensor
 
 from uq4r import geometry
 from uq4r.geometry.motion import motion_mask_pairs, motion_masks_from_flow
-from uq4r.inputs import to_unit_range
-from uq4r.precision import inference_precision, precision_name, resolve_precision
 from uq4r.predict.loading import load_predict_model
 from uq4r.predict.options import PredictOptions
+from uq4r.runtime.inputs import to_unit_range
+from uq4r.runtime.precision import inference_precision, precision_name, resolve_precision
 
 if TYPE_CHECKING:
     from uq4r.model import UniQuery4R
@@ -177,7 +177,7 @@ class Predictor:
             x = x.permute(0, 3, 1, 2)  # (T, H, W, 3) arrays as read by OpenCV / PIL
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"frames must be (T, 3, H, W) or (T, H, W, 3), got shape {tuple(x.shape)}")
-        x = to_unit_range(x, torch.float32, "frames")  # the API's one rule (uq4r/inputs.py)
+        x = to_unit_range(x, torch.float32, "frames")  # the API's one rule (uq4r/runtime/inputs.py)
         H, W = x.shape[-2:]
         if H % self.patch_size or W % self.patch_size:
             raise ValueError(
