@@ -83,8 +83,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 r["step_s"].append(t3 - t2)
     clips = None
     if args.eval_clips:
+        from uq4r.apps.quickstart import held_out_regime
         from uq4r.eval.protocols import evaluate, synthetic_eval_clips
-        from uq4r.lit.quickstart import held_out_regime
 
         d = cfg.data.train.datasets[next(k for k in cfg.data.train.datasets if cfg.data.train.datasets[k] is not None)]
         clips = synthetic_eval_clips(

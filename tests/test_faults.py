@@ -535,8 +535,8 @@ def test_a_video_shorter_than_its_container_says_warns(tmp_path):
 def test_check_parity_fails_when_a_reference_output_is_missing(tmp_path, capsys):
     from test_parity import _other_config
 
-    from uq4r import parity
-    from uq4r.parity import make_vggt_fixture as make_fixture
+    from uq4r.apps import parity
+    from uq4r.apps.parity import make_vggt_fixture as make_fixture
 
     fx = make_fixture(_other_config(), torch.rand(1, 2, 3, 28, 28))
     del fx["aggregated_tokens"]
@@ -560,7 +560,7 @@ def test_demo_overrides_are_yaml_values(capsys):
 
 
 def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkeypatch):
-    import uq4r.lit.quickstart as qs
+    import uq4r.apps.quickstart as qs
     import uq4r.lit.train as train
 
     seen = {}
@@ -585,7 +585,7 @@ def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkey
 
 
 def test_quickstart_training_time_is_the_budget_less_what_ran_and_a_reserve():
-    from uq4r.lit.quickstart import training_minutes
+    from uq4r.apps.quickstart import training_minutes
 
     # 30 min: 10 s of probe + 5 s of baseline evaluation so far; reserve 2 x 5 s + 30 s
     assert training_minutes(30.0, 15.0, 5.0) == pytest.approx(30.0 - (15 + 10 + 30) / 60)

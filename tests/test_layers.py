@@ -290,8 +290,8 @@ def test_layers_is_the_ground_floor_and_vggt_camera_parity_do_not_cycle():
         assert all(m.startswith("uq4r.layers") for m in inner), (path.name, inner)
     vggt = _imports(ROOT / "uq4r" / "backbones" / "vggt.py")
     cam = _imports(ROOT / "uq4r" / "heads" / "camera.py")
-    assert not vggt & {"uq4r.heads.camera", "uq4r.parity"}, vggt
-    assert not cam & {"uq4r.backbones.vggt", "uq4r.parity"}, cam
+    assert not vggt & {"uq4r.heads.camera", "uq4r.apps.parity"}, vggt
+    assert not cam & {"uq4r.backbones.vggt", "uq4r.apps.parity"}, cam
 
 
 # ----------------------------------------------------------------------------- state-dict keys

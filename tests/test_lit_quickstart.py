@@ -2,7 +2,7 @@ import json
 
 from test_lit_train import TINY_QUICKSTART
 
-from uq4r.lit.quickstart import METRIC_KEYS, run_quickstart
+from uq4r.apps.quickstart import METRIC_KEYS, run_quickstart
 
 
 def test_quickstart_writes_metrics_table_and_pictures(tmp_path):

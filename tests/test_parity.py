@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from uq4r import parity
-from uq4r.parity import make_vggt_fixture as make_fixture
-from uq4r.parity import run_vggt_fixture as run_fixture
+from uq4r.apps import parity
+from uq4r.apps.parity import make_vggt_fixture as make_fixture
+from uq4r.apps.parity import run_vggt_fixture as run_fixture
 
 
 @pytest.fixture(scope="module")

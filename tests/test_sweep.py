@@ -209,7 +209,7 @@ def test_unequal_steps_between_variants_fail_validation(tmp_path):
 
 
 def test_budget_measures_steps_once_on_the_reference(tmp_path, monkeypatch, capsys):
-    import uq4r.lit.quickstart as qs
+    import uq4r.apps.quickstart as qs
 
     calls = []
 

@@ -41,7 +41,7 @@ def _make_folder(tmp_path: Path) -> Path:
 
 def test_viewer_serves_scene_headless(tmp_path):
     pytest.importorskip("viser", reason="optional extra 'viewer' (viser) is not installed")
-    from uq4r.viewer import serve
+    from uq4r.apps.viewer import serve
 
     port = _free_port()
     server, h = serve(_make_folder(tmp_path), host="127.0.0.1", port=port, verbose=False)
@@ -58,7 +58,7 @@ def test_viewer_serves_scene_headless(tmp_path):
 
 
 def test_view_command_errors(tmp_path, capsys, monkeypatch):
-    from uq4r import viewer
+    from uq4r.apps import viewer
 
     try:
         viewer.require_viser()
@@ -85,7 +85,7 @@ def _angles_from_axis(position: np.ndarray, look_at: np.ndarray, pts: np.ndarray
 
 def test_initial_view_frames_every_point_and_camera_and_fills_the_view():
     """The initial camera sees every point inside its field of view, and the scene is not a speck in it."""
-    from uq4r.viewer import initial_view
+    from uq4r.apps.viewer import initial_view
 
     g = np.random.default_rng(3)
     pts = g.normal(size=(2000, 3)) * [2.0, 0.5, 1.0] + [0.0, 0.0, 6.0]  # a scene ~6 m in front of camera 0
@@ -111,7 +111,7 @@ def test_initial_view_frames_every_point_and_camera_and_fills_the_view():
 
 def test_served_scene_sets_the_initial_camera(tmp_path):
     pytest.importorskip("viser", reason="optional extra 'viewer' (viser) is not installed")
-    from uq4r.viewer import serve
+    from uq4r.apps.viewer import serve
 
     server, h = serve(_make_folder(tmp_path), host="127.0.0.1", port=_free_port(), verbose=False)
     try:
@@ -125,7 +125,7 @@ def test_served_scene_sets_the_initial_camera(tmp_path):
 
 
 def test_view_help_shows_the_defaults(capsys):
-    from uq4r import viewer
+    from uq4r.apps import viewer
 
     with pytest.raises(SystemExit) as done:
         viewer.main(["--help"])

@@ -19,14 +19,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "describe": ("uq4r.cli:describe_main", "one component: its arguments with defaults, declared inputs and outputs"),
     "config": ("uq4r.cli:config_main", "print a resolved config (with overrides)"),
     "conformance": ("uq4r.cli:conformance_main", "hold a plugin module's components to their declarations"),
-    "check-parity": ("uq4r.parity:main", "compare our backbone with a reference parity fixture"),
+    "check-parity": ("uq4r.apps.parity:main", "compare our backbone with a reference parity fixture"),
     "train": ("uq4r.lit.train:main", "train a model from a config"),
-    "quickstart": ("uq4r.lit.quickstart:main", "train the tiny model on synthetic data, evaluate, write pictures"),
+    "quickstart": ("uq4r.apps.quickstart:main", "train the tiny model on synthetic data, evaluate, write pictures"),
     "eval": ("uq4r.eval.cli:main", "evaluate a checkpoint (WorldTrack, camera, video depth)"),
     "sweep": ("uq4r.sweep:main", "run an ablation grid and collect a results table"),
     "compare": ("uq4r.sweep.compare:main", "config, provenance and metric differences of runs or sweep variants"),
     "predict": ("uq4r.predict:main", "predict cameras, depth, tracks, flow and motion masks for a video"),
-    "view": ("uq4r.viewer:main", "open a 3D viewer on a predict output folder"),
+    "view": ("uq4r.apps.viewer:main", "open a 3D viewer on a predict output folder"),
 }
 
 

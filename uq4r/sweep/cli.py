@@ -186,7 +186,7 @@ def _measured_steps(
     else:
         import torch
 
-        from uq4r.lit.quickstart import probe_step_seconds
+        from uq4r.apps.quickstart import probe_step_seconds
 
         threads = torch.get_num_threads()
         if max_parallel > 1 and "OMP_NUM_THREADS" not in os.environ:  # as each parallel run will have
