@@ -32,7 +32,7 @@ import pytest
 import torch
 from pickle_payloads import creates
 
-from uq4r.data import exporters as ex
+from uq4r.data import format_writers as ex
 from uq4r.data.dynamic_replica import DynamicReplicaDataset, pytorch3d_to_opencv, read_trajectory_pth
 from uq4r.data.sample import validate_sample
 from uq4r.data.sampler import ClipDataset, RawClip

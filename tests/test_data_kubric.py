@@ -27,7 +27,7 @@ import pytest
 import torch
 from pickle_payloads import creates
 
-from uq4r.data import exporters as ex
+from uq4r.data import format_writers as ex
 from uq4r.data.kubric import KubricDataset, read_kubric_annotation
 from uq4r.data.safe_pickle import UnsafePickleError, load_npy, safe_unpickle
 from uq4r.data.sample import validate_sample

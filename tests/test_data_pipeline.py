@@ -9,7 +9,7 @@ import torch
 
 from uq4r.data.augment import ClipAugment
 from uq4r.data.collate import collate_samples
-from uq4r.data.exporters import synthetic_raw_clip, write_png
+from uq4r.data.format_writers import synthetic_raw_clip, write_png
 from uq4r.data.mixture import PAPER_MIXTURE, MixtureDataset
 from uq4r.data.sample import validate_sample
 from uq4r.data.sampler import clip_to_sample, resize_clip, sample_clip_frames

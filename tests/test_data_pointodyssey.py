@@ -23,7 +23,7 @@ import pytest
 import torch
 from pickle_payloads import creates
 
-from uq4r.data import exporters as ex
+from uq4r.data import format_writers as ex
 from uq4r.data.pointodyssey import PointOdysseyDataset, read_depth_png_u16, read_npz_headers, read_npz_rows
 from uq4r.data.sample import validate_sample
 

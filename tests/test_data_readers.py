@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from uq4r.data import exporters as ex
+from uq4r.data import format_writers as ex
 from uq4r.data.folder import FolderDataset
 from uq4r.data.sample import validate_sample
 from uq4r.data.sintel import SintelDataset, read_dpt

@@ -26,7 +26,7 @@ import pytest
 import torch
 from pickle_payloads import creates
 
-from uq4r.data import exporters as ex
+from uq4r.data import format_writers as ex
 from uq4r.data.sample import validate_sample
 from uq4r.data.tapvid3d import TapVid3DDataset, read_tapvid3d
 

@@ -16,7 +16,7 @@ from safetensors.torch import load_file, save_file
 
 from uq4r.cli import main as uq4r
 from uq4r.config import load_config
-from uq4r.data import exporters
+from uq4r.data import format_writers as exporters
 from uq4r.factory import create_model
 from uq4r.io.checkpoint import model_state_dict, read_checkpoint
 

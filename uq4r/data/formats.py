@@ -1,6 +1,6 @@
 """What readers and fixture writers share: on-disk format constants, the "synthetic" root, the scan loop.
 
-Readers import this small module instead of ``uq4r.data.exporters`` (the fixture writer, which pulls
+Readers import this small module instead of ``uq4r.data.format_writers`` (the fixture writer, which pulls
 in the procedural generator); the exporters register themselves here for ``resolve_root``.
 """
 
@@ -20,7 +20,7 @@ __all__ = ["SINTEL_TAG", "P3D_FLIP", "register_synthetic_writer", "resolve_root"
 SINTEL_TAG = 202021.25  # first float of every Sintel .dpt / .cam file
 P3D_FLIP = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # OpenCV <-> PyTorch3D camera axes
 
-# format name -> fn(root) writing a tiny synthetic clip in that format; filled by uq4r.data.exporters
+# format name -> fn(root) writing a tiny synthetic clip in that format; filled by uq4r.data.format_writers
 _SYNTHETIC_WRITERS: dict[str, Callable[[Path], object]] = {}
 
 T = TypeVar("T")
@@ -53,7 +53,7 @@ def resolve_root(root: str | Path, fmt: str) -> Path:
     if fmt not in _SYNTHETIC_WRITERS:
         raise KeyError(
             f"no synthetic writer for format '{fmt}'; known: {sorted(_SYNTHETIC_WRITERS)} "
-            "(uq4r.data.exporters registers them when uq4r.data is imported)"
+            "(uq4r.data.format_writers registers them when uq4r.data is imported)"
         )
     out = Path(tempfile.gettempdir()) / f"uq4r_synthetic_{fmt}_{_writer_version(_SYNTHETIC_WRITERS[fmt])}"
     if not (out / ".complete").exists():
