@@ -22,6 +22,7 @@ import fnmatch
 import importlib
 import inspect
 import os
+import pkgutil
 import sys
 import warnings
 from collections.abc import Callable, Iterable, Mapping
@@ -53,6 +54,7 @@ __all__ = [
     "add_search_dirs",
     "import_plugin",
     "import_modules",
+    "import_submodules",
     "load_entry_point_plugins",
 ]
 
@@ -385,6 +387,17 @@ def import_plugin(mod: str, source: str = "imports:") -> Any:
             f"plugin module '{mod}' (listed in {source}) failed to import{_where_it_failed(err)}: "
             f"{type(err).__name__}: {msg}"
         ) from err
+
+
+def import_submodules(package_name: str, package_path: list[str]) -> list[str]:
+    """Import all non-private modules below ``package_name`` so their decorators register; returns their names."""
+    names = []
+    for info in pkgutil.iter_modules(package_path):
+        if info.name.startswith("_"):
+            continue
+        importlib.import_module(f"{package_name}.{info.name}")
+        names.append(info.name)
+    return names
 
 
 def import_modules(

@@ -1,5 +1,5 @@
 """losses: registered components (every module here is imported so it registers)."""
 
-from uq4r._autoimport import import_submodules
+from uq4r.registry import import_submodules
 
 __all__ = import_submodules(__name__, __path__)
