@@ -7,9 +7,12 @@ import json
 import pytest
 import torch
 
+from uq4r.apps.parity import da3_config_from_reference, run_da3_fixture
 from uq4r.backbones import da3
 from uq4r.backbones.base import BackboneOutput
-from uq4r.backbones.pretrained import PRETRAINED, CheckpointError, load_pretrained
+from uq4r.backbones.pretrained import PRETRAINED
+from uq4r.io.state_dict import CheckpointError
+from uq4r.io.weights import load_pretrained
 from uq4r.registry import BACKBONES
 
 DA3_NAMES = ["da3_vit", "da3_giant", "da3_large", "da3_base", "da3_small", "da3_tiny"]
@@ -31,7 +34,7 @@ def manifests(shared_dir):
 
 
 def _tiny_from_fixture(fixture, **kw) -> da3.DA3ViT:
-    m = da3.DA3ViT(**da3.config_from_reference(fixture["config"], fixture["out_layers"]), **kw)
+    m = da3.DA3ViT(**da3_config_from_reference(fixture["config"], fixture["out_layers"]), **kw)
     m.load_state_dict(fixture["state_dict"], strict=True)
     return m.eval()
 
@@ -39,7 +42,7 @@ def _tiny_from_fixture(fixture, **kw) -> da3.DA3ViT:
 # ----------------------------------------------------------------------------- parity
 @pytest.mark.parametrize("variant", ["outputs", "outputs_saddle_balanced"])
 def test_parity_on_shipped_fixture(fixture, variant):
-    ours = da3.run_fixture(fixture, variant)
+    ours = run_da3_fixture(fixture, variant)
     ref = fixture[variant]
     for k in range(4):
         assert ours[f"feats.{k}"].shape == ref["feats"][k].shape
@@ -73,9 +76,9 @@ def test_embedding_matches_reference_debug_tokens(fixture):
 
 def test_run_fixture_rejects_unknown_variant_and_incomplete_fixture(fixture):
     with pytest.raises(KeyError, match="variant"):
-        da3.run_fixture(fixture, "outputs_bogus")
+        run_da3_fixture(fixture, "outputs_bogus")
     with pytest.raises(KeyError, match="state_dict"):
-        da3.run_fixture({k: v for k, v in fixture.items() if k != "state_dict"})
+        run_da3_fixture({k: v for k, v in fixture.items() if k != "state_dict"})
 
 
 def test_run_fixture_other_size_batch_and_shape_built_from_our_module():
@@ -96,7 +99,7 @@ def test_run_fixture_other_size_batch_and_shape_built_from_our_module():
         cat_token=True,
     )
     out_layers = [2, 3, 4, 5]
-    m = da3.DA3ViT(**da3.config_from_reference(cfg, out_layers))
+    m = da3.DA3ViT(**da3_config_from_reference(cfg, out_layers))
     with torch.no_grad():
         for p in m.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -106,8 +109,8 @@ def test_run_fixture_other_size_batch_and_shape_built_from_our_module():
         first = m.forward_tokens(images, "first")
         saddle = m.forward_tokens(images, "saddle_balanced")
     fx = {"config": cfg, "out_layers": out_layers, "state_dict": m.state_dict(), "images": images}
-    got = da3.run_fixture(fx, "outputs")
-    got_s = da3.run_fixture(fx, "outputs_saddle_balanced")
+    got = run_da3_fixture(fx, "outputs")
+    got_s = run_da3_fixture(fx, "outputs_saddle_balanced")
     for k in range(4):
         assert got[f"feats.{k}"].shape == (2, 4, 3 * 6, 64)
         torch.testing.assert_close(got[f"feats.{k}"], first.feats[k])
@@ -161,7 +164,7 @@ def test_parity_against_reference_package_batch2_nonsquare(case):
     for strategy, variant in (("first", "outputs"), ("saddle_balanced", "outputs_saddle_balanced")):
         with torch.no_grad():
             expect = ref.get_intermediate_layers(images.clone(), out_layers, ref_view_strategy=strategy)[0]
-        got = da3.run_fixture(fx, variant)
+        got = run_da3_fixture(fx, variant)
         if strategy != "first":
             assert (got["ref_view_index"] != 0).any()  # the reordering path really runs
         for k, (feat, cam) in enumerate(expect):
@@ -448,7 +451,7 @@ def test_filter_refuses_ambiguous_nested_checkpoints(fixture):
     nested = {f"model.{m}.backbone.pretrained.{k}": v for m in ("da3", "da3_metric") for k, v in sd.items()}
     with pytest.raises(ValueError, match="2 DA3 encoders"):
         da3.checkpoint_filter_fn(nested)
-    from uq4r.backbones.pretrained import strip_prefix
+    from uq4r.io.weights import strip_prefix
 
     m = load_pretrained(da3.da3_tiny(), strip_prefix(nested, "model.da3."))
     assert torch.equal(m.camera_token, sd["camera_token"])

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from uq4r.errors import UserError
-from uq4r.factory import create_model
-from uq4r.io.checkpoint import load_model, read_checkpoint, save_model_checkpoint
+from uq4r.factory import create_model, load_model
+from uq4r.io.checkpoint import read_checkpoint, save_model_checkpoint
 from uq4r.io.state_dict import CheckpointError
 
 SMALL = {"dim": 32, "backbone.embed_dim": 32}

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import torch
 
-from uq4r.io.checkpoint import load_model, read_checkpoint
+from uq4r.factory import load_model
+from uq4r.io.checkpoint import read_checkpoint
 
 DATA = Path(__file__).parent / "data"
 

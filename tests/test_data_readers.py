@@ -97,7 +97,6 @@ def test_scan_sequences_skips_with_a_warning_or_raises_when_strict():
 def test_readers_take_format_constants_from_formats_not_the_fixture_writer():
     from uq4r.data import formats
 
-    assert ex.SINTEL_TAG == formats.SINTEL_TAG and ex.resolve_root is formats.resolve_root
     with pytest.raises(KeyError, match="no synthetic writer for format 'nope'"):
         formats.resolve_root("synthetic", "nope")
     assert formats.resolve_root("/some/where", "nope").as_posix() == "/some/where"

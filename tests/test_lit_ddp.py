@@ -44,7 +44,7 @@ def test_ddp_two_cpu_processes_identical_weights(tmp_path):
     for k in w0:
         torch.testing.assert_close(w0[k], w1[k], atol=0, rtol=0, msg=k)
     # and training moved the weights (the ranks agree on something non-trivial)
-    from uq4r.io.checkpoint import load_model
+    from uq4r.factory import load_model
 
     trained = load_model(tmp_path / "run" / "checkpoints" / "last.ckpt").state_dict()
     for k in w0:

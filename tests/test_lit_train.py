@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from uq4r.config import load_config
-from uq4r.io.checkpoint import load_model, read_checkpoint
+from uq4r.factory import load_model
+from uq4r.io.checkpoint import read_checkpoint
 from uq4r.lit.train import FrozenBackboneEval, fit, prepare
 
 TINY = [

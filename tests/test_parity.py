@@ -33,9 +33,6 @@ def test_cli_on_shipped_fixtures(shared_dir, capsys):
 
 
 def test_cli_on_shipped_da3_fixture(shared_dir, capsys):
-    da3 = pytest.importorskip("uq4r.backbones.da3")
-    if not hasattr(da3, "run_fixture"):
-        pytest.skip("uq4r.backbones.da3.run_fixture not written yet")
     path = shared_dir / "fixtures" / "da3" / "da3_tiny_parity.pt"
     diffs = parity.check_parity(path)
     assert any(k.startswith("outputs/feats.") for k in diffs)

@@ -173,7 +173,7 @@ def test_eval_metrics_of_a_checkpoint_agree_in_bf16_and_fp32(tmp_path) -> None:
 
     from uq4r.eval.cli import main as eval_main
     from uq4r.eval.protocols import evaluate, synthetic_eval_clips
-    from uq4r.io.checkpoint import load_model
+    from uq4r.factory import load_model
     from uq4r.runtime.precision import PrecisionModel
 
     ckpt = Path(__file__).parent / "data" / "compat_v0_1_0.ckpt"

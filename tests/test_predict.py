@@ -194,9 +194,9 @@ def test_chunking_respects_memory_budget(room):
 
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
-    from uq4r.backbones.pretrained import CheckpointError
     from uq4r.factory import create_model
     from uq4r.io.checkpoint import save_model_checkpoint
+    from uq4r.io.state_dict import CheckpointError
 
     torch.manual_seed(1)
     model = create_model("uq4r_tiny")

@@ -6,9 +6,11 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from uq4r.backbones.pretrained import PRETRAINED, CheckpointError, load_pretrained
+from uq4r.backbones.pretrained import PRETRAINED
 from uq4r.backbones.vggt import VGGT_CFGS, VGGTAggregator, vggt_tiny
 from uq4r.heads.camera import CameraHead
+from uq4r.io.state_dict import CheckpointError
+from uq4r.io.weights import load_pretrained
 
 SMALL = dict(VGGT_CFGS["vggt_tiny"], img_size=28, depth=2, out_layers=(0, 0, 1, 1))
 

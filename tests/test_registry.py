@@ -128,7 +128,8 @@ def test_component_in_the_wrong_role_fails_at_build_naming_the_role():
 
 def test_checkpoint_naming_a_renamed_component_still_loads(tmp_path, monkeypatch):
     """Checkpoints store component names: after a rename (old name kept as an alias) they load unchanged."""
-    from uq4r.io.checkpoint import load_model, save_model_checkpoint
+    from uq4r.factory import load_model
+    from uq4r.io.checkpoint import save_model_checkpoint
     from uq4r.registry import FUSIONS
 
     model = uq4r.create_model("uq4r_tiny", **{"decoder.num_blocks": 1}).eval()

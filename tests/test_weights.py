@@ -10,14 +10,8 @@ from safetensors.torch import save_file
 
 from uq4r.factory import create_model
 from uq4r.io.state_dict import CheckpointError
-from uq4r.io.weights import (
-    LAYOUTS,
-    detect_layout,
-    freeze_backbone,
-    load_part_weights,
-    pop_weights,
-    published_weights_skipped,
-)
+from uq4r.io.weights import LAYOUTS, detect_layout, load_part_weights, pop_weights, published_weights_skipped
+from uq4r.lit.freezing import freeze_backbone
 
 DA3 = {
     "model.backbone": {

@@ -32,8 +32,6 @@ from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIO
 if TYPE_CHECKING:
     from omegaconf import DictConfig
 
-    from uq4r.io.weights import WeightsReport
-
 __all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS"]
 
 
@@ -190,7 +188,6 @@ class UniQuery4R(nn.Module):
     """
 
     config: DictConfig  # set by create_model (the full config)
-    published_weights: list[WeightsReport]
 
     def __init__(
         self,
@@ -213,9 +210,6 @@ class UniQuery4R(nn.Module):
         matcher: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        from uq4r.io.weights import apply_published_weights, pop_weights  # `weights: PATH` keys of the two nodes
-
-        backbone, camera_head, published = pop_weights(backbone, camera_head)
         self.dim = dim
         self.chunk_size = int(chunk_size)
         if tile_size is not None and int(tile_size) < 1:
@@ -300,7 +294,7 @@ class UniQuery4R(nn.Module):
         )
         if getattr(self.camera_head, "match_motion", None) is not None and self.matcher is None:
             raise ValueError("model.camera_head.match_motion reads the matcher's keys, but model.matcher is null")
-        self.published_weights = apply_published_weights(self, published)
+        self.published_weights: list[Any] = []  # the WeightsReport of each `weights:` file create_model loads
 
     # -- encoding -----------------------------------------------------------------------
     def _camera_match_inputs(self, pyramid: list[Tensor], match: dict[str, Tensor]) -> dict[str, Any]:

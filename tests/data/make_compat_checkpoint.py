@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from uq4r.config import load_config
-from uq4r.io.checkpoint import load_model
+from uq4r.factory import load_model
 from uq4r.lit.train import fit
 
 HERE = Path(__file__).parent

@@ -6,7 +6,7 @@ We build our module from the config, load the weights strictly, run the images a
 report the max absolute difference of every stored output. Two formats are recognised:
 
 * VGGT (``aggregated_tokens`` / ``pose_enc_list`` present): ``run_vggt_fixture`` (below);
-* DA3 (``outputs`` and optional ``outputs_<strategy>`` dicts): ``uq4r.backbones.da3.run_fixture``
+* DA3 (``outputs`` and optional ``outputs_<strategy>`` dicts): ``uq4r.apps.parity.run_da3_fixture``
   once per stored variant; names are prefixed with the variant (``outputs/feats.0``).
 
 A stored output that we do not produce, or produce with another shape, counts as an
@@ -20,7 +20,7 @@ import argparse
 import math
 import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -36,6 +36,8 @@ __all__ = [
     "build_vggt_pair",
     "run_vggt_fixture",
     "make_vggt_fixture",
+    "da3_config_from_reference",
+    "run_da3_fixture",
 ]
 
 VGGT_OUTPUT_KEYS = ("aggregated_tokens", "patch_start_idx", "pose_enc_list", "extrinsic_last")
@@ -43,7 +45,7 @@ VGGT_OUTPUT_KEYS = ("aggregated_tokens", "patch_start_idx", "pose_enc_list", "ex
 
 def load_fixture(path: str | os.PathLike) -> dict[str, Any]:
     """Read a parity fixture (torch file, ``weights_only``) into a dict; clear errors for bad files."""
-    from uq4r.io.checkpoint import load_torch_file
+    from uq4r.io.torch_files import load_torch_file
 
     fixture = load_torch_file(path, "parity fixture")
     if not isinstance(fixture, Mapping):
@@ -122,11 +124,9 @@ def _run(fixture: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, str]]:
             if key not in fixture:
                 diffs[key], notes[key] = math.inf, "reference output missing from the fixture"
         return diffs, notes
-    from uq4r.backbones.da3 import run_fixture as da3_run_fixture
-
     diffs, notes = {}, {}  # typed by the vggt branch's compare_outputs above
     for variant in _da3_variants(fixture):
-        ours = da3_run_fixture(fixture, variant)
+        ours = run_da3_fixture(fixture, variant)
         d, n = compare_outputs(ours, flatten_outputs(fixture[variant]))
         diffs.update({f"{variant}/{k}": v for k, v in d.items()})
         notes.update({f"{variant}/{k}": v for k, v in n.items()})
@@ -188,7 +188,7 @@ def build_vggt_pair(config: Mapping[str, Any]) -> tuple[Any, Any, int]:
 
 
 def _vggt_sd_split(sd: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    from uq4r.backbones.pretrained import strip_prefix
+    from uq4r.io.weights import strip_prefix
 
     return strip_prefix(sd, "aggregator."), strip_prefix(sd, "camera_head.")
 
@@ -254,3 +254,86 @@ def make_vggt_fixture(config: Mapping[str, Any], images: Tensor, seed: int = 0, 
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+# ----------------------------------------------------------------------------- DA3
+def da3_config_from_reference(cfg: Mapping[str, Any], out_layers: Sequence[int]) -> dict[str, Any]:
+    """DA3 ``DinoVisionTransformer`` kwargs (as stored in a parity fixture) -> DA3ViT kwargs."""
+    if int(cfg.get("num_register_tokens", 0)) != 0:
+        raise ValueError(f"DA3ViT has no register tokens; the reference config asks for {cfg['num_register_tokens']}")
+    if int(cfg.get("in_chans", 3)) != 3:
+        raise ValueError(f"DA3ViT takes RGB input; the reference config has in_chans={cfg['in_chans']}")
+    if int(cfg.get("alt_start", -1)) < 0:
+        raise ValueError("DA3ViT always alternates per-view/joint attention; reference alt_start is -1")
+    ffn = str(cfg.get("ffn_layer", "mlp"))
+    if ffn not in ("mlp", "swiglu", "swiglufused"):
+        raise ValueError(f"unsupported reference ffn_layer {ffn!r}")
+    depth = int(cfg["depth"])
+
+    def start(key: str) -> int:
+        v = int(cfg.get(key, -1))
+        return depth if v < 0 else v  # -1 = off in DA3
+
+    return dict(
+        embed_dim=int(cfg["embed_dim"]),
+        depth=depth,
+        num_heads=int(cfg["num_heads"]),
+        mlp_ratio=float(cfg.get("mlp_ratio", 4.0)),
+        ffn_layer="mlp" if ffn == "mlp" else "swiglu",
+        patch_size=int(cfg.get("patch_size", 14)),
+        img_size=int(cfg.get("img_size", 518)),
+        out_layers=tuple(int(i) for i in out_layers),
+        alt_start=int(cfg["alt_start"]),
+        qknorm_start=start("qknorm_start"),
+        rope_start=start("rope_start"),
+        rope_freq=float(cfg.get("rope_freq", 100)),
+        init_values=cfg.get("init_values", 1.0),
+        qkv_bias=bool(cfg.get("qkv_bias", True)),
+        proj_bias=bool(cfg.get("proj_bias", True)),
+        ffn_bias=bool(cfg.get("ffn_bias", True)),
+        cat_token=bool(cfg.get("cat_token", True)),
+        interpolate_offset=float(cfg.get("interpolate_offset", 0.1)),
+        interpolate_antialias=bool(cfg.get("interpolate_antialias", False)),
+    )
+
+
+def run_da3_fixture(fixture: Mapping[str, Any], variant: str = "outputs") -> dict[str, Tensor]:
+    """Run our DA3ViT on a DA3 parity fixture; returns "feats.k" (B, T, N, C_out), "camera_tokens.k" (B, T, C_out).
+
+    ``variant`` names the fixture entry to reproduce: ``"outputs"`` (view 0 is the
+    reference) or ``"outputs_<strategy>"`` (DA3's automatic reordering, e.g.
+    ``"outputs_saddle_balanced"``), which also returns "ref_view_index" (B,).
+    ``fixture["images"]`` is already normalized, so normalization is skipped.
+    """
+    from uq4r.backbones.da3 import REF_VIEW_STRATEGIES, DA3ViT, checkpoint_filter_fn
+
+    for key in ("config", "out_layers", "state_dict", "images"):
+        if key not in fixture:
+            raise KeyError(f"DA3 parity fixture lacks '{key}' (has {sorted(fixture)})")
+    if variant == "outputs":
+        strategy = "first"
+    elif variant.startswith("outputs_") and variant[len("outputs_") :] in REF_VIEW_STRATEGIES:
+        strategy = variant[len("outputs_") :]
+    else:
+        raise KeyError(
+            f"unknown DA3 fixture variant {variant!r}; use 'outputs' or one of "
+            f"{['outputs_' + s for s in REF_VIEW_STRATEGIES]}"
+        )
+    images = fixture["images"]
+    if not isinstance(images, Tensor) or images.ndim != 5:
+        raise ValueError(
+            f"fixture images must be a (B, T, 3, H, W) tensor, got {getattr(images, 'shape', type(images))}"
+        )
+    kwargs = da3_config_from_reference(fixture["config"], fixture["out_layers"])
+    model = DA3ViT(**kwargs, ref_view_strategy=strategy)
+    model.load_state_dict(checkpoint_filter_fn(fixture["state_dict"]), strict=True)
+    model.eval()
+    with torch.no_grad():
+        out = model.forward_tokens(images.float(), strategy)
+    result: dict[str, Tensor] = {}
+    for k, (f, c) in enumerate(zip(out.feats, out.cameras)):
+        result[f"feats.{k}"] = f
+        result[f"camera_tokens.{k}"] = c
+    if strategy != "first":
+        result["ref_view_index"] = out.ref_view
+    return result

@@ -58,7 +58,8 @@ from uq4r.backbones.base import (
     check_out_layers,
     per_view_tokens,
 )
-from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained
+from uq4r.backbones.pretrained import PretrainedCfg, register_pretrained
+from uq4r.io.weights import load_pretrained
 from uq4r.layers.attention import Attention as DA3Attention
 from uq4r.layers.block import Block as DA3Block
 from uq4r.layers.block import maybe_checkpoint
@@ -80,8 +81,6 @@ __all__ = [
     "rope_2d_tables",
     "apply_rope_2d",
     "checkpoint_filter_fn",
-    "config_from_reference",
-    "run_fixture",
     "da3_vit",
     "da3_giant",
     "da3_large",
@@ -525,84 +524,3 @@ def da3_small(pretrained: str | None = None, device: str | torch.device | None =
 def da3_tiny(pretrained: str | None = None, device: str | torch.device | None = None, **overrides: Any) -> DA3ViT:
     """CPU-sized DA3 encoder (the parity fixture's config): width 48, 12 blocks, SwiGLU."""
     return _create("da3_tiny", pretrained, device, **overrides)
-
-
-# ----------------------------------------------------------------------------- parity
-def config_from_reference(cfg: Mapping[str, Any], out_layers: Sequence[int]) -> dict[str, Any]:
-    """DA3 ``DinoVisionTransformer`` kwargs (as stored in a parity fixture) -> DA3ViT kwargs."""
-    if int(cfg.get("num_register_tokens", 0)) != 0:
-        raise ValueError(f"DA3ViT has no register tokens; the reference config asks for {cfg['num_register_tokens']}")
-    if int(cfg.get("in_chans", 3)) != 3:
-        raise ValueError(f"DA3ViT takes RGB input; the reference config has in_chans={cfg['in_chans']}")
-    if int(cfg.get("alt_start", -1)) < 0:
-        raise ValueError("DA3ViT always alternates per-view/joint attention; reference alt_start is -1")
-    ffn = str(cfg.get("ffn_layer", "mlp"))
-    if ffn not in ("mlp", "swiglu", "swiglufused"):
-        raise ValueError(f"unsupported reference ffn_layer {ffn!r}")
-    depth = int(cfg["depth"])
-
-    def start(key: str) -> int:
-        v = int(cfg.get(key, -1))
-        return depth if v < 0 else v  # -1 = off in DA3
-
-    return dict(
-        embed_dim=int(cfg["embed_dim"]),
-        depth=depth,
-        num_heads=int(cfg["num_heads"]),
-        mlp_ratio=float(cfg.get("mlp_ratio", 4.0)),
-        ffn_layer="mlp" if ffn == "mlp" else "swiglu",
-        patch_size=int(cfg.get("patch_size", 14)),
-        img_size=int(cfg.get("img_size", 518)),
-        out_layers=tuple(int(i) for i in out_layers),
-        alt_start=int(cfg["alt_start"]),
-        qknorm_start=start("qknorm_start"),
-        rope_start=start("rope_start"),
-        rope_freq=float(cfg.get("rope_freq", 100)),
-        init_values=cfg.get("init_values", 1.0),
-        qkv_bias=bool(cfg.get("qkv_bias", True)),
-        proj_bias=bool(cfg.get("proj_bias", True)),
-        ffn_bias=bool(cfg.get("ffn_bias", True)),
-        cat_token=bool(cfg.get("cat_token", True)),
-        interpolate_offset=float(cfg.get("interpolate_offset", 0.1)),
-        interpolate_antialias=bool(cfg.get("interpolate_antialias", False)),
-    )
-
-
-def run_fixture(fixture: Mapping[str, Any], variant: str = "outputs") -> dict[str, Tensor]:
-    """Run our DA3ViT on a DA3 parity fixture; returns "feats.k" (B, T, N, C_out), "camera_tokens.k" (B, T, C_out).
-
-    ``variant`` names the fixture entry to reproduce: ``"outputs"`` (view 0 is the
-    reference) or ``"outputs_<strategy>"`` (DA3's automatic reordering, e.g.
-    ``"outputs_saddle_balanced"``), which also returns "ref_view_index" (B,).
-    ``fixture["images"]`` is already normalized, so normalization is skipped.
-    """
-    for key in ("config", "out_layers", "state_dict", "images"):
-        if key not in fixture:
-            raise KeyError(f"DA3 parity fixture lacks '{key}' (has {sorted(fixture)})")
-    if variant == "outputs":
-        strategy = "first"
-    elif variant.startswith("outputs_") and variant[len("outputs_") :] in REF_VIEW_STRATEGIES:
-        strategy = variant[len("outputs_") :]
-    else:
-        raise KeyError(
-            f"unknown DA3 fixture variant {variant!r}; use 'outputs' or one of "
-            f"{['outputs_' + s for s in REF_VIEW_STRATEGIES]}"
-        )
-    images = fixture["images"]
-    if not isinstance(images, Tensor) or images.ndim != 5:
-        raise ValueError(
-            f"fixture images must be a (B, T, 3, H, W) tensor, got {getattr(images, 'shape', type(images))}"
-        )
-    kwargs = config_from_reference(fixture["config"], fixture["out_layers"])
-    model = DA3ViT(**kwargs, ref_view_strategy=strategy)
-    model.load_state_dict(checkpoint_filter_fn(fixture["state_dict"]), strict=True)
-    model.eval()
-    with torch.no_grad():
-        out = model.forward_tokens(images.float(), strategy)
-    result: dict[str, Tensor] = {}
-    for k, (f, c) in enumerate(zip(out.feats, out.cameras)):
-        result[f"feats.{k}"] = f
-        result[f"camera_tokens.{k}"] = c
-    if strategy != "first":
-        result["ref_view_index"] = out.ref_view
-    return result

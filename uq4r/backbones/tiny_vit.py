@@ -25,8 +25,6 @@ from uq4r.registry import BACKBONES
 
 __all__ = ["TinyViT", "sincos_2d", "with_camera_tokens", "alternating_block"]
 
-_MEAN, _STD = IMAGENET_MEAN, IMAGENET_STD  # old private names, imported by earlier plugins
-
 
 def sincos_2d(h: int, w: int, dim: int, device=None, dtype=torch.float32) -> Tensor:
     """Fixed 2D sin-cos embedding of an h x w grid -> (h*w, dim); dim divisible by 4."""

@@ -42,7 +42,8 @@ from uq4r.backbones.base import (
     check_out_layers,
     per_view_tokens,
 )
-from uq4r.backbones.pretrained import PretrainedCfg, load_pretrained, register_pretrained, strip_prefix
+from uq4r.backbones.pretrained import PretrainedCfg, register_pretrained
+from uq4r.io.weights import load_pretrained, strip_prefix
 from uq4r.layers.attention import Attention
 from uq4r.layers.block import Block, maybe_checkpoint
 from uq4r.layers.pos_embed import resample_abs_pos_embed
@@ -372,7 +373,7 @@ register_pretrained(
         licence="VGGT License (custom Meta licence, non-commercial research use)",
         source="https://huggingface.co/facebook/VGGT-1B (model.pt; keys aggregator.*, camera_head.*, ...)",
         input_size=(3, 518, 518),
-        notes="Load with uq4r.backbones.pretrained.load_pretrained(aggregator, path); the camera head with "
+        notes="Load with uq4r.io.weights.load_pretrained(aggregator, path); the camera head with "
         "CameraHead.checkpoint_filter_fn. Point/depth/track heads are dropped.",
     )
 )

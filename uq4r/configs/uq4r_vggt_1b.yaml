@@ -1,5 +1,5 @@
 # UniQuery4R on VGGT-1B (aggregator layers 4/11/17/23 -> 2048-D tokens) with VGGT's camera head.
-# Load VGGT weights: uq4r.backbones.pretrained.load_pretrained(model.backbone, "model.pt") and
+# Load VGGT weights: uq4r.io.weights.load_pretrained(model.backbone, "model.pt") and
 # the same for model.camera_head (each module maps VGGT's aggregator./camera_head. prefixes).
 _base_: base
 name: uq4r_vggt_1b

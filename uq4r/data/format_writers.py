@@ -5,7 +5,6 @@
 Sintel or plain-folder data. Each format registers a tiny-clip writer with
 ``uq4r.data.formats.resolve_root``, which lets a reader's ``root`` be the string ``"synthetic"``
 (this is how registered readers get a smallest test config without any downloaded data).
-``resolve_root``, ``SINTEL_TAG`` and ``P3D_FLIP`` are re-exported here for older imports.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uq4r.data.formats import P3D_FLIP, SINTEL_TAG, register_synthetic_writer, resolve_root
+from uq4r.data.formats import P3D_FLIP, SINTEL_TAG, register_synthetic_writer
 from uq4r.data.sampler import RawClip
 from uq4r.data.synthetic import SyntheticScene
 from uq4r.geometry import invert_extrinsics, transform_points
@@ -38,9 +37,6 @@ __all__ = [
     "export_folder",
     "export_vkitti2",
     "export_hypersim",
-    "resolve_root",
-    "SINTEL_TAG",
-    "P3D_FLIP",
 ]
 
 

@@ -46,7 +46,7 @@ def _build_model(
     from uq4r.factory import create_model
 
     if checkpoint:
-        from uq4r.io.checkpoint import load_model
+        from uq4r.factory import load_model
 
         # overrides apply to the checkpoint's own config; one that changes its architecture fails, named
         model = load_model(checkpoint, device, overrides=overrides)

@@ -40,7 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from uq4r import geometry
-from uq4r.backbones.pretrained import strip_prefix
+from uq4r.io.weights import strip_prefix
 from uq4r.layers.activations import ACTIVATIONS, get_activation
 from uq4r.layers.block import Block
 from uq4r.layers.ffn import Mlp

@@ -1,4 +1,4 @@
-"""uq4r checkpoints: atomic writes, the resolved config inside, strict model loading, no code execution.
+"""The uq4r checkpoint format: atomic writes, the resolved config inside, weights-only reads, no code execution.
 
 Format (a torch file): ``state_dict`` (model weights; keys either exactly
 ``model.state_dict()``'s or, in training checkpoints written by Lightning, prefixed
@@ -6,8 +6,9 @@ Format (a torch file): ``state_dict`` (model weights; keys either exactly
 Training checkpoints also carry Lightning's optimizer/loop state for ``--resume``.
 
 Every checkpoint is read with ``torch.load(weights_only=True)``: tensors and plain containers
-only, plus the short allow-list ``SAFE_GLOBALS`` of harmless types Lightning may store. A file
-whose pickle names anything else (``os.system`` ...) is refused before any of it runs.
+only, plus the short allow-list ``uq4r.io.torch_files.SAFE_GLOBALS`` of harmless types Lightning
+may store. A file whose pickle names anything else (``os.system`` ...) is refused before any of it
+runs. ``uq4r.factory.load_model`` rebuilds the model from such a file.
 """
 
 from __future__ import annotations
@@ -20,19 +21,9 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from uq4r.errors import UserError
-from uq4r.io.torch_files import SAFE_GLOBALS, atomic_torch_save, load_torch_file
+from uq4r.io.torch_files import atomic_torch_save, load_torch_file
 
-__all__ = [
-    "SAFE_GLOBALS",
-    "load_torch_file",
-    "atomic_torch_save",
-    "save_model_checkpoint",
-    "read_checkpoint",
-    "model_state_dict",
-    "load_model",
-    "checkpoint_config",
-]
+__all__ = ["save_model_checkpoint", "read_checkpoint", "model_state_dict", "checkpoint_config"]
 
 
 def save_model_checkpoint(
@@ -71,42 +62,3 @@ def model_state_dict(ckpt: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     if any(k.startswith("model.") for k in sd):
         return {k[len("model.") :]: v for k, v in sd.items() if k.startswith("model.")}
     return dict(sd)
-
-
-def load_model(
-    path: str | os.PathLike,
-    map_location: str | torch.device = "cpu",
-    *,
-    config: Any = None,
-    overrides: list[str] | tuple[str, ...] = (),
-):
-    """Rebuild the model from a checkpoint's config (or ``config``) and load its weights strictly -> UniQuery4R.
-
-    The one model loader of the package (prediction, evaluation, sweeps and quickstart use it).
-    ``overrides`` (dotlist) apply to that config; one that changes the architecture cannot apply to the
-    weights and fails with a UserError naming it.
-    """
-    from uq4r.config import load_config
-    from uq4r.factory import create_model
-    from uq4r.io.state_dict import check_state_dict
-
-    ckpt = read_checkpoint(path)
-    from uq4r.io.weights import published_weights_skipped
-
-    cfg = load_config(checkpoint_config(ckpt) if config is None else config, list(overrides))
-    with published_weights_skipped():  # the checkpoint's weights replace any `weights:` file
-        model = create_model(cfg)
-    sd = model_state_dict(ckpt)
-    if overrides:
-        from uq4r.io.state_dict import mismatched_keys
-
-        bad = mismatched_keys(model.state_dict(), sd)
-        if bad:
-            raise UserError(
-                f"--override {' '.join(overrides)} does not fit the weights of checkpoint {path} "
-                f"({len(bad)} tensors differ, e.g. {bad[0]}); drop it or evaluate a matching checkpoint"
-            )
-    src = f"checkpoint {path}" + (f" (loaded into config {config!r})" if config is not None else "")
-    check_state_dict(model, sd, src)
-    model.load_state_dict(sd, strict=True)
-    return model.to(map_location)

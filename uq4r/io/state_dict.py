@@ -1,7 +1,8 @@
-"""Strict state-dict matching shared by checkpoints, pretrained weights and parity fixtures.
+"""Strict state-dict matching shared by checkpoints, published weights and parity fixtures.
 
-Its own module (below both ``uq4r.io.checkpoint`` and ``uq4r.backbones.pretrained``) so that
-neither imports the other for it.
+``check_state_dict`` raises ``CheckpointError`` naming the first missing, unexpected and
+wrong-shape keys before any parameter is touched; ``mismatched_keys`` lists the keys that one
+state dict lacks, or holds in another shape, compared with another.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Reading and writing torch files safely: atomic saves, weights-only loads with a short allow-list.
 
-Kept below ``checkpoint`` (which builds models) so that weight readers such as
-``backbones/pretrained`` can use it without importing the model.
+Every torch file uq4r reads goes through ``load_torch_file`` (checkpoints, published weights,
+parity fixtures, resumed training state); every one it writes through ``atomic_torch_save``.
 """
 
 from __future__ import annotations

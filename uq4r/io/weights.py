@@ -1,7 +1,8 @@
-"""Published weights from a config key: ``model.backbone.weights: PATH`` / ``model.camera_head.weights: PATH``.
+"""Published weight files: reading them, their key layouts, strict loading into one part of a model.
 
+A config names them with ``model.backbone.weights: PATH`` / ``model.camera_head.weights: PATH``.
 The file's key layout is detected from its prefixes, the part's keys are cut out of it and
-loaded strictly (all or nothing) when the model is built::
+loaded strictly (all or nothing) after the model is built::
 
     layout      backbone keys under            camera-head keys under
     da3         model.backbone.pretrained.     (none: DA3's cam_enc/cam_dec is another architecture)
@@ -10,10 +11,11 @@ loaded strictly (all or nothing) when the model is built::
     uq4r_model  backbone.                      camera_head.           (a UniQuery4R state dict)
     bare        (every key)                    (every key)            (the part's own state dict)
 
-Files are ``.safetensors`` or torch files read with ``weights_only=True``. On the meta device
-(``uq4r train --dry-run``) only the header is read and keys and shapes are checked. Also here:
-``freeze_backbone`` for the fine-tuning variants (``train.freeze_backbone``,
-``train.unfreeze_last_blocks``).
+Files are ``.safetensors`` or torch files read with ``weights_only=True`` (``read_state_dict``).
+On the meta device (``uq4r train --dry-run``) only the header is read and keys and shapes are
+checked. ``load_pretrained`` loads a file or state dict into one module strictly, through the
+module's ``checkpoint_filter_fn`` (a backbone family's key map); ``uq4r.factory.create_model``
+applies the ``weights:`` keys after building the model (``pop_weights``, ``apply_published_weights``).
 """
 
 from __future__ import annotations
@@ -21,15 +23,17 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from torch import Tensor, nn
 
-from uq4r.backbones.pretrained import read_state_dict
 from uq4r.io.state_dict import CheckpointError, check_state_dict
+from uq4r.io.torch_files import load_torch_file
+
+StateDict = dict[str, Tensor]
 
 __all__ = [
     "LAYOUTS",
@@ -40,7 +44,9 @@ __all__ = [
     "load_part_weights",
     "apply_published_weights",
     "published_weights_skipped",
-    "freeze_backbone",
+    "read_state_dict",
+    "strip_prefix",
+    "load_pretrained",
 ]
 
 # layout -> {part: key prefix in the file}; a part missing from a layout cannot be loaded from it
@@ -181,35 +187,102 @@ def published_weights_skipped() -> Iterator[None]:
         _SKIP = previous
 
 
-def _block_lists(backbone: nn.Module) -> list[nn.ModuleList]:
-    return [m for n, m in backbone.named_children() if isinstance(m, nn.ModuleList) and n.endswith("blocks")]
+def read_state_dict(path: str | os.PathLike, shapes_only: bool = False) -> StateDict:
+    """Read a ``.safetensors``, ``.pt`` or ``.pth`` file into a flat {key: tensor} dict.
 
-
-def freeze_backbone(backbone: nn.Module, unfreeze_last_blocks: int = 0) -> tuple[int, int]:
-    """Freeze the backbone but its last ``unfreeze_last_blocks`` blocks (+ final norm) -> (frozen, trainable) counts.
-
-    VGGT's frame and global block lists each keep their last N blocks. Parameters that were
-    frozen already (VGGT's mask token) stay frozen.
+    Torch files may nest the weights under ``state_dict`` / ``model`` / ``module``.
+    ``shapes_only`` reads no tensor data (safetensors: meta tensors from the header; torch
+    files: memory-mapped), enough to check a large checkpoint's keys and shapes.
     """
-    n = int(unfreeze_last_blocks)
-    if n < 0:
-        raise ValueError(f"train.unfreeze_last_blocks must be >= 0, got {n}")
-    was = {id(p): p.requires_grad for p in backbone.parameters()}
-    for p in backbone.parameters():
-        p.requires_grad_(False)
-    if n:
-        lists = _block_lists(backbone)
-        if not lists:
-            raise ValueError(f"train.unfreeze_last_blocks: {type(backbone).__name__} has no block list to unfreeze")
-        depth = min(len(b) for b in lists)
-        if n > depth:
-            raise ValueError(f"train.unfreeze_last_blocks={n} but {type(backbone).__name__} has {depth} blocks")
-        keep = [blk for b in lists for blk in b[len(b) - n :]]
-        norm = getattr(backbone, "norm", None)
-        keep += [norm] if isinstance(norm, nn.Module) else []
-        for m in keep:
-            for p in m.parameters():
-                p.requires_grad_(was[id(p)])
-    trainable = sum(p.numel() for p in backbone.parameters() if p.requires_grad)
-    total = sum(p.numel() for p in backbone.parameters())
-    return total - trainable, trainable
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file not found: {path}")
+    suffix = path.suffix.lower()
+    sd: object  # a torch file may hold anything; checked to be a {key: tensor} mapping below
+    try:
+        if suffix == ".safetensors":
+            sd = _read_safetensors(path, shapes_only)
+        elif suffix in (".pt", ".pth", ".bin", ".ckpt"):
+            sd = load_torch_file(path, "checkpoint file", mmap=shapes_only)
+        else:
+            raise ValueError(f"unsupported checkpoint format '{suffix}' for {path} (use .safetensors, .pt or .pth)")
+    except (ValueError, FileNotFoundError):
+        raise
+    except Exception as err:  # truncated / corrupt files surface as many exception types
+        raise ValueError(
+            f"could not read checkpoint {path}: it is truncated or corrupt ({type(err).__name__}: {err})"
+        ) from err
+    for key in ("state_dict", "model", "module"):
+        if isinstance(sd, Mapping) and key in sd and isinstance(sd[key], Mapping) and not isinstance(sd[key], Tensor):
+            sd = sd[key]
+            break
+    if not isinstance(sd, Mapping):
+        raise ValueError(f"checkpoint {path} does not hold a state dict (got {type(sd).__name__})")
+    bad = [k for k, v in sd.items() if not isinstance(v, Tensor)]
+    if bad:
+        raise ValueError(f"checkpoint {path} holds non-tensor entries: {bad[:5]}")
+    return dict(sd)
+
+
+def _read_safetensors(path: Path, shapes_only: bool) -> StateDict:
+    """All tensors of a safetensors file, or meta tensors of their shapes and dtypes (header only)."""
+    from safetensors.torch import load_file
+
+    if not shapes_only:
+        return load_file(str(path))
+    import torch
+    from safetensors import safe_open
+
+    out: StateDict = {}
+    with safe_open(str(path), framework="pt") as f:
+        for k in f.keys():
+            sl = f.get_slice(k)
+            dtype = getattr(
+                torch,
+                {
+                    "BF16": "bfloat16",
+                    "F16": "float16",
+                    "F32": "float32",
+                    "F64": "float64",
+                    "I64": "int64",
+                    "I32": "int32",
+                    "I8": "int8",
+                    "U8": "uint8",
+                    "BOOL": "bool",
+                }.get(sl.get_dtype(), "float32"),
+            )
+            out[k] = torch.empty(sl.get_shape(), dtype=dtype, device="meta")  # only shapes are checked
+    return out
+
+
+def strip_prefix(sd: Mapping[str, Tensor], prefix: str, keep_others: bool = False) -> StateDict:
+    """Keys starting with ``prefix`` with it removed (others dropped unless ``keep_others``)."""
+    out: StateDict = {}
+    for k, v in sd.items():
+        if k.startswith(prefix):
+            out[k[len(prefix) :]] = v
+        elif keep_others:
+            out[k] = v
+    return out
+
+
+def load_pretrained(
+    module: nn.Module,
+    path: str | os.PathLike | Mapping[str, Tensor],
+    filter_fn: Callable[[StateDict], StateDict] | None = None,
+) -> nn.Module:
+    """Strictly load a local checkpoint (path or state dict) into ``module``; all or nothing.
+
+    ``filter_fn`` maps the published key layout to ours (default: the module's own
+    ``checkpoint_filter_fn`` if it defines one). Missing, unexpected or wrong-shape keys
+    raise CheckpointError before any parameter is touched.
+    """
+    source = str(path) if not isinstance(path, Mapping) else "state dict"
+    sd = read_state_dict(path) if not isinstance(path, Mapping) else dict(path)
+    if filter_fn is None:
+        filter_fn = getattr(module, "checkpoint_filter_fn", None)
+    if filter_fn is not None:
+        sd = filter_fn(sd)
+    check_state_dict(module, sd, source)
+    module.load_state_dict(sd, strict=True)
+    return module

@@ -46,7 +46,8 @@ def fit_and_evaluate(
     as in ``train.fit``.
     """
     from uq4r.eval.evaluation import evaluate
-    from uq4r.io.checkpoint import load_model, read_checkpoint
+    from uq4r.factory import load_model
+    from uq4r.io.checkpoint import read_checkpoint
     from uq4r.lit import train  # looked up at call time: tests stand in for train.fit
 
     t0 = time.perf_counter()

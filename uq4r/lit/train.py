@@ -44,7 +44,7 @@ from omegaconf import DictConfig, OmegaConf
 from uq4r.config import load_config
 from uq4r.errors import NonFiniteLossError, RunStopped, UserError, run_cli
 from uq4r.io import safety
-from uq4r.io.checkpoint import atomic_torch_save, load_torch_file
+from uq4r.io.torch_files import atomic_torch_save, load_torch_file
 from uq4r.lit.freezing import FrozenBackboneEval, apply_freezing
 from uq4r.lit.freezing import is_primary_process as _is_primary_process
 from uq4r.lit.validate import check_budget_minutes, validate_train_config
@@ -82,7 +82,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def load_checkpoint(
         self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None
     ) -> dict[str, Any]:
-        # weights_only is forced: Lightning's loop state is plain containers (see uq4r.io.checkpoint.SAFE_GLOBALS)
+        # weights_only is forced: Lightning's loop state is plain containers (see uq4r.io.torch_files.SAFE_GLOBALS)
         return load_torch_file(path, "checkpoint")
 
 

@@ -3,7 +3,7 @@
 One concern per module:
 
 - ``options``: ``PredictOptions`` (defaults, checks, the flow-grid stride rule);
-- ``loading``: the model from a checkpoint (``uq4r.io.checkpoint.load_model``), a config or a
+- ``loading``: the model from a checkpoint (``uq4r.factory.load_model``), a config or a
   model, and the CPU threads a run gets;
 - ``predictor``: ``Predictor`` (encode once; cameras, depth, tracks, flow, motion masks; plan
   and time estimate);

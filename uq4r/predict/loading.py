@@ -25,7 +25,7 @@ def is_checkpoint_path(x: Any) -> bool:
 def load_predict_model(source: Any, config: Any = None) -> torch.nn.Module:
     """A UniQuery4R, a checkpoint path or a config name / YAML -> UniQuery4R (on the CPU).
 
-    Checkpoints go through ``uq4r.io.checkpoint.load_model`` (strict, weights-only); ``config``
+    Checkpoints go through ``uq4r.factory.load_model`` (strict, weights-only); ``config``
     loads a checkpoint's weights into another config with the same strict check.
     """
     from uq4r.model import UniQuery4R
@@ -33,7 +33,7 @@ def load_predict_model(source: Any, config: Any = None) -> torch.nn.Module:
     if isinstance(source, UniQuery4R):
         return source
     if is_checkpoint_path(source):
-        from uq4r.io.checkpoint import load_model
+        from uq4r.factory import load_model
 
         return load_model(source, config=config)
     from uq4r.factory import create_model
