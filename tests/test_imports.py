@@ -78,14 +78,19 @@ def import_graph() -> dict[str, set[str]]:
     return {m: {t for t, _ in imports_of(m) if t != m} for m in MODULES}
 
 
+# the entry layers, lowest first: a module of one may import the layers before it, never one after it
+ENTRY_LAYERS = ("uq4r.lit", "uq4r.apps", "uq4r.sweep", "uq4r.cli")
+
+
+def _in(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
 def _is_upper(module: str) -> bool:
-    """Modules allowed to import the front door / lit / cli / sweep: the entry points themselves."""
+    """Modules allowed to import the front door / lit / apps / cli / sweep: the entry points themselves."""
     return (
-        module in ("uq4r", "uq4r.cli", "uq4r.__main__", "uq4r.predict")
-        or module == "uq4r.lit"
-        or module.startswith("uq4r.lit.")
-        or module == "uq4r.sweep"
-        or module.startswith("uq4r.sweep")
+        module in ("uq4r", "uq4r.__main__", "uq4r.predict")
+        or any(_in(module, layer) for layer in ENTRY_LAYERS)
         or module.startswith("uq4r.benchmarks")
     )
 
@@ -145,7 +150,7 @@ def test_graph_sees_nested_and_relative_imports() -> None:
     """The walker finds imports inside functions (config -> registry is at the top, checkpoint nests)."""
     graph = import_graph()
     assert "uq4r.registry" in graph["uq4r.config"]
-    assert "uq4r.io.state_dict" in graph["uq4r.io.checkpoint"]  # imported inside load_model
+    assert "uq4r.io.state_dict" in graph["uq4r.factory"]  # imported inside load_model
     assert len(MODULES) > 40
 
 
@@ -163,7 +168,7 @@ def test_no_import_cycles() -> None:
 
 
 def test_lower_modules_do_not_import_upwards() -> None:
-    """Below lit/, cli, sweep and the entry points nothing imports the front door or those upper modules."""
+    """Below lit/, apps/, sweep/, cli and the entry points nothing imports the front door or those upper modules."""
     bad = []
     for mod in MODULES:
         if _is_upper(mod):
@@ -171,9 +176,61 @@ def test_lower_modules_do_not_import_upwards() -> None:
         for target, front_door in imports_of(mod):
             if front_door:
                 bad.append(f"{mod} imports the package front door `uq4r`")
-            elif target == "uq4r.cli" or target.split(".")[:2] in (["uq4r", "lit"], ["uq4r", "sweep"]):
+            elif any(_in(target, layer) for layer in ENTRY_LAYERS):
                 bad.append(f"{mod} imports {target}")
     assert not bad, "arrows from a lower module upwards:\n" + "\n".join(sorted(set(bad)))
+
+
+def test_entry_layers_keep_their_order() -> None:
+    """lit/ < apps/ < sweep/ < cli: training knows no app, an app no sweep, none of them the command line."""
+    bad = []
+    for mod in MODULES:
+        own = [i for i, layer in enumerate(ENTRY_LAYERS) if _in(mod, layer)]
+        if not own:
+            continue
+        for target, _ in imports_of(mod):
+            later = [layer for layer in ENTRY_LAYERS[own[0] + 1 :] if _in(target, layer)]
+            if later:
+                bad.append(f"{mod} imports {target}")
+    assert not bad, "arrows from an entry layer to a later one:\n" + "\n".join(sorted(set(bad)))
+
+
+def _unit(module: str) -> str:
+    """The top-level room a module belongs to: its subpackage (``uq4r.io``) or the root module itself."""
+    return ".".join(module.split(".")[:2])
+
+
+def test_no_cycles_between_subpackages() -> None:
+    """Seen a package at a time (each subpackage one unit, each root module one), the imports form no loop."""
+    graph: dict[str, set[str]] = {}
+    for mod, targets in import_graph().items():
+        graph.setdefault(_unit(mod), set()).update(_unit(t) for t in targets if t != "uq4r" and _unit(t) != _unit(mod))
+    cycles = _find_cycles(graph)
+    assert not cycles, "import cycles between uq4r subpackages: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+# what uq4r/io may import besides itself: it reads and writes files and builds no model
+IO_MAY_IMPORT = {"uq4r.errors", "uq4r._version", "uq4r.config"}
+
+
+def test_io_builds_no_model() -> None:
+    """uq4r/io imports only io, errors, the version and config; the model imports nothing of io (the factory
+    loads published weights and checkpoints into it)."""
+    bad = [
+        f"{mod} imports {t}"
+        for mod in MODULES
+        if _in(mod, "uq4r.io")
+        for t in import_graph()[mod]
+        if not _in(t, "uq4r.io") and t not in IO_MAY_IMPORT
+    ]
+    bad += [f"uq4r.model imports {t}" for t in import_graph()["uq4r.model"] if _in(t, "uq4r.io") or t == "uq4r.factory"]
+    assert not bad, "\n".join(sorted(bad))
+
+
+def test_package_root_stays_small() -> None:
+    """At most 10 modules at the package root; everything else sits in the package of its concern."""
+    root = sorted(p.name for p in PKG.glob("*.py"))
+    assert len(root) <= 10, f"{len(root)} modules at the uq4r root: {root}"
 
 
 @pytest.mark.parametrize(
