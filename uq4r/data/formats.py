@@ -1,7 +1,7 @@
 """What readers and fixture writers share: on-disk format constants, the "synthetic" root, the scan loop.
 
 Readers import this small module instead of ``uq4r.data.format_writers`` (the fixture writer, which pulls
-in the procedural generator); the exporters register themselves here for ``resolve_root``.
+in the procedural generator); the format writers register themselves here for ``resolve_root``.
 """
 
 from __future__ import annotations
