@@ -6,6 +6,10 @@ y down, z forward); intrinsics are OpenCV 3x3 with the centre of pixel (row i, c
 ``u = (x + 0.5) / W * 2 - 1``. The 9-D camera encoding is VGGT's ``absT_quaR_FoV``:
 ``[tx, ty, tz, qx, qy, qz, qw, fov_v, fov_h]`` (quaternion scalar last, FoV vertical
 then horizontal, principal point at the image centre ``((W-1)/2, (H-1)/2)``).
+
+Beside these: ``uq4r.geometry.align`` (Umeyama Sim(3) / SE(3), median scale: long-input windows
+and metrics) and ``uq4r.geometry.motion`` (motion masks from scene flow, frame-0 tracks,
+dynamic-track subsets: predict and metrics).
 """
 
 from __future__ import annotations
