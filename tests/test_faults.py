@@ -22,10 +22,10 @@ import pytest
 import torch
 from test_lit_train import TINY, _cfg
 
-from uq4r import safety
-from uq4r.checkpoint import read_checkpoint
 from uq4r.cli import main as cli
 from uq4r.errors import UserError
+from uq4r.io import safety
+from uq4r.io.checkpoint import read_checkpoint
 
 PREDICT = [
     "--config",
@@ -494,9 +494,9 @@ def test_predict_max_side_below_one_patch_is_refused(frames, tmp_path, capsys, s
 
 
 def test_eval_override_on_a_checkpoint_applies_or_fails_clearly(tmp_path, capsys):
-    from uq4r.checkpoint import save_model_checkpoint
     from uq4r.eval.protocols import _build_model
     from uq4r.factory import create_model
+    from uq4r.io.checkpoint import save_model_checkpoint
 
     ckpt = save_model_checkpoint(create_model("uq4r_tiny"), tmp_path / "tiny.pt")
     err = _cli_fail(
@@ -535,8 +535,8 @@ def test_a_video_shorter_than_its_container_says_warns(tmp_path):
 def test_check_parity_fails_when_a_reference_output_is_missing(tmp_path, capsys):
     from test_parity import _other_config
 
-    from uq4r import parity
-    from uq4r.parity import make_vggt_fixture as make_fixture
+    from uq4r.apps import parity
+    from uq4r.apps.parity import make_vggt_fixture as make_fixture
 
     fx = make_fixture(_other_config(), torch.rand(1, 2, 3, 28, 28))
     del fx["aggregated_tokens"]
@@ -560,7 +560,7 @@ def test_demo_overrides_are_yaml_values(capsys):
 
 
 def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkeypatch):
-    import uq4r.lit.quickstart as qs
+    import uq4r.apps.quickstart as qs
     import uq4r.lit.train as train
 
     seen = {}
@@ -585,7 +585,7 @@ def test_quickstart_trains_on_the_clock_whatever_the_probe_says(tmp_path, monkey
 
 
 def test_quickstart_training_time_is_the_budget_less_what_ran_and_a_reserve():
-    from uq4r.lit.quickstart import training_minutes
+    from uq4r.apps.quickstart import training_minutes
 
     # 30 min: 10 s of probe + 5 s of baseline evaluation so far; reserve 2 x 5 s + 30 s
     assert training_minutes(30.0, 15.0, 5.0) == pytest.approx(30.0 - (15 + 10 + 30) / 60)
@@ -628,8 +628,8 @@ def test_failed_runs_leave_no_run_like_folder(tmp_path, capsys):
 def test_quickstart_overwrite_replaces_only_an_earlier_uq4r_folder(tmp_path):
     from uq4r.config import load_config
     from uq4r.errors import UserError
+    from uq4r.io.safety import write_marker
     from uq4r.lit.validate import check_quickstart
-    from uq4r.safety import write_marker
 
     cfg = load_config("quickstart")
     out = tmp_path / "qs"

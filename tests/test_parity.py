@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from uq4r import parity
-from uq4r.parity import make_vggt_fixture as make_fixture
-from uq4r.parity import run_vggt_fixture as run_fixture
+from uq4r.apps import parity
+from uq4r.apps.parity import make_vggt_fixture as make_fixture
+from uq4r.apps.parity import run_vggt_fixture as run_fixture
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +33,6 @@ def test_cli_on_shipped_fixtures(shared_dir, capsys):
 
 
 def test_cli_on_shipped_da3_fixture(shared_dir, capsys):
-    da3 = pytest.importorskip("uq4r.backbones.da3")
-    if not hasattr(da3, "run_fixture"):
-        pytest.skip("uq4r.backbones.da3.run_fixture not written yet")
     path = shared_dir / "fixtures" / "da3" / "da3_tiny_parity.pt"
     diffs = parity.check_parity(path)
     assert any(k.startswith("outputs/feats.") for k in diffs)

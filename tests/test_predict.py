@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from uq4r import geometry
-from uq4r.export import NPZ_KEYS, load_predictions, read_ply
+from uq4r.io.export import NPZ_KEYS, load_predictions, read_ply
 from uq4r.predict import PredictOptions, Predictor, main, parse_frame_slice, read_input_frames
 
 ARGS = [
@@ -182,7 +182,7 @@ def test_chunking_respects_memory_budget(room):
 
     small.model.query = spy
     small.predict(frames)
-    from uq4r.precision import inference_precision
+    from uq4r.runtime.precision import inference_precision
 
     with torch.inference_mode(), inference_precision(small.dtype, "cpu", small.model):
         enc = small.model.encode(frames[None])  # in the predictor's precision: a bf16 pyramid is half the bytes
@@ -194,9 +194,9 @@ def test_chunking_respects_memory_budget(room):
 
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
-    from uq4r.backbones.pretrained import CheckpointError
-    from uq4r.checkpoint import save_model_checkpoint
     from uq4r.factory import create_model
+    from uq4r.io.checkpoint import save_model_checkpoint
+    from uq4r.io.state_dict import CheckpointError
 
     torch.manual_seed(1)
     model = create_model("uq4r_tiny")
@@ -300,7 +300,7 @@ def test_frame_slice_and_options():
 
 
 def test_read_input_frames_video_and_selection(tmp_path, room):
-    from uq4r.viz import write_video
+    from uq4r.predict.viz import write_video
 
     frames = [np.full((50, 60, 3), 20 * i, np.uint8) for i in range(6)]
     write_video(tmp_path / "v.mp4", frames, fps=5)
@@ -365,8 +365,8 @@ def test_full_density_with_a_stride_is_refused(tmp_path, room, capsys):
 
 
 def test_default_precision_and_threads(room):
-    from uq4r.precision import cpu_has_fast_bf16
     from uq4r.predict import free_cpu_threads
+    from uq4r.runtime.precision import cpu_has_fast_bf16
 
     p = Predictor("uq4r_tiny", device="cpu")
     assert p.precision == ("bf16" if cpu_has_fast_bf16() else "fp32")
@@ -456,7 +456,7 @@ def test_parse_and_scale_intrinsics(tmp_path):
 
 
 def test_cli_known_intrinsics_used_for_every_output(tmp_path, room):
-    from uq4r.export import world_points
+    from uq4r.io.export import world_points
     from uq4r.predict import parse_intrinsics, scale_intrinsics
 
     out = tmp_path / "k"

@@ -28,14 +28,11 @@ from uq4r.contracts import QUERY_FIELDS, RAW_KEY_ALIASES, HeadInput, canonical_r
 from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
 from uq4r.heads.camera import encoding_to_matrices, rebase_to_first_view
-from uq4r.inputs import param_dtype, prepare_images
 from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIONS, PYRAMIDS, REFINERS, _to_plain
-from uq4r.weights import apply_published_weights, pop_weights
+from uq4r.runtime.inputs import param_dtype, prepare_images
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
-
-    from uq4r.weights import WeightsReport
 
 __all__ = ["EncodedClip", "QueryOutput", "RawOutputs", "UniQuery4R", "QUERY_FIELDS", "HeadInput"]
 
@@ -186,7 +183,6 @@ class UniQuery4R(nn.Module):
     """
 
     config: DictConfig  # set by create_model (the full config)
-    published_weights: list[WeightsReport]
 
     def __init__(
         self,
@@ -209,7 +205,6 @@ class UniQuery4R(nn.Module):
         matcher: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        backbone, camera_head, published = pop_weights(backbone, camera_head)  # `weights: PATH` of the two nodes
         self.dim = dim
         self.chunk_size = int(chunk_size)
         if tile_size is not None and int(tile_size) < 1:
@@ -221,7 +216,7 @@ class UniQuery4R(nn.Module):
         self._build_refiner(refiner)
         self._build_matcher(matcher)
         self._build_camera_head(camera_head)
-        self.published_weights = apply_published_weights(self, published)
+        self.published_weights: list[Any] = []  # the WeightsReport of each `weights:` file create_model loads
 
     # -- construction steps ---------------------------------------------------------------
     def _build_encoder(
@@ -330,10 +325,10 @@ class UniQuery4R(nn.Module):
             raise ValueError("model.camera_head.match_motion reads the matcher's keys, but model.matcher is null")
 
     def precision_groups(self) -> dict[str, list[nn.Module]]:
-        """How the parts run in a bf16 region (``uq4r.precision.inference_precision``): group -> modules.
+        """How the parts run in a bf16 region (``uq4r.runtime.precision.inference_precision``): group -> modules.
 
         "backbone": run under autocast, or kept fp32 when too narrow to gain (the backbone's
-        ``embed_dim``, see ``uq4r.precision``); "fp32": autocast off, float32 in and out (camera head,
+        ``embed_dim``, see ``uq4r.runtime.precision``); "fp32": autocast off, float32 in and out (camera head,
         dense heads, position embedding); "query_heads": float32 out, their MLP trunks' hidden
         layers in bf16; "bf16_out": bf16 weights, bf16 results (pyramid, fusion); "fp32_out": bf16
         weights, float32 results (decoder, refiner). Parts in no group (the matcher) run under autocast.
@@ -363,7 +358,7 @@ class UniQuery4R(nn.Module):
         ``dense_only`` skips the camera head and the matcher's target embedding (no cameras, no
         ``match``): the training step's extra single-view depth images need only the dense heads.
         """
-        images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/inputs.py
+        images = prepare_images(images, param_dtype(self))  # uint8 / float64 / range rules: uq4r/runtime/inputs.py
         feats: BackboneOutput = self.backbone(images)
         pyramid = self.pyramid(feats.layers)
         # M_t: the deepest level (the paper's); tiny configs may attend to a finer one
@@ -553,7 +548,7 @@ class UniQuery4R(nn.Module):
         )
 
     def _check_encoding_dtype(self, enc: EncodedClip) -> None:
-        # a bf16 region keeps the pyramid in bf16 (uq4r.precision); a plain call cannot read it
+        # a bf16 region keeps the pyramid in bf16 (uq4r.runtime.precision); a plain call cannot read it
         if not enc.pyramid or torch.is_autocast_enabled(enc.pyramid[0].device.type):
             return
         have = enc.pyramid[0].dtype
@@ -561,7 +556,7 @@ class UniQuery4R(nn.Module):
         if have != want:
             raise ValueError(
                 f"the clip was encoded with a {have} pyramid but the model's fusion weights are {want}: query a clip "
-                f"in the precision it was encoded in (inside the same uq4r.precision.inference_precision region)"
+                f"in the precision it was encoded in (inside the same uq4r.runtime.precision.inference_precision region)"
             )
 
     def _check_query(

@@ -54,7 +54,7 @@ class Backbone(nn.Module):
     patch_size: int = 14
     layer_dims: tuple[int, ...] = ()
     camera_dim: int = 0
-    # trunk width: a bf16 region keeps a backbone narrower than uq4r.precision.BF16_MIN_BACKBONE_WIDTH
+    # trunk width: a bf16 region keeps a backbone narrower than uq4r.runtime.precision.BF16_MIN_BACKBONE_WIDTH
     # in fp32 (no gain there); 0 (undeclared) runs under autocast
     embed_dim: int = 0
 

@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from uq4r.eval.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask
+from uq4r.geometry.motion import DYNAMIC_PATH_THRESHOLD_M, dynamic_track_mask
 from uq4r.registry import METRICS
 
 __all__ = [

@@ -10,13 +10,13 @@ Products (all in the frame of camera 0, OpenCV axes, model units; see docs/predi
 - tracks: a grid (or given pixels) of the source frame queried against every frame
   (``point`` -> 3D, ``corr`` -> 2D, visibility logit -> visibility);
 - scene flow and motion masks: queries on a grid of stride ``options.stride_for(H, W)`` on the
-  pairs (0,1), ..., (T-2,T-1) and the reverse (T-1,T-2) (``uq4r.eval.motion``), thresholded
+  pairs (0,1), ..., (T-2,T-1) and the reverse (T-1,T-2) (``uq4r.geometry.motion``), thresholded
   at ``motion_threshold_m`` after multiplying by ``metres_per_unit``;
 - every other head's output (a plugin head: keys no product above reads) on the track queries
   (``heads.<key>.tracks`` (T, Q, ...)) and on the flow grid and pairs (``heads.<key>.flow``
   (T, Hf, Wf, ...)), decoded in the same passes; every dense head's map as ``dense.<key>``
   (T, h, w) at its own resolution. These are the model's values as they come (not moved into
-  another window's frame by ``uq4r.windows``).
+  another window's frame by ``uq4r.predict.windows``).
 
 Intrinsics: the camera head's (FoV clamped, always finite), or the ``intrinsics`` passed to
 ``predict`` (a known camera, in pixels of the frames given) for every frame.
@@ -25,9 +25,9 @@ Memory: queries are decoded in chunks whose size follows from ``memory_budget_mb
 budget minus the kept encoding, divided by an upper estimate of the working bytes per
 query (``bytes_per_query``), capped by the model's ``chunk_size``. Chunk results move to the
 CPU at once, so device memory after encoding is bounded by the budget. The backbone's own
-peak during ``encode`` is not covered (use windows, ``uq4r.windows``, for long clips).
+peak during ``encode`` is not covered (use windows, ``uq4r.predict.windows``, for long clips).
 
-Precision: ``options.precision`` (``uq4r.precision``); encode and query run inside
+Precision: ``options.precision`` (``uq4r.runtime.precision``); encode and query run inside
 ``inference_precision``, everything else (cameras to matrices, thresholds) in float32.
 
 Options come from ``PredictOptions`` defaults, then the config's ``predict:`` section
@@ -47,11 +47,11 @@ import torch
 from torch import Tensor
 
 from uq4r import geometry
-from uq4r.eval.motion import motion_mask_pairs, motion_masks_from_flow
-from uq4r.inputs import to_unit_range
-from uq4r.precision import inference_precision, precision_name, resolve_precision
+from uq4r.geometry.motion import motion_mask_pairs, motion_masks_from_flow
 from uq4r.predict.loading import load_predict_model
 from uq4r.predict.options import PredictOptions
+from uq4r.runtime.inputs import to_unit_range
+from uq4r.runtime.precision import inference_precision, precision_name, resolve_precision
 
 if TYPE_CHECKING:
     from uq4r.model import UniQuery4R
@@ -177,7 +177,7 @@ class Predictor:
             x = x.permute(0, 3, 1, 2)  # (T, H, W, 3) arrays as read by OpenCV / PIL
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"frames must be (T, 3, H, W) or (T, H, W, 3), got shape {tuple(x.shape)}")
-        x = to_unit_range(x, torch.float32, "frames")  # the API's one rule (uq4r/inputs.py)
+        x = to_unit_range(x, torch.float32, "frames")  # the API's one rule (uq4r/runtime/inputs.py)
         H, W = x.shape[-2:]
         if H % self.patch_size or W % self.patch_size:
             raise ValueError(
@@ -399,7 +399,7 @@ class Predictor:
 
         Windows (``options.window``) repeat the encode and the products of their overlap frames.
         """
-        from uq4r.windows import window_ranges
+        from uq4r.predict.windows import window_ranges
 
         H, W = image_size
         st = self.options.stride_for((H, W))
@@ -464,9 +464,9 @@ class Predictor:
         """Like ``predict`` but splits clips longer than ``options.window`` into aligned overlapping windows.
 
         ``intrinsics`` K (3, 3) in pixels of these frames: a known camera for every frame. For
-        long videos ``uq4r predict`` streams windows to disk instead (``uq4r.windows.WindowStream``).
+        long videos ``uq4r predict`` streams windows to disk instead (``uq4r.predict.windows.WindowStream``).
         """
-        from uq4r.windows import predict_windows
+        from uq4r.predict.windows import predict_windows
 
         x = self._as_frames(frames)
         return predict_windows(
