@@ -359,7 +359,8 @@ def test_a_checkpoint_that_runs_code_is_refused_and_runs_nothing(tmp_path, frame
     assert "refusing to load checkpoint" in err and "posix.system" in err
     err = _cli_fail(["eval", "--checkpoint", str(evil), "--num-clips", "1", "--out", str(tmp_path / "e")], capsys)
     assert "refusing to load checkpoint" in err
-    from uq4r.lit.train import AtomicCheckpointIO, fit
+    from uq4r.lit.train import fit
+    from uq4r.lit.trainer import AtomicCheckpointIO
 
     with pytest.raises(UserError, match="refusing"):
         AtomicCheckpointIO().load_checkpoint(evil)
@@ -434,9 +435,9 @@ def test_a_non_finite_loss_stops_at_once_and_keeps_the_last_finite_checkpoint(tm
 
 
 def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeypatch, capsys):
-    import uq4r.lit.train as train
+    from uq4r.lit.callbacks import PeriodicCheckpoint
 
-    real = train.PeriodicCheckpoint.on_train_batch_end
+    real = PeriodicCheckpoint.on_train_batch_end
 
     def poison_then_save(self, trainer, pl_module, outputs, batch, batch_idx):
         if trainer.global_step == 4:  # a step whose finite loss gave NaN gradients
@@ -444,7 +445,7 @@ def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeyp
                 next(pl_module.parameters()).fill_(float("nan"))
         real(self, trainer, pl_module, outputs, batch, batch_idx)
 
-    monkeypatch.setattr(train.PeriodicCheckpoint, "on_train_batch_end", poison_then_save)
+    monkeypatch.setattr(PeriodicCheckpoint, "on_train_batch_end", poison_then_save)
     run = tmp_path / "run"
     err = _cli_fail(
         ["train", "uq4r_tiny", *TINY, "train.max_steps=6", "--out", str(run), "--no-progress"], capsys, code=1

@@ -5,7 +5,8 @@ import torch
 
 from uq4r.checkpoint import load_model, read_checkpoint
 from uq4r.config import load_config
-from uq4r.lit.train import FrozenBackboneEval, fit, prepare
+from uq4r.lit.freezing import FrozenBackboneEval
+from uq4r.lit.train import fit, prepare
 
 TINY = [
     "model.dim=32",

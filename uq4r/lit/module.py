@@ -3,7 +3,7 @@
 Optimizer (supplementary table): AdamW (0.9, 0.999), eps 1e-10, weight decay 1e-3, the
 backbone at ``backbone_lr_mult`` (0.1) x the new modules' learning rate, linear warm-up
 then cosine decay to ``min_lr``. Gradient clipping (global norm 1) and precision are
-Trainer settings (see ``uq4r.lit.train.build_trainer``).
+Trainer settings (see ``uq4r.lit.trainer.build_trainer``).
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ class UQ4RModule(pl.LightningModule):
 
     def _step(self, batch: dict, stage: str) -> torch.Tensor:
         total, logs = self.compute_loss(batch)
-        self.last_terms = {k: v.detach() for k, v in logs.items()}  # read by the non-finite guard in lit/train.py
+        self.last_terms = {k: v.detach() for k, v in logs.items()}  # read by the non-finite guard in lit/callbacks.py
         bs = batch["images"].shape[0]
         if stage == "train" and self.grad_norm_every and self.global_step % self.grad_norm_every == 0:
             # one extra backward through the backbone (shared by every term) per term; written at this step
