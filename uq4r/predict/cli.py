@@ -11,18 +11,21 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from uq4r import safety
 from uq4r.errors import UserError, check_at_least, run_cli
+from uq4r.malloc import tune_cpu_malloc
 from uq4r.precision import add_precision_argument
 from uq4r.predict.frames import FrameSource, open_frames, parse_frame_slice, parse_intrinsics, scale_intrinsics
 from uq4r.predict.loading import free_cpu_threads
 from uq4r.predict.options import DEFAULT_DEPTH_POINTS, LONG_INPUT_DEPTH_POINTS, LONG_INPUT_MAX_SIDE
 from uq4r.predict.outputs import PredictionWriter
 from uq4r.predict.predictor import Predictor
+from uq4r.windows import WindowStream
 
 __all__ = ["main", "build_parser", "Progress"]
 
@@ -259,13 +262,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_cli("uq4r predict", lambda: _run(a))
 
 
-def _run(a: argparse.Namespace) -> int:
-    _check_args(a)
-    frame_sel = parse_frame_slice(a.frames)
-    if not Path(a.input).exists():
-        raise FileNotFoundError(f"input not found: {a.input} (expected a video file or a folder of images)")
-    K_input = parse_intrinsics(a.intrinsics) if a.intrinsics else None
-    opts = {
+def _predict_options(a: argparse.Namespace) -> dict[str, Any]:
+    """The ``PredictOptions`` the flags set (None: the config's or the default value)."""
+    return {
         "track_grid": a.track_grid,
         "track_source": a.track_source,
         "window": a.window,
@@ -278,6 +277,95 @@ def _run(a: argparse.Namespace) -> int:
         "metres_per_unit": a.metres_per_unit,
         "precision": a.precision,
     }
+
+
+def _load_predictor(a: argparse.Namespace) -> tuple[Predictor, int | None]:
+    """The predictor of ``--checkpoint`` or ``--config`` -> (it, the CPU threads it runs on; None on another device)."""
+    opts = _predict_options(a)
+    if a.checkpoint:
+        predictor = Predictor.from_checkpoint(a.checkpoint, device=a.device, **opts)
+    else:
+        predictor = Predictor(a.config, device=a.device, **opts)
+    threads = None
+    if predictor.device.type == "cpu":
+        tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
+        threads = a.threads or free_cpu_threads()
+        torch.set_num_threads(threads)
+    return predictor, threads
+
+
+def _open_input(a: argparse.Namespace, predictor: Predictor, frame_sel: slice) -> tuple[FrameSource, bool]:
+    """The input's frames -> (them, whether the long-input size applies); a long input gets its defaults unless chosen."""
+    src = open_frames(a.input, a.max_side or DEFAULT_MAX_SIDE, frame_sel, predictor.patch_size)
+    opt = predictor.options
+    long_input = len(src) > opt.window
+    long_default = long_input and a.max_side is None
+    if long_default:
+        src.set_max_side(LONG_INPUT_MAX_SIDE)
+    if long_input and opt.depth_stride is None and opt.depth_points == DEFAULT_DEPTH_POINTS:
+        opt.depth_points = LONG_INPUT_DEPTH_POINTS  # neither the flags nor the config chose one
+    return src, long_default
+
+
+def _write_stream(
+    stream: WindowStream, src: FrameSource, writer: PredictionWriter, progress: Progress
+) -> tuple[dict[str, Any], float]:
+    """Predict window by window, writing each window's final frames at once -> (the writer's summary, seconds writing)."""
+    t_write = 0.0
+    orig = np.asarray(src.original_size, dtype=np.int64)
+    for chunk in stream:  # each window's final frames: written at once, then dropped
+        n = int(chunk["depth"].shape[0])
+        start = int(chunk["start"])
+        chunk["frame_indices"] = src.indices[start : start + n]
+        tw = time.perf_counter()
+        writer.add({**stream.static, "original_size": orig, **chunk})
+        t_write += time.perf_counter() - tw
+        progress.frames(start + n)
+    tw = time.perf_counter()
+    static = {
+        **stream.static,
+        "original_size": orig,
+        "windows": np.asarray(stream.ranges, dtype=np.int64),
+        "window_sim3": np.stack(stream.sims),
+    }
+    summary = writer.close(static)
+    return summary, t_write + time.perf_counter() - tw
+
+
+def _meta(
+    a: argparse.Namespace,
+    predictor: Predictor,
+    src: FrameSource,
+    K_input: np.ndarray | None,
+    threads: int | None,
+    estimate: dict[str, float] | None,
+    seconds: dict[str, float],
+    summary: dict[str, Any],
+) -> dict[str, Any]:
+    """The run's ``meta.json``: input, model, options, device, timings and the writer's summary."""
+    return {
+        "input": str(Path(a.input).resolve()),
+        "checkpoint": str(Path(a.checkpoint).resolve()) if a.checkpoint else None,
+        "config": a.config if a.config else None,
+        "options": asdict(predictor.options),
+        "max_side": src.max_side,
+        "intrinsics": "given" if K_input is not None else "predicted",
+        "intrinsics_input": None if K_input is None else K_input.tolist(),
+        "device": str(predictor.device),
+        "precision": predictor.precision,
+        "threads": threads,
+        "estimated_seconds": None if estimate is None else round(estimate["total"], 2),
+        "seconds": seconds,
+        **summary,
+    }
+
+
+def _run(a: argparse.Namespace) -> int:
+    _check_args(a)
+    frame_sel = parse_frame_slice(a.frames)
+    if not Path(a.input).exists():
+        raise FileNotFoundError(f"input not found: {a.input} (expected a video file or a folder of images)")
+    K_input = parse_intrinsics(a.intrinsics) if a.intrinsics else None
     output = safety.AtomicOutput(a.out, "predict", a.overwrite, inputs=[a.input, a.checkpoint])
     progress: Progress | None = None
     # SIGTERM unwinds like an error: the temp folder goes, the lock is released, nothing half-written stays
@@ -287,54 +375,18 @@ def _run(a: argparse.Namespace) -> int:
         try:
             torch.manual_seed(a.seed)
             t0 = time.perf_counter()
-            if a.checkpoint:
-                predictor = Predictor.from_checkpoint(a.checkpoint, device=a.device, **opts)
-            else:
-                predictor = Predictor(a.config, device=a.device, **opts)
-            threads = None
-            if predictor.device.type == "cpu":
-                from uq4r.malloc import tune_cpu_malloc
-
-                tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
-                threads = a.threads or free_cpu_threads()
-                torch.set_num_threads(threads)
-            src = open_frames(a.input, a.max_side or DEFAULT_MAX_SIDE, frame_sel, predictor.patch_size)
-            long_input = len(src) > predictor.options.window
-            long_default = long_input and a.max_side is None
-            if long_default:
-                src.set_max_side(LONG_INPUT_MAX_SIDE)
+            predictor, threads = _load_predictor(a)
+            src, long_default = _open_input(a, predictor, frame_sel)
             opt = predictor.options
-            if long_input and opt.depth_stride is None and opt.depth_points == DEFAULT_DEPTH_POINTS:
-                opt.depth_points = LONG_INPUT_DEPTH_POINTS  # neither the flags nor the config chose one
             T = len(src)
             K = None if K_input is None else scale_intrinsics(K_input, src.original_size, src.image_size)
             t1 = time.perf_counter()
             estimate = _announce(predictor, src, threads, not a.no_progress, long_default)
-            from uq4r.windows import WindowStream
-
             stream = WindowStream(predictor, src, opt.window, opt.window_overlap, intrinsics=K)
             progress = Progress(T, len(stream.ranges), estimate, enabled=not a.no_progress)
             stream.progress = progress.update
             writer = PredictionWriter(tmp, T, opt)
-            t_write = 0.0
-            orig = np.asarray(src.original_size, dtype=np.int64)
-            for chunk in stream:  # each window's final frames: written at once, then dropped
-                n = int(chunk["depth"].shape[0])
-                start = int(chunk["start"])
-                chunk["frame_indices"] = src.indices[start : start + n]
-                tw = time.perf_counter()
-                writer.add({**stream.static, "original_size": orig, **chunk})
-                t_write += time.perf_counter() - tw
-                progress.frames(start + n)
-            tw = time.perf_counter()
-            static = {
-                **stream.static,
-                "original_size": orig,
-                "windows": np.asarray(stream.ranges, dtype=np.int64),
-                "window_sim3": np.stack(stream.sims),
-            }
-            summary = writer.close(static)
-            t_write += time.perf_counter() - tw
+            summary, t_write = _write_stream(stream, src, writer, progress)
             t2 = time.perf_counter()
         except BaseException:
             if writer is not None:
@@ -345,25 +397,8 @@ def _run(a: argparse.Namespace) -> int:
                 progress.close()
             if src is not None:
                 src.close()
-        meta = {
-            "input": str(Path(a.input).resolve()),
-            "checkpoint": str(Path(a.checkpoint).resolve()) if a.checkpoint else None,
-            "config": a.config if a.config else None,
-            "options": asdict(predictor.options),
-            "max_side": src.max_side,
-            "intrinsics": "given" if K is not None else "predicted",
-            "intrinsics_input": None if K_input is None else K_input.tolist(),
-            "device": str(predictor.device),
-            "precision": predictor.precision,
-            "threads": threads,
-            "estimated_seconds": None if estimate is None else round(estimate["total"], 2),
-            "seconds": {
-                "load": round(t1 - t0, 3),
-                "predict": round(t2 - t1 - t_write, 3),
-                "write": round(t_write, 3),
-            },
-            **summary,
-        }
+        seconds = {"load": round(t1 - t0, 3), "predict": round(t2 - t1 - t_write, 3), "write": round(t_write, 3)}
+        meta = _meta(a, predictor, src, K_input, threads, estimate, seconds, summary)
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(
         f"uq4r predict: wrote {output.out} ({summary['frames']} frames {summary['image_size'][1]}x{summary['image_size'][0]}, "

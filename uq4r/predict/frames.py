@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from uq4r.data.video import IMAGE_EXTENSIONS, check_frame_count, list_images, read_image, resize_frames, target_size
+
 __all__ = [
     "parse_frame_slice",
     "read_input_frames",
@@ -58,8 +60,6 @@ class FrameSource:
     def __init__(
         self, path: str | os.PathLike, max_side: int | None = 504, frames: slice = slice(None), multiple: int = 14
     ) -> None:
-        from uq4r.data.video import IMAGE_EXTENSIONS, list_images, target_size
-
         self.path = Path(path)
         if not self.path.exists():
             raise FileNotFoundError(f"input not found: {self.path} (expected a video file or a folder of images)")
@@ -103,8 +103,6 @@ class FrameSource:
 
     def set_max_side(self, max_side: int | None) -> None:
         """Resize to another longer side from now on (before the first ``read``: the buffer is dropped)."""
-        from uq4r.data.video import target_size
-
         self.max_side = max_side
         self._buffer.clear()
         h, w = target_size(*self.original_size, max_side, self.multiple)
@@ -129,8 +127,6 @@ class FrameSource:
                     f"could not decode any frame from video {self.path} (corrupt file or unsupported codec)"
                 )
             if frames.stop is None:
-                from uq4r.data.video import check_frame_count
-
                 check_frame_count(self.path, cap.get(cv2.CAP_PROP_FRAME_COUNT), k)
         finally:
             cap.release()
@@ -147,8 +143,6 @@ class FrameSource:
         self._buffer.clear()
 
     def _image(self, i: int) -> Tensor:
-        from uq4r.data.video import read_image
-
         try:
             return read_image(self._files[i])
         except OSError as err:
@@ -173,8 +167,6 @@ class FrameSource:
         return out
 
     def _resize(self, x: Tensor) -> Tensor:
-        from uq4r.data.video import resize_frames
-
         x = resize_frames(x, self.max_side, self.multiple)  # never upscales
         if x.shape[-2] % self.multiple or x.shape[-1] % self.multiple:
             x = resize_frames(x, None, self.multiple)

@@ -9,6 +9,8 @@ from typing import Any
 
 import torch
 
+from uq4r.checkpoint import load_model
+
 __all__ = ["is_checkpoint_path", "load_predict_model", "free_cpu_threads"]
 
 
@@ -28,16 +30,14 @@ def load_predict_model(source: Any, config: Any = None) -> torch.nn.Module:
     Checkpoints go through ``uq4r.checkpoint.load_model`` (strict, weights-only); ``config``
     loads a checkpoint's weights into another config with the same strict check.
     """
+    # imported on first use: the model stack would double the import time of `uq4r predict --help`
+    from uq4r.factory import create_model
     from uq4r.model import UniQuery4R
 
     if isinstance(source, UniQuery4R):
         return source
     if is_checkpoint_path(source):
-        from uq4r.checkpoint import load_model
-
         return load_model(source, config=config)
-    from uq4r.factory import create_model
-
     return create_model(source)
 
 

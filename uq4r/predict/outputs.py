@@ -25,6 +25,7 @@ from typing import Any, BinaryIO
 import cv2
 import numpy as np
 
+from uq4r import export, viz
 from uq4r.predict.options import PredictOptions
 
 __all__ = ["write_outputs", "PredictionWriter", "EXTRA_KEY_PREFIXES"]
@@ -141,13 +142,10 @@ class PredictionWriter:
 
         Frame-independent keys in the chunk (``flow_stride``, ...) are read, not written (``close`` does).
         """
-        from uq4r import export, viz
-
         start = int(chunk["start"])
         if start != self.done:
             raise ValueError(f"chunks must come in order: expected frames from {self.done}, got a chunk at {start}")
-        images, depth, conf = chunk["images"], chunk["depth"], chunk["depth_conf"]
-        n, H, W = depth.shape
+        n, H, W = chunk["depth"].shape
         if self.done + n > self.T:
             raise ValueError(f"chunks cover more than the {self.T} frames announced")
         if "frame_indices" not in chunk:
@@ -155,6 +153,19 @@ class PredictionWriter:
         for key, v in chunk.items():
             if key != "start" and key not in _STATIC_KEYS:
                 self._append(key, np.asarray(v))
+        self._write_clouds(chunk, start)
+        if progress is not None:
+            progress("write", 1, 4)
+        self._write_pictures(chunk, start)
+        self.done += n
+        self._image_size = (H, W)
+        if progress is not None:
+            progress("write", 2, 4)
+
+    def _write_clouds(self, chunk: Mapping[str, Any], start: int) -> None:
+        """Append the chunk's confident static points to the fused cloud; one PLY of its moving points per frame."""
+        images, depth, conf = chunk["images"], chunk["depth"], chunk["depth_conf"]
+        n, H, W = depth.shape
         opt = self.options
         dyn = _frame_mask_full(chunk["motion_mask"], self._flow_stride(H, W, chunk), H, W)
         pts = export.world_points(depth, chunk["intrinsics"], chunk["extrinsics_w2c"])
@@ -175,21 +186,28 @@ class PredictionWriter:
             m = good[i] & dyn[i]
             export.write_ply(self.out / "points" / f"dynamic_{t:04d}.ply", pts[i][m], images[i][m], conf[i][m])
             self._dynamic_n += int(m.sum())
-        if progress is not None:
-            progress("write", 1, 4)
 
+    def _track_history(self, chunk: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Add the chunk's tracks and cameras to the kept history -> (tracks_2d, visibility) from frame ``_track_offset``."""
         if self._colours is None:
             self._colours = viz.track_colors(chunk["tracks_2d"].shape[1])
         self._tracks_2d.append(np.asarray(chunk["tracks_2d"]))
         self._track_vis.append(np.asarray(chunk["track_visibility"]))
         self._extrinsics.append(np.asarray(chunk["extrinsics_w2c"]))
-        tr2d, vis = np.concatenate(self._tracks_2d), np.concatenate(self._track_vis)
+        return np.concatenate(self._tracks_2d), np.concatenate(self._track_vis)
+
+    def _open_video(self, H: int, W: int) -> cv2.VideoWriter:
+        """The tracks video, opened at the first chunk; OSError when OpenCV has no MP4 writer."""
         if self._video is None:
             self._video = cv2.VideoWriter(
-                str(self.out / "tracks.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), float(opt.fps), (W, H)
+                str(self.out / "tracks.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), float(self.options.fps), (W, H)
             )
             if not self._video.isOpened():
                 raise OSError(f"OpenCV could not open an MP4 writer for {self.out / 'tracks.mp4'}")
+        return self._video
+
+    def _depth_colours(self, depth: np.ndarray) -> tuple[float | None, float | None]:
+        """The depth pictures' colour range: the 2nd-98th percentile of the first chunk's valid depth (None: auto)."""
         if self._depth_range is None:  # one range for every frame (later windows are at window 0's scale)
             valid = np.isfinite(depth) & (depth > 0)
             self._depth_range = (
@@ -197,13 +215,21 @@ class PredictionWriter:
                 if valid.any()
                 else (None, None)
             )
-        lo, hi = self._depth_range
+        return self._depth_range
+
+    def _write_pictures(self, chunk: Mapping[str, Any], start: int) -> None:
+        """Per frame: the tracks, depth and motion-mask pictures and a video frame; keeps the middle frame's panels."""
+        images, depth = chunk["images"], chunk["depth"]
+        n, H, W = depth.shape
+        tr2d, vis = self._track_history(chunk)
+        video = self._open_video(H, W)
+        lo, hi = self._depth_colours(depth)
         mid = self.T // 2
         for i in range(n):
             t = start + i
             img = viz.draw_tracks(images[i], tr2d, vis, t - self._track_offset, self._colours)
             viz.write_png(self.out / "tracks" / f"tracks_{t:04d}.png", img)
-            self._video.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            video.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             dimg = viz.colorize_depth(depth[i], vmin=lo, vmax=hi)
             viz.write_png(self.out / "depth" / f"depth_{t:04d}.png", dimg)
             motion = viz.overlay_mask(images[i], chunk["motion_mask"][i])
@@ -220,10 +246,6 @@ class PredictionWriter:
         if tr2d.shape[0] > tail:
             self._tracks_2d, self._track_vis = [tr2d[-tail:]], [vis[-tail:]]
             self._track_offset = start + n - tail
-        self.done += n
-        self._image_size = (H, W)
-        if progress is not None:
-            progress("write", 2, 4)
 
     @staticmethod
     def _flow_stride(H: int, W: int, chunk: Mapping[str, Any]) -> int:
@@ -234,8 +256,6 @@ class PredictionWriter:
 
     def close(self, static: Mapping[str, Any]) -> dict[str, Any]:
         """Finish every file (``static``: the frame-independent keys) -> summary of written files."""
-        from uq4r import export, viz
-
         if self.done != self.T:
             raise ValueError(f"the chunks covered {self.done} of the {self.T} frames announced")
         if self._video is not None:

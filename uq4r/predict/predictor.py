@@ -47,11 +47,13 @@ import torch
 from torch import Tensor
 
 from uq4r import geometry
+from uq4r.config import to_dict
 from uq4r.eval.motion import motion_mask_pairs, motion_masks_from_flow
 from uq4r.inputs import to_unit_range
 from uq4r.precision import inference_precision, precision_name, resolve_precision
 from uq4r.predict.loading import load_predict_model
 from uq4r.predict.options import PredictOptions
+from uq4r.windows import predict_windows, window_ranges
 
 if TYPE_CHECKING:
     from uq4r.model import UniQuery4R
@@ -98,6 +100,23 @@ def known_intrinsics(K: Any, T: int) -> np.ndarray:
     return k.astype(np.float32).copy()
 
 
+class _ExtraHeads:
+    """Heads no product reads (plugin heads): which output keys to keep and how to add them to a decoding pass."""
+
+    def __init__(self, fields: dict[str, list[str]]) -> None:
+        self.heads = list(fields)
+        self.keys = [k for h in self.heads for k in fields[h]]
+
+    def pick(self, o: Any) -> dict[str, Tensor]:
+        """Their per-query outputs in ``o`` as ``x.<key>`` (scalars per batch are dropped)."""
+        d = dict(o.items())
+        return {f"x.{k}": d[k] for k in self.keys if k in d and d[k].ndim >= 2}
+
+    def added_to(self, heads: list[str] | None) -> list[str] | None:
+        """``heads`` plus these (None, every head, stays None)."""
+        return heads if heads is None or not self.heads else heads + [h for h in self.heads if h not in heads]
+
+
 class Predictor:
     """Encode a clip once, answer cameras, depth, tracks, flow and motion masks from that encoding.
 
@@ -113,8 +132,6 @@ class Predictor:
         cfg = getattr(model, "config", None)
         section = cfg.get("predict") if cfg is not None and hasattr(cfg, "get") else None
         if section is not None:
-            from uq4r.config import to_dict
-
             section = to_dict(section)
         self.options = PredictOptions.merged(section, options)
         self.device = (
@@ -237,56 +254,25 @@ class Predictor:
                 progress(stage, k + 1, n)
         return {k: torch.cat(v, dim=0) for k, v in parts.items()}
 
-    @torch.no_grad()
-    def predict(
-        self,
-        frames: Any,
-        track_points: Any | None = None,
-        track_source: int | None = None,
-        progress: ProgressFn | None = None,
-        intrinsics: Any | None = None,
-    ) -> dict[str, np.ndarray]:
-        """Frames (T, 3, H, W) float in [0, 1] (or uint8 (T, H, W, 3)) -> predictions dict (docs/predict.md keys).
-
-        ``track_points`` (Q, 2) pixel (x, y) in the source frame replace the N x N grid;
-        ``track_source`` overrides the option; ``intrinsics`` K (3, 3) or (T, 3, 3) in pixels of
-        these frames replaces the predicted intrinsics. One encoding serves every product.
-        """
-        x = self._as_frames(frames)
-        T, _, H, W = x.shape
-        opt = self.options
-        src = opt.track_source if track_source is None else int(track_source)
-        if not 0 <= src < T:
-            raise ValueError(f"track_source must lie in [0, {T}) for a clip of {T} frames, got {src}")
-        dev = self.device
-        with inference_precision(self.dtype, dev, self.model):
-            enc = self.model.encode(x[None].to(dev))
+    def _encode(self, x: Tensor, progress: ProgressFn | None) -> tuple[Any, int]:
+        """Frames (T, 3, H, W) -> (the clip's encoding, queries per decoding chunk under the memory budget)."""
+        with inference_precision(self.dtype, self.device, self.model):
+            enc = self.model.encode(x[None].to(self.device))
         if progress is not None:
             progress("encode", 1, 1)
         enc_bytes = (
             sum(p.numel() * p.element_size() for p in enc.pyramid) + enc.targets.numel() * enc.targets.element_size()
         )
-        chunk = self.chunk_size((H, W), enc_bytes)
-        out: dict[str, np.ndarray] = {}
+        H, W = x.shape[-2:]
+        return enc, self.chunk_size((H, W), enc_bytes)
 
-        w2c, K = enc.camera_matrices()
-        out["extrinsics_w2c"] = w2c[0].float().cpu().numpy()
-        out["intrinsics"] = K[0].float().cpu().numpy() if intrinsics is None else known_intrinsics(intrinsics, T)
-        extra = self.extra_heads(enc)
-        extra_heads = list(extra)
-        extra_keys = [k for h in extra_heads for k in extra[h]]
-
-        def pick_extra(o: Any) -> dict[str, Tensor]:
-            d = dict(o.items())
-            return {f"x.{k}": d[k] for k in extra_keys if k in d and d[k].ndim >= 2}
-
-        def with_extra(heads: list[str] | None) -> list[str] | None:
-            return heads if heads is None or not extra_heads else heads + [h for h in extra_heads if h not in heads]
-
-        # dense depth: one self-pair query per grid point (stride ds) of every view, view-major
-        ds = opt.depth_stride_for((H, W))
-        grid = geometry.pixel_grid(H, W, ds, device=dev)
-        views = torch.arange(T, device=dev).repeat_interleave(grid.shape[0])
+    def _predict_depth(
+        self, enc: Any, T: int, H: int, W: int, chunk: int, progress: ProgressFn | None
+    ) -> dict[str, np.ndarray]:
+        """Dense depth and its confidence (T, H, W): one self-pair query per grid point of every view, view-major."""
+        ds = self.options.depth_stride_for((H, W))
+        grid = geometry.pixel_grid(H, W, ds, device=self.device)
+        views = torch.arange(T, device=self.device).repeat_interleave(grid.shape[0])
         d = self._decode(
             enc,
             grid.repeat(T, 1),
@@ -299,28 +285,43 @@ class Predictor:
             self.heads_for(enc, _DEPTH_FIELDS),
         )
         hd, wd = math.ceil(H / ds), math.ceil(W / ds)
-        out["depth"] = upsample_grid(d["depth"].reshape(T, hd, wd), ds, H, W).numpy()
-        out["depth_conf"] = upsample_grid(d["depth_conf"].reshape(T, hd, wd), ds, H, W).numpy()
+        return {
+            "depth": upsample_grid(d["depth"].reshape(T, hd, wd), ds, H, W).numpy(),
+            "depth_conf": upsample_grid(d["depth_conf"].reshape(T, hd, wd), ds, H, W).numpy(),
+        }
 
-        # tracks: the source points queried against every frame, target-frame major
+    def _track_queries(self, track_points: Any | None, H: int, W: int) -> Tensor:
+        """The source pixels (Q, 2) to track: ``track_points`` checked, or the cell centres of the n x n grid."""
         if track_points is None:
-            n = opt.track_grid
+            n = self.options.track_grid
             # cell centres of an n x n partition of the image, in pixel coordinates
             xs = (torch.arange(n, dtype=torch.float32) + 0.5) * W / n - 0.5
             ys = (torch.arange(n, dtype=torch.float32) + 0.5) * H / n - 0.5
             gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-            pts = torch.stack([gx, gy], dim=-1).reshape(-1, 2)
-        else:
-            pts = torch.as_tensor(np.asarray(track_points, dtype=np.float32))
-            if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
-                raise ValueError(
-                    f"track_points must be (Q, 2) pixel coordinates with Q >= 1, got shape {tuple(pts.shape)}"
-                )
-            if not bool(torch.isfinite(pts).all()):
-                raise ValueError("track_points contain NaN or inf")
+            return torch.stack([gx, gy], dim=-1).reshape(-1, 2)
+        pts = torch.as_tensor(np.asarray(track_points, dtype=np.float32))
+        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
+            raise ValueError(f"track_points must be (Q, 2) pixel coordinates with Q >= 1, got shape {tuple(pts.shape)}")
+        if not bool(torch.isfinite(pts).all()):
+            raise ValueError("track_points contain NaN or inf")
+        return pts
+
+    def _predict_tracks(
+        self,
+        enc: Any,
+        pts: Tensor,
+        src: int,
+        T: int,
+        H: int,
+        W: int,
+        chunk: int,
+        progress: ProgressFn | None,
+        extra: _ExtraHeads,
+    ) -> dict[str, np.ndarray]:
+        """Tracks of the source pixels ``pts`` (Q, 2) in every frame (target-frame major), plugin heads' outputs too."""
         Q = pts.shape[0]
-        uv = geometry.pixel_to_normalized(pts, H, W).to(dev)
-        tgt = torch.arange(T, device=dev).repeat_interleave(Q)
+        uv = geometry.pixel_to_normalized(pts, H, W).to(self.device)
+        tgt = torch.arange(T, device=self.device).repeat_interleave(Q)
         tr = self._decode(
             enc,
             uv.repeat(T, 1),
@@ -331,42 +332,50 @@ class Predictor:
                 "corr": o.corr,
                 "vis": o.corr_conf[..., 0],
                 "conf": o.point_conf,
-                **pick_extra(o),
+                **extra.pick(o),
             },
             chunk,
             "tracks",
             progress,
-            with_extra(self.heads_for(enc, _TRACK_FIELDS)),
+            extra.added_to(self.heads_for(enc, _TRACK_FIELDS)),
         )
         vis_prob = torch.sigmoid(tr["vis"]).reshape(T, Q)
-        out["tracks_3d"] = tr["point"].reshape(T, Q, 3).numpy()
-        out["tracks_2d"] = geometry.normalized_to_pixel(tr["corr"], H, W).reshape(T, Q, 2).numpy()
-        out["track_vis_prob"] = vis_prob.numpy()
-        out["track_visibility"] = (vis_prob > opt.visibility_threshold).numpy()
-        out["track_conf"] = tr["conf"].reshape(T, Q).numpy()
-        out["track_queries"] = pts.numpy().astype(np.float32)
-        out["track_source"] = np.asarray(src, dtype=np.int64)
+        out = {
+            "tracks_3d": tr["point"].reshape(T, Q, 3).numpy(),
+            "tracks_2d": geometry.normalized_to_pixel(tr["corr"], H, W).reshape(T, Q, 2).numpy(),
+            "track_vis_prob": vis_prob.numpy(),
+            "track_visibility": (vis_prob > self.options.visibility_threshold).numpy(),
+            "track_conf": tr["conf"].reshape(T, Q).numpy(),
+            "track_queries": pts.numpy().astype(np.float32),
+            "track_source": np.asarray(src, dtype=np.int64),
+        }
         for k, v in tr.items():
             if k.startswith("x."):
                 out[f"heads.{k[2:]}.tracks"] = v.reshape(T, Q, *v.shape[1:]).numpy()
+        return out
 
-        # scene flow + motion masks on consecutive pairs (and the closing reverse pair)
+    def _predict_flow(
+        self, enc: Any, T: int, H: int, W: int, chunk: int, progress: ProgressFn | None, extra: _ExtraHeads
+    ) -> dict[str, np.ndarray]:
+        """Scene flow and motion masks on consecutive pairs (and the closing reverse pair), plugin heads' outputs too."""
+        opt = self.options
         st = opt.stride_for((H, W))
         hf, wf = math.ceil(H / st), math.ceil(W / st)
+        out: dict[str, np.ndarray] = {}
         if T >= 2:
-            ps, pt = motion_mask_pairs(T, device=dev)
-            fgrid = geometry.pixel_grid(H, W, st, device=dev)
+            ps, pt = motion_mask_pairs(T, device=self.device)
+            fgrid = geometry.pixel_grid(H, W, st, device=self.device)
             G = fgrid.shape[0]
             fl = self._decode(
                 enc,
                 fgrid.repeat(T, 1),
                 ps.repeat_interleave(G),
                 pt.repeat_interleave(G),
-                lambda o: {"flow": o.flow, **pick_extra(o)},
+                lambda o: {"flow": o.flow, **extra.pick(o)},
                 chunk,
                 "flow",
                 progress,
-                with_extra(self.heads_for(enc, _FLOW_FIELDS)),
+                extra.added_to(self.heads_for(enc, _FLOW_FIELDS)),
             )
             flow = fl["flow"].reshape(T, hf, wf, 3)
             pairs = torch.stack([ps, pt], dim=-1).cpu()
@@ -384,10 +393,41 @@ class Predictor:
         ).numpy()
         out["metres_per_unit"] = np.asarray(opt.metres_per_unit, dtype=np.float64)
         out["motion_threshold_m"] = np.asarray(opt.motion_threshold_m, dtype=np.float64)
+        return out
 
+    @torch.no_grad()
+    def predict(
+        self,
+        frames: Any,
+        track_points: Any | None = None,
+        track_source: int | None = None,
+        progress: ProgressFn | None = None,
+        intrinsics: Any | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Frames (T, 3, H, W) float in [0, 1] (or uint8 (T, H, W, 3)) -> predictions dict (docs/predict.md keys).
+
+        ``track_points`` (Q, 2) pixel (x, y) in the source frame replace the N x N grid;
+        ``track_source`` overrides the option; ``intrinsics`` K (3, 3) or (T, 3, 3) in pixels of
+        these frames replaces the predicted intrinsics. One encoding serves every product.
+        """
+        x = self._as_frames(frames)
+        T, _, H, W = x.shape
+        src = self.options.track_source if track_source is None else int(track_source)
+        if not 0 <= src < T:
+            raise ValueError(f"track_source must lie in [0, {T}) for a clip of {T} frames, got {src}")
+        enc, chunk = self._encode(x, progress)
+        w2c, K = enc.camera_matrices()
+        out: dict[str, np.ndarray] = {
+            "extrinsics_w2c": w2c[0].float().cpu().numpy(),
+            "intrinsics": K[0].float().cpu().numpy() if intrinsics is None else known_intrinsics(intrinsics, T),
+        }
+        extra = _ExtraHeads(self.extra_heads(enc))
+        out.update(self._predict_depth(enc, T, H, W, chunk, progress))
+        pts = self._track_queries(track_points, H, W)
+        out.update(self._predict_tracks(enc, pts, src, T, H, W, chunk, progress, extra))
+        out.update(self._predict_flow(enc, T, H, W, chunk, progress, extra))
         for k, v in enc.dense.items():  # the dense heads' own maps (B, T, h, w) at their resolution
             out[f"dense.{k}"] = v[0].float().cpu().numpy()
-
         out["images"] = (x.permute(0, 2, 3, 1).numpy() * 255.0).round().astype(np.uint8)
         out["image_size"] = np.asarray([H, W], dtype=np.int64)
         out["original_size"] = np.asarray([H, W], dtype=np.int64)
@@ -399,8 +439,6 @@ class Predictor:
 
         Windows (``options.window``) repeat the encode and the products of their overlap frames.
         """
-        from uq4r.windows import window_ranges
-
         H, W = image_size
         st = self.options.stride_for((H, W))
         ds = self.options.depth_stride_for((H, W))
@@ -466,8 +504,6 @@ class Predictor:
         ``intrinsics`` K (3, 3) in pixels of these frames: a known camera for every frame. For
         long videos ``uq4r predict`` streams windows to disk instead (``uq4r.windows.WindowStream``).
         """
-        from uq4r.windows import predict_windows
-
         x = self._as_frames(frames)
         return predict_windows(
             self, x, self.options.window, self.options.window_overlap, progress=progress, intrinsics=intrinsics
