@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
+import os
 import signal
 import sys
 import time
@@ -14,6 +17,8 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from uq4r import safety
+from uq4r.provenance import config_hash, git_info
 from uq4r.sweep.executors import run_local, run_slurm, slurm_overrides
 from uq4r.sweep.spec import Run, SweepSpec, load_spec, validate
 from uq4r.sweep.state import (
@@ -53,16 +58,8 @@ def _raise_on_sigterm(signum: int, frame: Any) -> None:
     raise SystemExit(128 + signum)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``uq4r sweep SPEC [key=value ...] [--out DIR] [--budget-minutes M] [--executor local|slurm] [--max-parallel N] [--dry-run]``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["_worker"]:  # internal: one run in a subprocess
-        try:
-            run_worker(argv[1])
-        except Exception:  # noqa: BLE001 - already recorded in the run folder
-            traceback.print_exc()
-            return 1
-        return 0
+def _build_parser() -> argparse.ArgumentParser:
+    """The ``uq4r sweep`` argument parser."""
     p = argparse.ArgumentParser(
         prog="uq4r sweep",
         description="Run an ablation grid (train + evaluate each variant) and collect a results table.",
@@ -100,24 +97,77 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--collect", action="store_true", help="only (re)write results from the run folders")
     p.add_argument("--no-wait", action="store_true", help="slurm: submit and return (collect later with --collect)")
     p.add_argument("--submitit-cluster", default=None, help="submitit cluster (default: auto/slurm; 'local' for tests)")
-    a = p.parse_intermixed_args(argv)  # overrides may come after options
-    spec_ovs = [o[len("sweep.") :] for o in a.overrides if o.startswith("sweep.")]
-    cli = [o for o in a.overrides if not o.startswith("sweep.")]
-    spec = load_spec(a.spec, spec_ovs)
+    return p
+
+
+def _run_worker_command(run_dir: str) -> int:
+    """``_worker RUN_DIR`` (internal: one run in a subprocess) -> exit code; the error is already in the run folder."""
+    try:
+        run_worker(run_dir)
+    except Exception:  # noqa: BLE001 - already recorded in the run folder
+        traceback.print_exc()
+        return 1
+    return 0
+
+
+def _apply_flags(a: argparse.Namespace, spec: SweepSpec) -> str | None:
+    """Apply ``--steps``, ``--cap-minutes`` / ``--budget-minutes`` and ``--stats`` to ``spec`` -> the error, or None."""
     if a.steps is not None:
         if a.steps < 1:
-            print(f"uq4r sweep: --steps must be >= 1, got {a.steps}", file=sys.stderr)
-            return 2
+            return f"--steps must be >= 1, got {a.steps}"
         spec.steps = a.steps
     if a.budget_minutes is not None and a.budget_minutes <= 0:
-        print(f"uq4r sweep: --budget-minutes must be > 0, got {a.budget_minutes:g}", file=sys.stderr)
-        return 2
+        return f"--budget-minutes must be > 0, got {a.budget_minutes:g}"
     if a.cap_minutes is not None:
         spec.budget_minutes = a.cap_minutes if a.cap_minutes > 0 else None
     elif a.budget_minutes is not None:
         spec.budget_minutes = 2.0 * a.budget_minutes
     if a.stats is not None:
         spec.stats = a.stats
+    return None
+
+
+def _validate_grid(
+    a: argparse.Namespace, spec: SweepSpec, cli: list[str], out_dir: Path
+) -> tuple[dict[tuple[str, int], DictConfig], list[str]]:
+    """Every run's config, with the measured step count when ``--budget-minutes`` sizes it -> (configs, overrides)."""
+    cfgs = validate(spec, cli)
+    if a.budget_minutes is not None and a.steps is None:
+        cli = cli + _measured_steps(spec, cfgs, cli, out_dir, a.budget_minutes, a.max_parallel, a.dry_run)
+        cfgs = validate(spec, cli)
+    return cfgs, cli
+
+
+def _claim_folder(
+    stack: contextlib.ExitStack,
+    a: argparse.Namespace,
+    spec: SweepSpec,
+    cfgs: Mapping[tuple[str, int], DictConfig],
+    out_dir: Path,
+) -> list[Run]:
+    """Lock the sweep folder for this driver (held by ``stack``) and prepare its run folders -> the runs."""
+    safety.check_not_input(out_dir, [Path(a.spec) if Path(a.spec).is_file() else None])
+    # one driver per sweep folder: a second one would run the same trainings into the same folders
+    stack.enter_context(safety.output_lock(out_dir))
+    runs = prepare_runs(spec, out_dir, cfgs)
+    if out_dir in _PENDING_STEPS_JSON:
+        atomic_write(out_dir / "steps.json", _PENDING_STEPS_JSON.pop(out_dir))
+    return runs
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``uq4r sweep SPEC [key=value ...] [--out DIR] [--budget-minutes M] [--executor local|slurm] [--max-parallel N] [--dry-run]``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["_worker"]:
+        return _run_worker_command(argv[1])
+    a = _build_parser().parse_intermixed_args(argv)  # overrides may come after options
+    spec_ovs = [o[len("sweep.") :] for o in a.overrides if o.startswith("sweep.")]
+    cli = [o for o in a.overrides if not o.startswith("sweep.")]
+    spec = load_spec(a.spec, spec_ovs)
+    problem = _apply_flags(a, spec)
+    if problem is not None:
+        print(f"uq4r sweep: {problem}", file=sys.stderr)
+        return 2
     out_dir = Path(a.out or Path("runs") / "sweeps" / spec.name)
     if a.collect:
         print(write_results(out_dir, spec))
@@ -125,10 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.executor == "slurm":
         cli = slurm_overrides(spec.slurm) + cli
     try:
-        cfgs = validate(spec, cli)
-        if a.budget_minutes is not None and a.steps is None:
-            cli = cli + _measured_steps(spec, cfgs, cli, out_dir, a.budget_minutes, a.max_parallel, a.dry_run)
-            cfgs = validate(spec, cli)
+        cfgs, cli = _validate_grid(a, spec, cli, out_dir)
     except (KeyError, ValueError, TypeError, FileNotFoundError) as err:
         print(f"uq4r sweep: invalid sweep, nothing was run: {err}", file=sys.stderr)
         return 2
@@ -136,18 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.dry_run:
         print("uq4r sweep: dry run, all variants validated; nothing run")
         return 0
-    import contextlib
-
-    from uq4r import safety
-
     with contextlib.ExitStack() as stack:
         try:
-            safety.check_not_input(out_dir, [Path(a.spec) if Path(a.spec).is_file() else None])
-            # one driver per sweep folder: a second one would run the same trainings into the same folders
-            stack.enter_context(safety.output_lock(out_dir))
-            runs = prepare_runs(spec, out_dir, cfgs)
-            if out_dir in _PENDING_STEPS_JSON:
-                atomic_write(out_dir / "steps.json", _PENDING_STEPS_JSON.pop(out_dir))
+            runs = _claim_folder(stack, a, spec, cfgs, out_dir)
         except ValueError as err:
             print(f"uq4r sweep: {err}", file=sys.stderr)
             return 2
@@ -172,11 +210,6 @@ def _measured_steps(
     ``uq4r quickstart`` probes), then ``floor(budget / seconds per step)``. A rerun with the same
     budget and reference config reads the stored count, so every run of the folder trains as many steps.
     """
-    import math
-    import os
-
-    from uq4r.provenance import config_hash
-
     ref_cfg = cfgs[(spec.reference, spec.seeds[0])]
     key = {"budget_minutes": budget_minutes, "reference": spec.reference, "config_hash": config_hash(ref_cfg)}
     stored = read_json(out_dir / "steps.json")
@@ -184,6 +217,7 @@ def _measured_steps(
         steps, per_step = int(stored["steps"]), float(stored["seconds_per_step"])
         how = f"stored in {out_dir / 'steps.json'}"
     else:
+        # imported only to probe: the sweep driver stays free of torch (`uq4r sweep --help`, --collect)
         import torch
 
         from uq4r.lit.quickstart import probe_step_seconds
@@ -212,8 +246,6 @@ def _measured_steps(
 
 def _split_finished(runs: Sequence[Run], keep_finished: bool) -> tuple[list[Run], list[str]]:
     """(runs to train, one line per run skipped or set aside): finished = same config hash and commit."""
-    from uq4r.provenance import git_info
-
     commit = git_info().get("commit")
     todo, notes = [], []
     for r in runs:

@@ -26,7 +26,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from omegaconf import OmegaConf
+
 from uq4r.errors import UserError
+from uq4r.provenance import flatten
+from uq4r.sweep.stats import PairedDiff, paired_difference
 
 __all__ = ["Column", "load_columns", "compare", "to_markdown", "to_csv", "main"]
 
@@ -96,8 +100,6 @@ def _run_metrics(d: Path) -> tuple[dict[str, float], int | None]:
 
 def _run_config(d: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(resolved config as a dict, run.json provenance or {}) of a run folder."""
-    from omegaconf import OmegaConf
-
     rec = _read(d / "run.json")
     prov = rec if isinstance(rec, Mapping) and "git" in rec else {}
     if isinstance(prov.get("config"), Mapping):
@@ -180,9 +182,6 @@ def _fmt(x: Any) -> str:
 
 def compare(cols: Sequence[Column], level: float = 0.95, metrics: Sequence[str] | None = None) -> dict[str, Any]:
     """{"provenance": rows, "config": rows, "metrics": rows}: each row (key, [value per column], extras)."""
-    from uq4r.provenance import flatten
-    from uq4r.sweep.stats import paired_difference
-
     prov_rows = []
     for key, get in _PROVENANCE_ROWS:
         vals = [get(c.provenance) if c.provenance else None for c in cols]
@@ -238,8 +237,6 @@ def compare(cols: Sequence[Column], level: float = 0.95, metrics: Sequence[str] 
 
 
 def _diff_text(d: Any) -> str:
-    from uq4r.sweep.stats import PairedDiff
-
     if isinstance(d, PairedDiff):
         digits = 4 if abs(d.mean) < 1 else 2
         text = f"Δ {d.mean:+.{digits}f} [{d.lo:+.{digits}f}, {d.hi:+.{digits}f}] ({d.n} seeds)"
@@ -250,6 +247,7 @@ def _diff_text(d: Any) -> str:
 
 
 def _arrow(key: str) -> str:
+    # imported on first use: uq4r.eval loads torch, which `uq4r compare --help` does not need
     from uq4r.eval.directions import higher_is_better
 
     try:
@@ -297,8 +295,6 @@ def to_markdown(cols: Sequence[Column], res: Mapping[str, Any]) -> str:
 
 def to_csv(cols: Sequence[Column], res: Mapping[str, Any]) -> str:
     """The comparison as long CSV: section, key, one value per column, then delta/lo/hi per other column."""
-    from uq4r.sweep.stats import PairedDiff
-
     buf = io.StringIO()
     w = csv.writer(buf)
     others = [c.name for c in cols[1:]]

@@ -90,7 +90,7 @@ def run_slurm(
     "debug" in-process) -- tests use "local". ``gpus_per_node`` tasks per node, one per GPU, so
     Lightning's SLURM environment sets up DDP inside each job.
     """
-    try:
+    try:  # submitit is optional (uq4r[slurm])
         import submitit
     except ImportError as err:
         raise SystemExit("--executor slurm needs submitit: pip install 'uq4r[slurm]'") from err

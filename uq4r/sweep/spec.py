@@ -12,7 +12,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from uq4r.config import to_dict
+from uq4r.config import CONFIG_DIR, load_config, to_dict
 
 __all__ = [
     "Variant",
@@ -191,20 +191,16 @@ def expand(axes: Mapping[str, Any] | None, variants: Sequence[Mapping[str, Any]]
     return out
 
 
-def load_spec(
-    path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig, overrides: Iterable[str] = ()
-) -> SweepSpec:
-    """Parse a spec file (or mapping); ``overrides`` are ``key=value`` edits of the spec (without ``sweep.``)."""
-    path: Path | None = None
+def _read_spec(path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig) -> tuple[DictConfig, Path | None]:
+    """The spec as a config -> (it, its resolved file; None for a mapping); a bare name finds a shipped spec."""
     if isinstance(path_or_cfg, (Mapping, DictConfig)):
         raw = OmegaConf.create(
             OmegaConf.to_container(path_or_cfg) if isinstance(path_or_cfg, DictConfig) else dict(path_or_cfg)
         )
+        path = None
     else:
         path = Path(path_or_cfg)
         if not path.is_file():
-            from uq4r.config import CONFIG_DIR
-
             shipped = CONFIG_DIR / "ablations" / (path.name if path.suffix == ".yaml" else f"{path.name}.yaml")
             if not shipped.is_file():
                 avail = sorted(p.stem for p in (CONFIG_DIR / "ablations").glob("*.yaml"))
@@ -214,6 +210,11 @@ def load_spec(
         raw = OmegaConf.load(path)
     if not isinstance(raw, DictConfig):
         raise ValueError("a sweep spec must be a mapping at the top level")
+    return raw, path
+
+
+def _apply_spec_overrides(raw: DictConfig, overrides: Iterable[str]) -> None:
+    """Merge ``key=value`` edits into ``raw``, then KeyError for any key a spec does not have, or a missing ``base``."""
     for o in overrides:
         if "=" not in o:
             raise ValueError(f"spec override '{o}' is not of the form key=value")
@@ -226,7 +227,10 @@ def load_spec(
         raise KeyError(f"unknown sweep spec keys {sorted(unknown)}; spec keys: {sorted(_SPEC_KEYS)}")
     if "base" not in raw:
         raise KeyError("sweep spec needs 'base' (a config name or path)")
-    container = to_dict(raw)
+
+
+def _sections(container: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``eval`` and ``slurm`` sections -> (eval, slurm); KeyError naming an unknown key."""
     ev = dict(container.get("eval") or {})
     bad = set(ev) - _EVAL_CLIP_KEYS - _EVAL_CALL_KEYS
     if bad:
@@ -235,6 +239,11 @@ def load_spec(
     bad = set(slurm) - _SLURM_KEYS
     if bad:
         raise KeyError(f"unknown slurm keys {sorted(bad)}; allowed: {sorted(_SLURM_KEYS)}")
+    return ev, slurm
+
+
+def _metrics(container: Mapping[str, Any]) -> list[str]:
+    """The table's metrics, each with a known direction (the spec's lists or ``uq4r.eval.directions``)."""
     metrics = list(container.get("metrics") or [])
     if not metrics or not all(isinstance(m, str) for m in metrics):
         raise ValueError(f"'metrics' must be a non-empty list of metric names, got {metrics!r}")
@@ -244,10 +253,49 @@ def load_spec(
         raise ValueError(f"metrics {both} are in both 'lower_is_better' and 'higher_is_better'")
     for m in metrics:  # a column without a direction fails here, before anything trains
         metric_higher_is_better(m, lower, higher)
+    return metrics
+
+
+def _seeds(container: Mapping[str, Any]) -> list[int]:
+    """The spec's seeds (one integer or a list) -> a non-empty list of distinct integers."""
     seeds = container.get("seeds")
     seeds = [seeds] if isinstance(seeds, int) else list(seeds or [])
     if not seeds or not all(isinstance(s, int) for s in seeds) or len(set(seeds)) != len(seeds):
         raise ValueError(f"'seeds' must be a non-empty list of distinct integers, got {seeds!r}")
+    return [int(s) for s in seeds]
+
+
+def _steps(container: Mapping[str, Any]) -> int | None:
+    """The spec's ``steps``: a positive integer or None."""
+    steps = container.get("steps")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(
+            f"'steps' must be a positive integer (optimizer steps of every variant) or null, got {steps!r}"
+        )
+    return steps
+
+
+def _interval(container: Mapping[str, Any]) -> tuple[float, str]:
+    """The paired intervals' ``confidence`` and ``stats`` method, checked."""
+    confidence = float(container.get("confidence") or 0.95)
+    if not 0.5 <= confidence < 1.0:
+        raise ValueError(f"'confidence' must lie in [0.5, 1), got {confidence}")
+    stats = str(container.get("stats") or "t")
+    if stats not in ("t", "bootstrap"):
+        raise ValueError(f"'stats' must be 't' (paired t) or 'bootstrap', got {stats!r}")
+    return confidence, stats
+
+
+def load_spec(
+    path_or_cfg: str | os.PathLike | Mapping[str, Any] | DictConfig, overrides: Iterable[str] = ()
+) -> SweepSpec:
+    """Parse a spec file (or mapping); ``overrides`` are ``key=value`` edits of the spec (without ``sweep.``)."""
+    raw, path = _read_spec(path_or_cfg)
+    _apply_spec_overrides(raw, overrides)
+    container = to_dict(raw)
+    ev, slurm = _sections(container)
+    metrics = _metrics(container)
+    seeds = _seeds(container)
     budget = container.get("budget_minutes")
     base = str(container["base"])
     labels = {str(k): str(v) for k, v in (container.get("labels") or {}).items()}
@@ -258,24 +306,15 @@ def load_spec(
     ]
     if path is not None and (path.parent / base).is_file():
         base = str((path.parent / base).resolve())
-    steps = container.get("steps")
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
-        raise ValueError(
-            f"'steps' must be a positive integer (optimizer steps of every variant) or null, got {steps!r}"
-        )
+    steps = _steps(container)
     reference = _pick_reference(container.get("reference"), variants)
-    confidence = float(container.get("confidence") or 0.95)
-    if not 0.5 <= confidence < 1.0:
-        raise ValueError(f"'confidence' must lie in [0.5, 1), got {confidence}")
-    stats = str(container.get("stats") or "t")
-    if stats not in ("t", "bootstrap"):
-        raise ValueError(f"'stats' must be 't' (paired t) or 'bootstrap', got {stats!r}")
+    confidence, stats = _interval(container)
     return SweepSpec(
         name=_check_name(container.get("name") or (path.stem if path else "sweep"), "spec"),
         base=base,
         overrides=_as_overrides(container.get("overrides"), "spec"),
         variants=variants,
-        seeds=[int(s) for s in seeds],
+        seeds=seeds,
         budget_minutes=float(budget) if budget else None,
         eval=ev,
         metrics=metrics,
@@ -310,6 +349,7 @@ def metric_higher_is_better(
         return False
     if name in higher_is_better:
         return True
+    # imported on first use: uq4r.eval loads torch, which `uq4r sweep --help` does not need
     from uq4r.eval.directions import higher_is_better as declared
 
     try:
@@ -323,8 +363,6 @@ def metric_higher_is_better(
 
 def resolve_run_config(spec: SweepSpec, variant: Variant, seed: int, cli_overrides: Sequence[str] = ()) -> DictConfig:
     """The run's config: base + spec overrides + variant overrides + ``steps`` + CLI overrides + ``seed`` (later wins)."""
-    from uq4r.config import load_config
-
     steps = [f"train.max_steps={int(spec.steps)}"] if spec.steps else []
     ovs = [*spec.overrides, *variant.overrides, *steps, *cli_overrides, f"seed={int(seed)}"]
     try:
@@ -345,6 +383,7 @@ def validate(spec: SweepSpec, cli_overrides: Sequence[str] = ()) -> dict[tuple[s
     Returns {(variant name, seed): resolved config}; raises the first KeyError/TypeError/ValueError,
     prefixed with the variant's name, before anything trains.
     """
+    # imported only to validate: the sweep driver stays free of torch and Lightning otherwise (`uq4r sweep --help`)
     import torch
 
     from uq4r.lit.datamodule import UQ4RDataModule

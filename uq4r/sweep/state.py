@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -15,6 +16,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from uq4r import safety
+from uq4r.provenance import config_hash
 from uq4r.sweep.spec import Run, SweepSpec, Variant
 
 __all__ = [
@@ -73,9 +76,6 @@ def read_job(run_dir: str | os.PathLike) -> dict[str, Any] | None:
 
 def prepare_runs(spec: SweepSpec, out_dir: str | os.PathLike, cfgs: Mapping[tuple[str, int], DictConfig]) -> list[Run]:
     """Create run folders with ``job.json`` (config + hash + eval + cap); refuses a folder holding another config."""
-    from uq4r import safety
-    from uq4r.provenance import config_hash
-
     out_dir = Path(out_dir)
     if (
         out_dir.is_dir()
@@ -139,8 +139,6 @@ def finished_match(run_dir: Path, commit: str | None, cfg_hash: str) -> tuple[bo
 
 def clear_finished(run_dir: Path) -> Path | None:
     """Set a finished run aside to train it again: ``metrics.json`` -> ``metrics.<commit>.json``; logs, checkpoints go."""
-    import shutil
-
     d = Path(run_dir)
     m = read_json(d / "metrics.json") or {}
     kept = None

@@ -104,7 +104,7 @@ def t_quantile_own(p: float, df: float) -> float:
 
 def t_quantile_source() -> str:
     """Which implementation :func:`t_quantile` uses: ``"scipy.stats.t"`` or ``"uq4r (incomplete beta)"``."""
-    try:
+    try:  # scipy is optional: imported where it is used, to learn whether it is there
         import scipy.stats  # noqa: F401
     except ImportError:
         return "uq4r (incomplete beta)"
@@ -113,7 +113,7 @@ def t_quantile_source() -> str:
 
 def t_quantile(p: float, df: float) -> float:
     """Quantile of Student's t: ``scipy.stats.t.ppf`` when scipy is installed, else :func:`t_quantile_own`."""
-    try:
+    try:  # scipy is optional
         from scipy.stats import t as student_t
     except ImportError:
         return t_quantile_own(p, df)
@@ -169,7 +169,7 @@ def paired_difference(
         half = t_quantile(0.5 + level / 2.0, n - 1) * sd / math.sqrt(n)
         return PairedDiff(n, mu, sd, mu - half, mu + half, level, method)
     if method == "bootstrap":
-        import numpy as np
+        import numpy as np  # bootstrap only: numpy stays out of `uq4r sweep --help`
 
         rng = np.random.default_rng(seed)
         arr = np.asarray(d, dtype=np.float64)

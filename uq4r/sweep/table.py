@@ -228,18 +228,17 @@ def _shown_extra(rows: Sequence[Mapping[str, Any]], keys: Sequence[str]) -> list
     return out
 
 
-def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None = None) -> str:
-    """Write results.md / results.csv / runs.csv / results.png from the run folders; returns the markdown."""
-    out_dir = Path(out_dir)
-    rows = collect(out_dir, spec)
-    all_metrics = metric_keys(rows, spec.metrics)
-    ref = spec.reference or spec.variants[0].name
-    summ = summarize(rows, all_metrics, ref, spec.confidence, spec.stats)
-    ref_label = next((s["label"] for s in summ if s["variant"] == ref), ref)
+def _header_lines(
+    spec: SweepSpec,
+    summ: Sequence[Mapping[str, Any]],
+    rows: Sequence[Mapping[str, Any]],
+    ref_label: str,
+    title: str | None,
+) -> list[str]:
+    """Title, the equal-compute line and how to read the cells."""
     steps_all = sorted({x for s in summ for x in s["steps"]})
     caps = sorted({float(r["cap_minutes"]) for r in rows if r.get("cap_minutes")})
-    hdr = [spec.labels.get(m, m) + _arrow(m, spec) for m in spec.metrics]
-    lines = [
+    return [
         f"# {title or spec.name}",
         "",
         f"base `{Path(spec.base).name}`, seeds {spec.seeds}; equal compute: "
@@ -251,6 +250,13 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
         f"({ref_label}) over matched seeds, {_method_text(spec)}. **Bold**: the interval excludes 0; "
         f"n.s.: not separated at {100 * spec.confidence:g} %. ↑/↓: higher/lower is better.",
         "",
+    ]
+
+
+def _main_table(spec: SweepSpec, summ: Sequence[Mapping[str, Any]], ref: str) -> list[str]:
+    """The table of the spec's metrics: one row per variant, Δ against the reference in each cell."""
+    hdr = [spec.labels.get(m, m) + _arrow(m, spec) for m in spec.metrics]
+    lines = [
         "| Variant | " + " | ".join(hdr) + " | runs | steps | train s/run |",
         "|---|" + "---|" * len(hdr) + "---|---|---|",
     ]
@@ -268,6 +274,49 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
             + " | ".join(cells)
             + f" | {s['done']}/{s['total']} | {_steps_text(s)} | {_seconds_text(s)} |"
         )
+    return lines
+
+
+def _other_metrics_table(
+    spec: SweepSpec,
+    summ: Sequence[Mapping[str, Any]],
+    rows: Sequence[Mapping[str, Any]],
+    all_metrics: Sequence[str],
+    ref: str,
+    ref_label: str,
+) -> list[str]:
+    """The table of every other metric the runs report, metrics as rows (empty with one variant or none)."""
+    extra = [m for m in _shown_extra(rows, all_metrics) if m not in spec.metrics]
+    if not extra or len(summ) <= 1:
+        return []
+    others = [s for s in summ if s["variant"] != ref]
+    ref_s = next((s for s in summ if s["variant"] == ref), None)
+    lines = [
+        "",
+        "All other metrics the runs report (Δ vs the reference as above):",
+        "",
+        "| Metric | " + (f"{ref_label} | " if ref_s else "") + " | ".join(s["label"] for s in others) + " |",
+        "|---|" + ("---|" if ref_s else "") + "---|" * len(others),
+    ]
+    for m in extra:
+        cells = ([_fmt(*ref_s["stats"][m])] if ref_s else []) + [
+            _fmt(*s["stats"][m]) + ("; " + _fmt_diff(s["diffs"].get(m)) if s["stats"][m][2] else "") for s in others
+        ]
+        lines.append(f"| {m.replace('|', chr(92) + '|')}{_arrow(m, spec)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _results_markdown(
+    spec: SweepSpec,
+    summ: Sequence[Mapping[str, Any]],
+    rows: Sequence[Mapping[str, Any]],
+    all_metrics: Sequence[str],
+    title: str | None,
+) -> str:
+    """results.md: the header, the main table, seeds needed, commits, the other metrics and the failed runs."""
+    ref = spec.reference or spec.variants[0].name
+    ref_label = next((s["label"] for s in summ if s["variant"] == ref), ref)
+    lines = _header_lines(spec, summ, rows, ref_label, title) + _main_table(spec, summ, ref)
     needed = _needed_line(summ, spec.metrics, spec)
     if needed:
         lines += ["", needed]
@@ -277,28 +326,16 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
             "",
             f"Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)} (run.json in each run folder).",
         ]
-    extra = [m for m in _shown_extra(rows, all_metrics) if m not in spec.metrics]
-    if extra and len(summ) > 1:
-        others = [s for s in summ if s["variant"] != ref]
-        ref_s = next((s for s in summ if s["variant"] == ref), None)
-        lines += [
-            "",
-            "All other metrics the runs report (Δ vs the reference as above):",
-            "",
-            "| Metric | " + (f"{ref_label} | " if ref_s else "") + " | ".join(s["label"] for s in others) + " |",
-            "|---|" + ("---|" if ref_s else "") + "---|" * len(others),
-        ]
-        for m in extra:
-            cells = ([_fmt(*ref_s["stats"][m])] if ref_s else []) + [
-                _fmt(*s["stats"][m]) + ("; " + _fmt_diff(s["diffs"].get(m)) if s["stats"][m][2] else "") for s in others
-            ]
-            lines.append(f"| {m.replace('|', chr(92) + '|')}{_arrow(m, spec)} | " + " | ".join(cells) + " |")
+    lines += _other_metrics_table(spec, summ, rows, all_metrics, ref, ref_label)
     errs = [(s["label"], e) for s in summ for e in s["errors"]]
     if errs:
         lines += ["", "Failed runs:", ""] + [f"- {lab}, {e}" for lab, e in errs]
-    md = "\n".join(lines) + "\n"
-    atomic_write(out_dir / "results.md", md)
-    with open(out_dir / "results.csv", "w", newline="") as f:
+    return "\n".join(lines) + "\n"
+
+
+def _write_results_csv(path: Path, summ: Sequence[Mapping[str, Any]], all_metrics: Sequence[str]) -> None:
+    """results.csv: one row per variant, mean / std / n and the paired difference of every metric."""
+    with open(path, "w", newline="") as f:
         w = csv.writer(f)
         keys = ("mean", "std", "n", "delta", "delta_lo", "delta_hi", "delta_n", "separated")
         w.writerow(
@@ -316,7 +353,11 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
                 [s["variant"], s["label"], s["done"], s["total"], "/".join(map(str, s["steps"])), s["train_seconds"]]
                 + vals
             )
-    with open(out_dir / "runs.csv", "w", newline="") as f:
+
+
+def _write_runs_csv(path: Path, rows: Sequence[Mapping[str, Any]], all_metrics: Sequence[str]) -> None:
+    """runs.csv: one row per run (status, steps, time, commit, folder, error and every metric)."""
+    with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
             [
@@ -331,7 +372,7 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
                 "dir",
                 "error",
             ]
-            + all_metrics
+            + list(all_metrics)
         )
         for r in rows:
             w.writerow(
@@ -347,11 +388,25 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
                 + [r["config_hash"] or "", r["dir"], r["error"] or ""]
                 + [r["metrics"].get(k, "") for k in all_metrics]
             )
+
+
+def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None = None) -> str:
+    """Write results.md / results.csv / runs.csv / results.png from the run folders; returns the markdown."""
+    out_dir = Path(out_dir)
+    rows = collect(out_dir, spec)
+    all_metrics = metric_keys(rows, spec.metrics)
+    ref = spec.reference or spec.variants[0].name
+    summ = summarize(rows, all_metrics, ref, spec.confidence, spec.stats)
+    md = _results_markdown(spec, summ, rows, all_metrics, title)
+    atomic_write(out_dir / "results.md", md)
+    _write_results_csv(out_dir / "results.csv", summ, all_metrics)
+    _write_runs_csv(out_dir / "runs.csv", rows, all_metrics)
     _bar_chart(summ, spec, out_dir / "results.png", title or spec.name)
     return md
 
 
 def _bar_chart(summ: Sequence[Mapping[str, Any]], spec: SweepSpec, path: Path, title: str) -> None:
+    # imported on first use: matplotlib would add most of the import time of `uq4r sweep --help`
     import matplotlib
 
     matplotlib.use("Agg")
