@@ -14,9 +14,12 @@ from typing import TYPE_CHECKING, Any, cast
 import torch
 from torch import Tensor
 
+from uq4r.eval import camera_baselines as cb
 from uq4r.eval.align import static_sim3_limit
+from uq4r.eval.camera_baselines import pose_from_queries
 from uq4r.eval.clips import first_frames
 from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, flow_in_views, gt_track_uv, pearson
+from uq4r.eval.directions import registered_metrics
 from uq4r.eval.metrics import (
     apd,
     ate,
@@ -72,13 +75,78 @@ def _nan_dict(keys: Iterable[str]) -> dict[str, float]:
     return {k: math.nan for k in keys}
 
 
-def _guarded(fn: Callable[[], dict[str, float]], keys: Sequence[str], who: str, what: str) -> dict[str, float]:
+def _guarded(
+    fn: Callable[[], dict[str, float]], keys: Sequence[str], who: str, what: str, stacklevel: int = 3
+) -> dict[str, float]:
     """Run a metric block; a ValueError (undefined for this clip) becomes NaN with a warning."""
     try:
         return fn()
     except ValueError as err:
-        warnings.warn(f"{who}: {what} undefined ({err}); reported as NaN", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"{who}: {what} undefined ({err}); reported as NaN", RuntimeWarning, stacklevel=stacklevel)
         return _nan_dict(keys)
+
+
+MetricBlock = Callable[[], dict[str, float]]
+
+
+def _aligned_blocks(
+    pred_pts: Tensor, pred_flow: Tensor, gt: Tensor, gt_flow: Tensor, valid: Tensor, dyn: Tensor, who: str
+) -> tuple[MetricBlock, MetricBlock, Callable[[Tensor, str], MetricBlock]]:
+    """Point, dynamic-point and flow metric blocks of predictions up to scale (the protocol aligns them)."""
+
+    def points() -> dict[str, float]:
+        r = worldtrack_points(pred_pts, gt, valid)
+        return {"point_apd": r["apd"], "point_epe": r["epe"]}
+
+    def dyn_points() -> dict[str, float]:
+        r = worldtrack_points(pred_pts, gt, valid, dyn)
+        return {"dyn_point_apd": r["apd_dynamic"], "dyn_point_epe": r["epe_dynamic"]}
+
+    def flow(mask: Tensor, suffix: str) -> MetricBlock:
+        def run() -> dict[str, float]:
+            if not bool(mask.any()):
+                raise ValueError("no target frame t >= 1 (a single-frame clip)")
+            r = scene_flow_metrics(pred_flow, gt_flow, mask)
+            if r["scale"] == 0.0:
+                # More than half the pooled GT flows are zero: the aligned flow collapses to 0.
+                warnings.warn(
+                    f"{who}: median GT flow magnitude{suffix} is 0, the median-aligned flow is all zero",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
+            return {f"flow_tau{suffix}": r["tau"], f"flow_epe{suffix}": r["epe"]}
+
+        return run
+
+    return points, dyn_points, flow
+
+
+def _metric_frame_blocks(
+    pred_pts: Tensor, pred_flow: Tensor, gt: Tensor, gt_flow: Tensor, valid: Tensor, dyn: Tensor
+) -> tuple[MetricBlock, MetricBlock, Callable[[Tensor, str], MetricBlock]]:
+    """Point, dynamic-point and flow metric blocks of predictions already in the clip's metric frame (no alignment)."""
+
+    def points() -> dict[str, float]:
+        return {"point_apd": apd(pred_pts, gt, mask=valid), "point_epe": epe(pred_pts, gt, mask=valid)}
+
+    def dyn_points() -> dict[str, float]:
+        if not bool((dyn & valid).any()):
+            raise ValueError("the dynamic subset is empty (all points static or invalid)")
+        m = dyn & valid
+        return {"dyn_point_apd": apd(pred_pts, gt, mask=m), "dyn_point_epe": epe(pred_pts, gt, mask=m)}
+
+    def flow(mask: Tensor, suffix: str) -> MetricBlock:
+        def run() -> dict[str, float]:
+            if not bool(mask.any()):
+                raise ValueError("no target frame t >= 1 (a single-frame clip)")
+            return {
+                f"flow_tau{suffix}": flow_tau(pred_flow, gt_flow, mask=mask),
+                f"flow_epe{suffix}": epe(pred_flow, gt_flow, mask=mask),
+            }
+
+        return run
+
+    return points, dyn_points, flow
 
 
 def _track_metrics(
@@ -93,55 +161,11 @@ def _track_metrics(
     t1 = flow_valid & (torch.arange(T)[:, None] >= 1)
     dyn = dynamic_track_mask(gt, DYNAMIC_PATH_THRESHOLD_M, valid)[None].expand_as(valid)
     scale = float(clip.get("scale", 1.0))
-    out: dict[str, float] = {}
-
     if aligned:
-
-        def points() -> dict[str, float]:
-            r = worldtrack_points(pred_pts, gt, valid)
-            return {"point_apd": r["apd"], "point_epe": r["epe"]}
-
-        def dyn_points() -> dict[str, float]:
-            r = worldtrack_points(pred_pts, gt, valid, dyn)
-            return {"dyn_point_apd": r["apd_dynamic"], "dyn_point_epe": r["epe_dynamic"]}
-
-        def flow(mask: Tensor, suffix: str) -> Callable[[], dict[str, float]]:
-            def run() -> dict[str, float]:
-                if not bool(mask.any()):
-                    raise ValueError("no target frame t >= 1 (a single-frame clip)")
-                r = scene_flow_metrics(pred_flow, gt_flow, mask)
-                if r["scale"] == 0.0:
-                    # More than half the pooled GT flows are zero: the aligned flow collapses to 0.
-                    warnings.warn(
-                        f"{who}: median GT flow magnitude{suffix} is 0, the median-aligned flow is all zero",
-                        RuntimeWarning,
-                        stacklevel=4,
-                    )
-                return {f"flow_tau{suffix}": r["tau"], f"flow_epe{suffix}": r["epe"]}
-
-            return run
+        points, dyn_points, flow = _aligned_blocks(pred_pts, pred_flow, gt, gt_flow, valid, dyn, who)
     else:
-
-        def points() -> dict[str, float]:
-            return {"point_apd": apd(pred_pts, gt, mask=valid), "point_epe": epe(pred_pts, gt, mask=valid)}
-
-        def dyn_points() -> dict[str, float]:
-            if not bool((dyn & valid).any()):
-                raise ValueError("the dynamic subset is empty (all points static or invalid)")
-            m = dyn & valid
-            return {"dyn_point_apd": apd(pred_pts, gt, mask=m), "dyn_point_epe": epe(pred_pts, gt, mask=m)}
-
-        def flow(mask: Tensor, suffix: str) -> Callable[[], dict[str, float]]:
-            def run() -> dict[str, float]:
-                if not bool(mask.any()):
-                    raise ValueError("no target frame t >= 1 (a single-frame clip)")
-                return {
-                    f"flow_tau{suffix}": flow_tau(pred_flow, gt_flow, mask=mask),
-                    f"flow_epe{suffix}": epe(pred_flow, gt_flow, mask=mask),
-                }
-
-            return run
-
+        points, dyn_points, flow = _metric_frame_blocks(pred_pts, pred_flow, gt, gt_flow, valid, dyn)
+    out: dict[str, float] = {}
     out.update(_guarded(points, ("point_apd", "point_epe"), who, "point metrics"))
     out.update(_guarded(dyn_points, ("dyn_point_apd", "dyn_point_epe"), who, "dynamic-point metrics"))
     out.update(_guarded(flow(flow_valid, ""), ("flow_tau", "flow_epe"), who, "scene-flow metrics"))
@@ -273,8 +297,6 @@ def _camera_metrics(pred_w2c: Tensor, gt_w2c: Tensor, scale: float, who: str) ->
 
 def _camera_baseline(predictor: str, clip: dict[str, Any], who: str) -> dict[str, float]:
     """Camera numbers of a camera-only row (``CAMERA_PREDICTORS``) on one clip; {} where it has no cameras."""
-    from uq4r.eval import camera_baselines as cb
-
     if not bool(clip.get("has_cameras", True)):
         return {}
     T = int(clip["images"].shape[0])
@@ -301,6 +323,117 @@ def _camera_baseline(predictor: str, clip: dict[str, Any], who: str) -> dict[str
     return _camera_metrics(P, G, float(clip.get("scale", 1.0)), who)
 
 
+def _check_eval_args(predictor: str, camera_estimator: str, max_targets: int, depth_stride: int) -> None:
+    """ValueError naming the first option of ``evaluate_clip`` out of its range."""
+    if predictor not in PREDICTORS:
+        raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+    if camera_estimator not in CAMERA_ESTIMATOR_CHOICES:
+        raise ValueError(f"camera_estimator must be one of {CAMERA_ESTIMATOR_CHOICES}, got {camera_estimator!r}")
+    if int(max_targets) < 1:
+        raise ValueError(f"max_targets must be >= 1, got {max_targets}")
+    if int(depth_stride) < 1:
+        raise ValueError(f"depth_stride must be >= 1, got {depth_stride}")
+
+
+def _zero_motion(clip: dict[str, Any], who: str) -> dict[str, float]:
+    """Track numbers of every point staying where it is in frame 0 ({} for a clip without tracks)."""
+    if "trajectories" not in clip:
+        return {}
+    T, _, H, W = clip["images"].shape
+    gt = clip["trajectories"].double()
+    pred = gt[:1].expand_as(gt)
+    out = _track_metrics(pred, torch.zeros_like(gt), clip, aligned=False, who=who)
+    # its correspondence is the source pixel in every view (no 2D motion): the score a corr
+    # head must beat to have learned any motion
+    uv0 = gt_track_uv(gt[:1], clip["extrinsics"][:1], clip["intrinsics"][:1], H, W).expand(T, -1, -1)
+    return {**out, **_diagnostics(torch.zeros_like(gt), uv0, clip, 1.0, who)}
+
+
+def _constant_depth(clip: dict[str, Any], depth_stride: int, who: str) -> dict[str, float]:
+    """Depth numbers of one constant depth per clip ({} for a clip without depth)."""
+    if "depth" not in clip:
+        return {}
+    gt_d = clip["depth"][:, ::depth_stride, ::depth_stride]
+    m = clip["depth_valid"][:, ::depth_stride, ::depth_stride]
+    const = torch.ones_like(gt_d, dtype=torch.float64)  # median alignment turns it into the clip's median depth
+
+    def const_depth() -> dict[str, float]:
+        r = depth_metrics(const, gt_d, m, align="median")
+        return {"depth_abs_rel": r["abs_rel"], "depth_delta1": r["delta1"], "depth_pearson": 0.0}
+
+    # stacklevel: the warning names evaluate_clip's caller
+    return _guarded(const_depth, DEPTH_KEYS, who, "depth metrics", stacklevel=4)
+
+
+def _model_track_metrics(
+    model: UniQuery4R, enc: Any, clip: dict[str, Any], chunk_size: int | None, who: str
+) -> dict[str, float]:
+    """Track, flow, diagnostic and plugin-metric numbers of the model's frame-0 track queries."""
+    T = int(clip["images"].shape[0])
+    device = next(model.parameters()).device
+    uv, s, t = frame0_track_queries(clip["query_uv"][None].to(device=device, dtype=torch.float32), T)
+    q = model.query(enc, uv, s, t, chunk_size)
+    pts = tracks_from_queries(q.require("point"), T)[0].double().cpu()
+    flw = tracks_from_queries(q.require("flow"), T)[0].double().cpu()
+    out = _track_metrics(pts, flw, clip, aligned=True, who=who)
+    crr = tracks_from_queries(q.corr, T)[0].double().cpu() if q.corr is not None else None
+    out.update(_diagnostics(flw, crr, clip, float(clip.get("scale", 1.0)), who))
+    out.update(registered_metrics(q, clip, T, who))  # METRICS entries a plugin head's output feeds
+    return out
+
+
+def _model_camera_metrics(
+    model: UniQuery4R, enc: Any, clip: dict[str, Any], chunk_size: int | None, camera_estimator: str, who: str
+) -> dict[str, float]:
+    """Camera numbers of the model's cameras (head or ``pose_from_queries``); {} for a clip without poses."""
+    T = int(clip["images"].shape[0])
+    # a folder clip without poses has no camera numbers at all: keys omitted, not NaN
+    has_cameras = bool(clip.get("has_cameras", True))
+    if has_cameras and enc.cameras and T >= 2:
+        if camera_estimator == "pose_from_queries":
+            w2c0 = pose_from_queries(model, enc, chunk_size=chunk_size)
+        else:
+            w2c0 = enc.camera_matrices()[0][0].cpu()
+        return _camera_metrics(w2c0, clip["extrinsics"], float(clip.get("scale", 1.0)), who)
+    if has_cameras and T < 2:
+        warnings.warn(
+            f"{who}: a single view has no camera pairs; camera metrics reported as NaN",
+            RuntimeWarning,
+            stacklevel=4,  # evaluate_clip's caller
+        )
+        return _nan_dict(CAMERA_KEYS)
+    return {}
+
+
+def _model_metrics(
+    model: UniQuery4R, clip: dict[str, Any], chunk_size: int | None, depth_stride: int, camera_estimator: str, who: str
+) -> dict[str, float]:
+    """Every number of the model on one clip: one encoding, then tracks, cameras and depth as the GT allows."""
+    device = next(model.parameters()).device
+    out: dict[str, float] = {}
+    with torch.inference_mode():
+        enc = model.encode(clip["images"][None].to(device=device, dtype=torch.float32))
+        if "trajectories" in clip:
+            out.update(_model_track_metrics(model, enc, clip, chunk_size, who))
+        out.update(_model_camera_metrics(model, enc, clip, chunk_size, camera_estimator, who))
+        if "depth" in clip:
+            pred_d = dense_source_depth(model, enc, depth_stride, chunk_size)[0].double().cpu()
+            gt_d = clip["depth"][:, ::depth_stride, ::depth_stride]
+            m = clip["depth_valid"][:, ::depth_stride, ::depth_stride]
+
+            def depth() -> dict[str, float]:
+                r = depth_metrics(pred_d, gt_d, m, align="median")
+                return {
+                    "depth_abs_rel": r["abs_rel"],
+                    "depth_delta1": r["delta1"],
+                    "depth_pearson": depth_pearson(pred_d, gt_d.double(), m),
+                }
+
+            # stacklevel: the warning names evaluate_clip's caller
+            out.update(_guarded(depth, DEPTH_KEYS, who, "depth metrics", stacklevel=4))
+    return out
+
+
 def evaluate_clip(
     model: torch.nn.Module | None,
     clip: dict[str, Any],
@@ -316,93 +449,20 @@ def evaluate_clip(
     ``camera_estimator`` picks where the model's cameras come from: its camera head, or
     ``pose_from_queries`` (each view solved from the model's own point and depth queries).
     """
-    if predictor not in PREDICTORS:
-        raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
-    if camera_estimator not in CAMERA_ESTIMATOR_CHOICES:
-        raise ValueError(f"camera_estimator must be one of {CAMERA_ESTIMATOR_CHOICES}, got {camera_estimator!r}")
-    if int(max_targets) < 1:
-        raise ValueError(f"max_targets must be >= 1, got {max_targets}")
-    if int(depth_stride) < 1:
-        raise ValueError(f"depth_stride must be >= 1, got {depth_stride}")
+    _check_eval_args(predictor, camera_estimator, max_targets, depth_stride)
     validate_eval_clip(clip, index)
     who = clip_name(clip, index)
     clip = first_frames(clip, int(max_targets))
-    has_tracks = "trajectories" in clip
-    T, _, H, W = clip["images"].shape
     if predictor in CAMERA_PREDICTORS:
         return _camera_baseline(predictor, clip, who)
     if predictor == "zero_motion":
-        if not has_tracks:
-            return {}
-        gt = clip["trajectories"].double()
-        pred = gt[:1].expand_as(gt)
-        out = _track_metrics(pred, torch.zeros_like(gt), clip, aligned=False, who=who)
-        # its correspondence is the source pixel in every view (no 2D motion): the score a corr
-        # head must beat to have learned any motion
-        uv0 = gt_track_uv(gt[:1], clip["extrinsics"][:1], clip["intrinsics"][:1], H, W).expand(T, -1, -1)
-        return {**out, **_diagnostics(torch.zeros_like(gt), uv0, clip, 1.0, who)}
+        return _zero_motion(clip, who)
     if predictor == "constant_depth":
-        if "depth" not in clip:
-            return {}
-        gt_d = clip["depth"][:, :: int(depth_stride), :: int(depth_stride)]
-        m = clip["depth_valid"][:, :: int(depth_stride), :: int(depth_stride)]
-        const = torch.ones_like(gt_d, dtype=torch.float64)  # median alignment turns it into the clip's median depth
-
-        def const_depth() -> dict[str, float]:
-            r = depth_metrics(const, gt_d, m, align="median")
-            return {"depth_abs_rel": r["abs_rel"], "depth_delta1": r["delta1"], "depth_pearson": 0.0}
-
-        return _guarded(const_depth, DEPTH_KEYS, who, "depth metrics")
+        return _constant_depth(clip, int(depth_stride), who)
     if model is None:
         raise ValueError("predictor 'model' needs a model")
-    model = cast("UniQuery4R", model)  # duck-typed: any module with UniQuery4R's encode/query interface
-    device = next(model.parameters()).device
-    out = {}
-    with torch.inference_mode():
-        enc = model.encode(clip["images"][None].to(device=device, dtype=torch.float32))
-        if has_tracks:
-            uv, s, t = frame0_track_queries(clip["query_uv"][None].to(device=device, dtype=torch.float32), T)
-            q = model.query(enc, uv, s, t, chunk_size)
-            pts = tracks_from_queries(q.require("point"), T)[0].double().cpu()
-            flw = tracks_from_queries(q.require("flow"), T)[0].double().cpu()
-            out.update(_track_metrics(pts, flw, clip, aligned=True, who=who))
-            crr = tracks_from_queries(q.corr, T)[0].double().cpu() if q.corr is not None else None
-            out.update(_diagnostics(flw, crr, clip, float(clip.get("scale", 1.0)), who))
-            from uq4r.eval.directions import registered_metrics  # METRICS entries a plugin head's output feeds
-
-            out.update(registered_metrics(q, clip, T, who))
-        # a folder clip without poses has no camera numbers at all: keys omitted, not NaN
-        has_cameras = bool(clip.get("has_cameras", True))
-        if has_cameras and enc.cameras and T >= 2:
-            if camera_estimator == "pose_from_queries":
-                from uq4r.eval.camera_baselines import pose_from_queries
-
-                w2c0 = pose_from_queries(model, enc, chunk_size=chunk_size)
-            else:
-                w2c0 = enc.camera_matrices()[0][0].cpu()
-            out.update(_camera_metrics(w2c0, clip["extrinsics"], float(clip.get("scale", 1.0)), who))
-        elif has_cameras and T < 2:
-            warnings.warn(
-                f"{who}: a single view has no camera pairs; camera metrics reported as NaN",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            out.update(_nan_dict(CAMERA_KEYS))
-        if "depth" in clip:
-            pred_d = dense_source_depth(model, enc, int(depth_stride), chunk_size)[0].double().cpu()
-            gt_d = clip["depth"][:, ::depth_stride, ::depth_stride]
-            m = clip["depth_valid"][:, ::depth_stride, ::depth_stride]
-
-            def depth() -> dict[str, float]:
-                r = depth_metrics(pred_d, gt_d, m, align="median")
-                return {
-                    "depth_abs_rel": r["abs_rel"],
-                    "depth_delta1": r["delta1"],
-                    "depth_pearson": depth_pearson(pred_d, gt_d.double(), m),
-                }
-
-            out.update(_guarded(depth, DEPTH_KEYS, who, "depth metrics"))
-    return out
+    # duck-typed: any module with UniQuery4R's encode/query interface
+    return _model_metrics(cast("UniQuery4R", model), clip, chunk_size, int(depth_stride), camera_estimator, who)
 
 
 def dense_source_depth(model: UniQuery4R, enc: Any, stride: int = 1, chunk_size: int | None = None) -> Tensor:
