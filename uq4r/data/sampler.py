@@ -26,13 +26,14 @@ import zipfile
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from uq4r.data.augment import ClipAugment
 from uq4r.data.sample import DYNAMIC_THRESHOLD_M, normalize_sample
 from uq4r.data.synthetic import sample_pairs, split_counts
 from uq4r.data.video import target_size
@@ -193,6 +194,91 @@ def _choose(weights: Tensor, counts: Tensor, generator: torch.Generator) -> tupl
     return idx[keep], torch.arange(P)[:, None].expand(P, n_max)[keep]
 
 
+class _Queries(NamedTuple):
+    """Drawn queries (Q,): source / target views, source uv, validity, 3D points at s and t, target uv, visibility."""
+
+    s: Tensor
+    t: Tensor
+    uv: Tensor
+    valid: Tensor
+    X_s: Tensor
+    X_t: Tensor
+    tuv: Tensor
+    visible: Tensor
+
+
+def _track_queries(
+    clip: RawClip,
+    ext: Tensor,
+    K: Tensor,
+    pairs: Tensor,
+    counts: Tensor,
+    generator: torch.Generator,
+    dynamic_query_fraction: float,
+) -> _Queries:
+    """Queries drawn from the clip's 3D tracks per pair, ``dynamic_query_fraction`` of them on moving points."""
+    T, _, H, W = clip.images.shape
+    s_p, t_p = pairs[:, 0], pairs[:, 1]
+    assert clip.tracks_3d is not None
+    X = transform_points(clip.extrinsics[0], clip.tracks_3d)  # (T,N,3) view-0 frame
+    vis, val = clip.track_visible, clip.track_valid
+    assert vis is not None and val is not None  # __post_init__ sets both whenever tracks_3d is set
+    cand = (vis[s_p] & val[s_p] & val[t_p]).float()  # (P,N)
+    moving = ((X[t_p] - X[s_p]).norm(dim=-1) > DYNAMIC_THRESHOLD_M).float() * cand
+    n_mov, n_all = moving.sum(-1, keepdim=True), cand.sum(-1, keepdim=True)
+    frac = torch.where(
+        (n_mov > 0) & (n_mov < n_all), torch.full_like(n_mov, dynamic_query_fraction), (n_mov > 0).float()
+    )
+    w = moving * frac / n_mov.clamp_min(1) + (cand - moving) * (1 - frac) / (n_all - n_mov).clamp_min(1)
+    n_idx, row = _choose(w, counts, generator)
+    s, t = s_p[row], t_p[row]
+    X_s, X_t = X[s, n_idx], X[t, n_idx]
+    cam_s = transform_points(ext[s], X_s[:, None])
+    uv, _ = project(cam_s, K[s], H, W)
+    uv = uv[:, 0]
+    valid = vis[s, n_idx] & val[s, n_idx] & val[t, n_idx]
+    cam_t = transform_points(ext[t], X_t[:, None])
+    tuv, z = project(cam_t, K[t], H, W)
+    tuv, z = tuv[:, 0], z[:, 0]
+    visible = vis[t, n_idx] & (tuv.abs() <= 1).all(-1) & (z > 0)
+    return _Queries(s, t, uv, valid, X_s, X_t, tuv, visible)
+
+
+def _depth_queries(
+    depth: Tensor,
+    dvalid: Tensor,
+    ext: Tensor,
+    K: Tensor,
+    pairs: Tensor,
+    counts: Tensor,
+    generator: torch.Generator,
+    depth_tolerance: float,
+) -> _Queries:
+    """Queries drawn from valid depth pixels of a static scene; visible in t where t's depth agrees."""
+    T, H, W = depth.shape
+    s_p, t_p = pairs[:, 0], pairs[:, 1]
+    pix, row = _choose(dvalid[s_p].flatten(1).float(), counts, generator)
+    s, t = s_p[row], t_p[row]
+    xy = torch.stack([pix % W, pix // W], -1)
+    uv = pixel_to_normalized(xy.float(), H, W)
+    valid = dvalid[s, xy[:, 1], xy[:, 0]]
+    pts = unproject_pixels(xy.float(), depth[s, xy[:, 1], xy[:, 0]], K[s])
+    X_s = transform_points(invert_extrinsics(ext[s]), pts[:, None])[:, 0]
+    X_t = X_s
+    cam_t = transform_points(ext[t], X_t[:, None])
+    tuv, z = project(cam_t, K[t], H, W)
+    tuv, z = tuv[:, 0], z[:, 0]
+    px = normalized_to_pixel(tuv, H, W).round().long()
+    inside = (tuv.abs() <= 1).all(-1) & (z > 0)
+    px = torch.stack([px[:, 0].clamp(0, W - 1), px[:, 1].clamp(0, H - 1)], -1)
+    d_t = depth[t, px[:, 1], px[:, 0]]
+    agree = dvalid[t, px[:, 1], px[:, 0]] & ((d_t - z).abs() <= depth_tolerance * z.abs())
+    same = s == t
+    visible = same | (inside & agree)
+    tuv = torch.where(same[:, None], uv, tuv)
+    return _Queries(s, t, uv, valid, X_s, X_t, tuv, visible)
+
+
 def clip_to_sample(
     clip: RawClip,
     num_queries: int,
@@ -205,80 +291,37 @@ def clip_to_sample(
 ) -> dict[str, Any]:
     """Build the sample-contract dict of a (resized) clip: see the module docstring."""
     T, _, H, W = clip.images.shape
-    E0 = clip.extrinsics[0]
-    ext = clip.extrinsics @ invert_extrinsics(E0)
+    ext = clip.extrinsics @ invert_extrinsics(clip.extrinsics[0])
     ext[0] = torch.eye(4)
     K = clip.intrinsics.float()
-    tracks = clip.tracks_3d
-    has_tracks = tracks is not None and tracks.shape[1] > 0
+    has_tracks = clip.tracks_3d is not None and clip.tracks_3d.shape[1] > 0
     pairs = sample_pairs(T, self_pair_fraction, generator)
     if not has_tracks and not clip.static_scene:
         pairs[:, 1] = pairs[:, 0]
-    P = pairs.shape[0]
-    counts = split_counts(num_queries, P)
-    s_p, t_p = pairs[:, 0], pairs[:, 1]
+    counts = split_counts(num_queries, pairs.shape[0])
     depth = clip.depth if clip.depth is not None else torch.zeros(T, H, W)
     dvalid = clip.depth_valid if clip.depth_valid is not None else torch.zeros(T, H, W, dtype=torch.bool)
-
-    if has_tracks and tracks is not None:
-        X = transform_points(E0, tracks)  # (T,N,3) view-0 frame
-        vis, val = clip.track_visible, clip.track_valid
-        assert vis is not None and val is not None  # __post_init__ sets both whenever tracks_3d is set
-        cand = (vis[s_p] & val[s_p] & val[t_p]).float()  # (P,N)
-        moving = ((X[t_p] - X[s_p]).norm(dim=-1) > DYNAMIC_THRESHOLD_M).float() * cand
-        n_mov, n_all = moving.sum(-1, keepdim=True), cand.sum(-1, keepdim=True)
-        frac = torch.where(
-            (n_mov > 0) & (n_mov < n_all), torch.full_like(n_mov, dynamic_query_fraction), (n_mov > 0).float()
-        )
-        w = moving * frac / n_mov.clamp_min(1) + (cand - moving) * (1 - frac) / (n_all - n_mov).clamp_min(1)
-        n_idx, row = _choose(w, counts, generator)
-        s, t = s_p[row], t_p[row]
-        X_s, X_t = X[s, n_idx], X[t, n_idx]
-        cam_s = transform_points(ext[s], X_s[:, None])
-        uv, _ = project(cam_s, K[s], H, W)
-        uv = uv[:, 0]
-        valid = vis[s, n_idx] & val[s, n_idx] & val[t, n_idx]
-        cam_t = transform_points(ext[t], X_t[:, None])
-        tuv, z = project(cam_t, K[t], H, W)
-        tuv, z = tuv[:, 0], z[:, 0]
-        visible = vis[t, n_idx] & (tuv.abs() <= 1).all(-1) & (z > 0)
+    if has_tracks:
+        q = _track_queries(clip, ext, K, pairs, counts, generator, dynamic_query_fraction)
     else:
-        pix, row = _choose(dvalid[s_p].flatten(1).float(), counts, generator)
-        s, t = s_p[row], t_p[row]
-        xy = torch.stack([pix % W, pix // W], -1)
-        uv = pixel_to_normalized(xy.float(), H, W)
-        valid = dvalid[s, xy[:, 1], xy[:, 0]]
-        pts = unproject_pixels(xy.float(), depth[s, xy[:, 1], xy[:, 0]], K[s])
-        X_s = transform_points(invert_extrinsics(ext[s]), pts[:, None])[:, 0]
-        X_t = X_s
-        cam_t = transform_points(ext[t], X_t[:, None])
-        tuv, z = project(cam_t, K[t], H, W)
-        tuv, z = tuv[:, 0], z[:, 0]
-        px = normalized_to_pixel(tuv, H, W).round().long()
-        inside = (tuv.abs() <= 1).all(-1) & (z > 0)
-        px = torch.stack([px[:, 0].clamp(0, W - 1), px[:, 1].clamp(0, H - 1)], -1)
-        d_t = depth[t, px[:, 1], px[:, 0]]
-        agree = dvalid[t, px[:, 1], px[:, 0]] & ((d_t - z).abs() <= depth_tolerance * z.abs())
-        same = s == t
-        visible = same | (inside & agree)
-        tuv = torch.where(same[:, None], uv, tuv)
-    flow = torch.where((s == t)[:, None], torch.zeros_like(X_s), X_t - X_s)
-    vm = valid[:, None].float()
+        q = _depth_queries(depth, dvalid, ext, K, pairs, counts, generator, depth_tolerance)
+    flow = torch.where((q.s == q.t)[:, None], torch.zeros_like(q.X_s), q.X_t - q.X_s)
+    vm = q.valid[:, None].float()
     sample: dict[str, Any] = {
         "images": clip.images.float().contiguous(),
         "depth": depth.float().contiguous(),
         "depth_valid": dvalid.bool().contiguous(),
         "intrinsics": K.contiguous(),
         "extrinsics": ext.float().contiguous(),
-        "query_uv": uv.float(),
-        "query_s": s.long(),
-        "query_t": t.long(),
-        "target_uv": (tuv * vm).float(),
-        "target_point": (X_t * vm).float(),
+        "query_uv": q.uv.float(),
+        "query_s": q.s.long(),
+        "query_t": q.t.long(),
+        "target_uv": (q.tuv * vm).float(),
+        "target_point": (q.X_t * vm).float(),
         "flow": (flow * vm).float(),
-        "target_visible": visible & valid,
-        "query_valid": valid,
-        "dynamic": (flow.norm(dim=-1) > DYNAMIC_THRESHOLD_M) & valid,
+        "target_visible": q.visible & q.valid,
+        "query_valid": q.valid,
+        "dynamic": (flow.norm(dim=-1) > DYNAMIC_THRESHOLD_M) & q.valid,
         "scale": torch.tensor(1.0),
         "dataset": dataset or clip.name,
     }
@@ -332,8 +375,6 @@ class ClipDataset(Dataset, metaclass=abc.ABCMeta):
         self.max_retries = int(max_retries)
         self.augment = None
         if augment:
-            from uq4r.data.augment import ClipAugment
-
             self.augment = ClipAugment(**(augment if isinstance(augment, dict) else {}))
         self.sequences: list[Any] = []
 
