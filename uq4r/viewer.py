@@ -20,12 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from uq4r.export import load_predictions, read_ply
+
 __all__ = ["require_viser", "initial_view", "build_scene", "serve", "main"]
 
 
 def require_viser():
     """Import viser or raise ImportError telling how to install it."""
-    try:
+    try:  # viser is optional (uq4r[viewer])
         import viser
     except ImportError as err:
         raise ImportError(
@@ -36,6 +38,7 @@ def require_viser():
 
 def _rot_to_wxyz(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) -> quaternions (N, 4) scalar first (viser's order)."""
+    # imported on first use: torch stays out of `uq4r view --help`
     import torch
 
     from uq4r.geometry import matrix_to_quaternion_xyzw
@@ -90,12 +93,61 @@ def initial_view(
     }
 
 
+def _read_cloud(path: Path, grey: int) -> tuple[np.ndarray, np.ndarray]:
+    """A PLY cloud -> (points (N, 3), colours (N, 3) uint8; ``grey`` where it has none); empty when the file is absent."""
+    cloud = read_ply(path) if path.is_file() else {"points": np.zeros((0, 3), np.float32)}
+    pts = cloud["points"]
+    return pts, cloud.get("colors", np.full_like(pts, grey, dtype=np.uint8))
+
+
+def _scene_extent(static: np.ndarray, tracks: np.ndarray, centres: np.ndarray) -> float:
+    """The scene's size: the median distance of its finite points and camera centres from camera 0 (1 when none)."""
+    pts_all = np.concatenate([static, tracks.reshape(-1, 3), centres.astype(np.float32)])
+    pts_all = pts_all[np.isfinite(pts_all).all(-1)]
+    extent = float(np.median(np.linalg.norm(pts_all, axis=-1))) if pts_all.size else 1.0
+    return extent if extent > 0 else 1.0
+
+
+def _open_framing(server: Any, static: np.ndarray, tracks: np.ndarray, centres: np.ndarray) -> dict[str, Any]:
+    """Set the up direction and the initial camera (new clients and "Reset View") to frame the scene -> the view."""
+    server.scene.set_up_direction("-y")
+    view = initial_view(np.concatenate([static, tracks.reshape(-1, 3)]), centres)
+    cam = server.initial_camera  # new clients and "Reset View" open here: the whole scene in frame
+    cam.position, cam.look_at, cam.up = tuple(view["position"]), tuple(view["look_at"]), tuple(view["up"])
+    cam.fov, cam.near, cam.far = view["fov"], view["near"], view["far"]
+    return view
+
+
+def _track_segments(tr: np.ndarray, vis: np.ndarray, colours: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks (T, Q, 3) up to frame i -> segments (S, 2, 3) between consecutive frames where both ends are visible, colours."""
+    if i == 0:
+        return np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
+    ok = vis[:i] & vis[1 : i + 1]
+    li, qi = np.nonzero(ok)
+    return np.stack([tr[li, qi], tr[li + 1, qi]], axis=1), np.repeat(colours[qi][:, None], 2, axis=1)
+
+
+def _add_controls(server: Any, handles: dict[str, Any], T: int) -> None:
+    """The frame slider (shows that frame's dynamic points and tracks) and the play checkbox, into ``handles``."""
+    slider = server.gui.add_slider("frame", min=0, max=max(T - 1, 0), step=1, initial_value=0, disabled=T == 1)
+    playing = server.gui.add_checkbox("play", initial_value=False)
+
+    def show(i: int) -> None:
+        for j in range(T):
+            handles["dynamic"][j].visible = j == i
+            handles["tracks"][j].visible = j == i
+
+    @slider.on_update
+    def _(_event: Any) -> None:
+        show(int(slider.value))
+
+    handles["slider"], handles["play"], handles["show"] = slider, playing, show
+
+
 def build_scene(
     server: Any, out_dir: str | Path, max_points: int = 300_000, point_size: float | None = None
 ) -> dict[str, Any]:
     """Populate a viser server from a predict folder -> handles {"static", "dynamic": [T], "cameras": [T], "tracks": [T], "slider"}."""
-    from uq4r.export import load_predictions, read_ply
-
     out_dir = Path(out_dir)
     pred = load_predictions(out_dir)
     E = pred["extrinsics_w2c"].astype(np.float64)
@@ -103,40 +155,25 @@ def build_scene(
     T, H, W = pred["depth"].shape
     R, t = E[:, :3, :3], E[:, :3, 3]
     centres = -np.einsum("tji,tj->ti", R, t)
-    static_path = out_dir / "points" / "static_fused.ply"
-    static = read_ply(static_path) if static_path.is_file() else {"points": np.zeros((0, 3), np.float32)}
-    sp = static["points"]
-    colours = static.get("colors", np.full_like(sp, 200, dtype=np.uint8))
+    sp, colours = _read_cloud(out_dir / "points" / "static_fused.ply", 200)
     keep = _subsample(sp.shape[0], max_points)
-    pts_all = np.concatenate([sp, pred["tracks_3d"].reshape(-1, 3), centres.astype(np.float32)])
-    pts_all = pts_all[np.isfinite(pts_all).all(-1)]
-    extent = float(np.median(np.linalg.norm(pts_all, axis=-1))) if pts_all.size else 1.0
-    extent = extent if extent > 0 else 1.0
+    extent = _scene_extent(sp, pred["tracks_3d"], centres)
     ps = point_size if point_size is not None else 0.004 * extent
-    server.scene.set_up_direction("-y")
-    view = initial_view(np.concatenate([sp, pred["tracks_3d"].reshape(-1, 3)]), centres)
-    cam = server.initial_camera  # new clients and "Reset View" open here: the whole scene in frame
-    cam.position, cam.look_at, cam.up = tuple(view["position"]), tuple(view["look_at"]), tuple(view["up"])
-    cam.fov, cam.near, cam.far = view["fov"], view["near"], view["far"]
+    view = _open_framing(server, sp, pred["tracks_3d"], centres)
     handles: dict[str, Any] = {"extent": extent, "view": view}
     handles["static"] = server.scene.add_point_cloud("/static", sp[keep], colours[keep], point_size=ps)
     handles["dynamic"], handles["cameras"], handles["tracks"] = [], [], []
     fov_v = 2 * np.arctan2(H / 2.0, K[:, 1, 1])
-    c2w_R = np.transpose(R, (0, 2, 1))
-    wxyz = _rot_to_wxyz(c2w_R)
+    wxyz = _rot_to_wxyz(np.transpose(R, (0, 2, 1)))
     thumbs = pred["images"][:, :: max(1, H // 96), :: max(1, W // 96)]
-    from uq4r.viz import track_colors
-
     tr = pred["tracks_3d"].astype(np.float32)  # (T, Q, 3)
-    vis = pred["track_visibility"]
+    from uq4r.viz import track_colors  # imported on first use: OpenCV stays out of `uq4r view --help`
+
     tcol = track_colors(tr.shape[1])
     per_frame = max(1, max_points // max(T, 1))
     for i in range(T):  # one scene node per frame; the per-point work is vectorized inside
-        dyn_path = out_dir / "points" / f"dynamic_{i:04d}.ply"
-        dyn = read_ply(dyn_path) if dyn_path.is_file() else {"points": np.zeros((0, 3), np.float32)}
-        dp = dyn["points"]
+        dp, dc = _read_cloud(out_dir / "points" / f"dynamic_{i:04d}.ply", 255)
         dk = _subsample(dp.shape[0], per_frame)
-        dc = dyn.get("colors", np.full_like(dp, 255, dtype=np.uint8))
         handles["dynamic"].append(
             server.scene.add_point_cloud(f"/frames/{i:04d}/dynamic", dp[dk], dc[dk], point_size=ps, visible=i == 0)
         )
@@ -152,33 +189,13 @@ def build_scene(
                 color=(255, 120, 0) if i == 0 else (60, 60, 60),
             )
         )
-        # tracks up to frame i: segments between consecutive frames where both ends are visible
-        if i > 0:
-            ok = vis[:i] & vis[1 : i + 1]
-            li, qi = np.nonzero(ok)
-            segs = np.stack([tr[li, qi], tr[li + 1, qi]], axis=1)
-            cols = np.repeat(tcol[qi][:, None], 2, axis=1)
-        else:
-            segs = np.zeros((0, 2, 3), np.float32)
-            cols = np.zeros((0, 2, 3), np.uint8)
+        segs, cols = _track_segments(tr, pred["track_visibility"], tcol, i)
         handles["tracks"].append(
             server.scene.add_line_segments(
                 f"/frames/{i:04d}/tracks", segs, cols, thickness=0.002 * extent, visible=i == 0
             )
         )
-    slider = server.gui.add_slider("frame", min=0, max=max(T - 1, 0), step=1, initial_value=0, disabled=T == 1)
-    playing = server.gui.add_checkbox("play", initial_value=False)
-
-    def show(i: int) -> None:
-        for j in range(T):
-            handles["dynamic"][j].visible = j == i
-            handles["tracks"][j].visible = j == i
-
-    @slider.on_update
-    def _(_event: Any) -> None:
-        show(int(slider.value))
-
-    handles["slider"], handles["play"], handles["show"] = slider, playing, show
+    _add_controls(server, handles, T)
     return handles
 
 

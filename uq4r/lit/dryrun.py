@@ -1,7 +1,7 @@
 """``uq4r train CONFIG --dry-run``: build everything a run builds, train nothing, print what was built.
 
-The model is built on the meta device (no memory, no initialization: the paper's DA3-Giant
-model takes a second), so ``model.<part>.weights`` files are checked by keys and shapes only.
+The model is built on the meta device (no memory, no initialization, so a paper-size model
+builds at once), so ``model.<part>.weights`` files are checked by keys and shapes only.
 Every dataset reader is built over its root and one sample is drawn from each member, so a
 wrong root or reader argument fails here, naming the member and the key, before any queue
 wait. Without data roots (``uq4r_paper``) the configs train on the procedural generator.
@@ -12,10 +12,19 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from lightning.pytorch.strategies import StrategyRegistry
 from omegaconf import DictConfig
 
 from uq4r.config import to_dict
+from uq4r.contracts import DenseHead, QueryHead, format_shape, shape_matches
+from uq4r.data.sample import validate_sample
 from uq4r.errors import UserError
+from uq4r.lit.datamodule import StepMixture, collate, depth_images_source
+from uq4r.lit.freezing import apply_freezing
+from uq4r.lit.module import UQ4RModule
+from uq4r.lit.validate import validate_train_config
+from uq4r.registry import DATASETS
+from uq4r.weights import published_weights_skipped
 
 __all__ = ["FORWARD_MAX_PARAMETERS", "part_counts", "forward_check", "dry_run"]
 
@@ -51,8 +60,6 @@ def part_counts(model: torch.nn.Module) -> dict[str, tuple[int, int]]:
 
 def _build_members(cfg: DictConfig) -> dict[str, Any]:
     """Every training data set, built one by one so that all broken members are named at once."""
-    from uq4r.registry import DATASETS
-
     nodes = cfg.data.train.datasets
     built, problems = {}, []
     for key, node in nodes.items():
@@ -79,8 +86,6 @@ def _describe_sample(sample: dict[str, Any]) -> str:
 
 def _head_problem(name: str, head: Any, args: tuple, got: Any) -> str | None:
     """Why one call of head ``name`` does not match its ``provides()`` (keys, shapes over B, Q / B, T), or None."""
-    from uq4r.contracts import DenseHead, QueryHead, format_shape, shape_matches
-
     if not isinstance(head, (QueryHead, DenseHead)):
         return None  # the camera head (a list of per-step encodings) and undeclared plugin heads
     try:
@@ -114,11 +119,6 @@ def forward_check(cfg: DictConfig, sample: dict[str, Any]) -> list[str]:
     Every head call is held to the head's ``provides()``; the first mismatch raises a UserError
     naming the head, its config node, the key and both shapes. The loss must be finite.
     """
-    from uq4r.lit.datamodule import collate
-    from uq4r.lit.freezing import apply_freezing
-    from uq4r.lit.module import UQ4RModule
-    from uq4r.weights import published_weights_skipped
-
     torch.manual_seed(int(cfg.get("seed", 0)))
     with published_weights_skipped():  # the meta build checked the weights files; values do not matter here
         module = UQ4RModule(cfg)
@@ -174,24 +174,10 @@ def forward_check(cfg: DictConfig, sample: dict[str, Any]) -> list[str]:
     return lines
 
 
-def dry_run(cfg: DictConfig) -> str:
-    """Build model (meta device), loss, optimizer groups, strategy and every data set; draw one sample each -> report."""
-    from lightning.pytorch.strategies import StrategyRegistry
-
-    from uq4r.data.sample import validate_sample
-    from uq4r.lit.datamodule import StepMixture
-    from uq4r.lit.freezing import apply_freezing
-    from uq4r.lit.module import UQ4RModule
-    from uq4r.lit.validate import validate_train_config
-
-    validate_train_config(cfg)
-    lines = [f"uq4r train --dry-run: {cfg.get('name', 'uq4r')} (nothing is trained or written)"]
-    with torch.device("meta"):
-        module = UQ4RModule(cfg)
-    apply_freezing(cfg, module)
+def _model_lines(module: UQ4RModule) -> tuple[list[str], int]:
+    """Weights files, parameter counts per part, loss terms and optimizer groups -> (report lines, total parameters)."""
     model = module.model
-    for r in getattr(model, "published_weights", []):
-        lines.append(f"weights: {r.line()}")
+    lines = [f"weights: {r.line()}" for r in getattr(model, "published_weights", [])]
     lines.append("parameters (total / trainable):")
     counts = part_counts(model)
     for part, (n, tr) in counts.items():
@@ -208,6 +194,11 @@ def dry_run(cfg: DictConfig) -> str:
         lines.append(
             f"  {g.get('name', '?'):<10} lr {g.get('initial_lr', g['lr']):.3g}  {sum(p.numel() for p in g['params']):,} parameters"
         )
+    return lines, total
+
+
+def _strategy_line(cfg: DictConfig) -> str:
+    """The strategy, precision, devices and global batch; UserError for a strategy Lightning does not know."""
     t = cfg.train
     known = set(StrategyRegistry.available_strategies()) | {
         "auto",
@@ -222,17 +213,19 @@ def dry_run(cfg: DictConfig) -> str:
         raise UserError(f"train.strategy '{t.strategy}' is not a Lightning strategy; known: {sorted(known)}")
     devices = t.devices
     world = int(t.num_nodes) * (int(devices) if str(devices).lstrip("-").isdigit() and int(devices) > 0 else 1)
-    lines.append(
+    return (
         f"strategy {t.strategy}, precision {t.precision}, accelerator {t.accelerator}, devices {devices} x "
         f"{t.num_nodes} node(s): global batch {int(cfg.data.batch_size) * world} "
         f"({cfg.data.batch_size} per device{'' if str(devices).isdigit() else ', devices not a count'})"
     )
+
+
+def _data_lines(cfg: DictConfig) -> tuple[list[str], StepMixture]:
+    """Build the training mixture and draw one checked sample from each member -> (report lines, the mixture)."""
     members = _build_members(cfg)
     weights = {k: v for k, v in dict(cfg.data.train.get("weights") or {}).items() if k in members}
-    from uq4r.lit.datamodule import depth_images_source
-
     mix = StepMixture(members, weights, length=1, seed=int(cfg.seed), depth_images=depth_images_source(cfg.data.train))
-    lines.append("data mixture (sampling probability; one sample drawn from each member):")
+    lines = ["data mixture (sampling probability; one sample drawn from each member):"]
     for name, prob, ds in zip(mix.names, mix.probs.tolist(), mix.datasets):
         try:
             sample = ds[0]
@@ -242,20 +235,38 @@ def dry_run(cfg: DictConfig) -> str:
                 f"dry run: data.train.datasets.{name}: its first sample fails: {type(err).__name__}: {err}"
             ) from err
         lines.append(f"  {name:<18} p={prob:.3f}  {len(ds):>8,} clips  {_describe_sample(sample)}")
+    return lines, mix
+
+
+def _forward_lines(cfg: DictConfig, mix: StepMixture, total: int) -> list[str]:
+    """The forward + backward check on the first member's first sample, or why it is skipped."""
     if total > FORWARD_MAX_PARAMETERS:
-        lines.append(
+        return [
             f"forward + backward check skipped: {total:,} parameters exceed {FORWARD_MAX_PARAMETERS:,} "
             "(a CPU dry run would build and run the full model)"
-        )
-    else:
-        first = mix.datasets[0][0]
-        if mix.depth_images is not None:  # the step's extra single-view depth images, as training draws them
-            first["depth_images"] = mix.extra_depth_images(0)
-        lines += forward_check(cfg, first)
-    if cfg.data.get("val"):
-        from uq4r.registry import DATASETS
+        ]
+    first = mix.datasets[0][0]
+    if mix.depth_images is not None:  # the step's extra single-view depth images, as training draws them
+        first["depth_images"] = mix.extra_depth_images(0)
+    return forward_check(cfg, first)
 
+
+def dry_run(cfg: DictConfig) -> str:
+    """Build model (meta device), loss, optimizer groups, strategy and every data set; draw one sample each -> report."""
+    validate_train_config(cfg)
+    lines = [f"uq4r train --dry-run: {cfg.get('name', 'uq4r')} (nothing is trained or written)"]
+    with torch.device("meta"):
+        module = UQ4RModule(cfg)
+    apply_freezing(cfg, module)
+    model_lines, total = _model_lines(module)
+    lines += model_lines
+    lines.append(_strategy_line(cfg))
+    data_lines, mix = _data_lines(cfg)
+    lines += data_lines
+    lines += _forward_lines(cfg, mix, total)
+    if cfg.data.get("val"):
         val = DATASETS.build(to_dict(cfg.data.val))
         lines.append(f"  val: {cfg.data.val.get('name')} ({len(val):,} clips)")
+    t = cfg.train
     lines.append(f"steps {t.max_steps:,}, warm-up {t.warmup_steps:,}, grad clip {t.grad_clip}; dry run OK")
     return "\n".join(lines)
