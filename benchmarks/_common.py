@@ -17,10 +17,13 @@ from pathlib import Path
 from typing import Any
 
 # The CPU profiler (used for tensor peak memory) logs start/stop lines through kineto; keep them out of tables.
+# uq4r itself is imported inside the helpers that use it: predict_video.py imports this module in a parent
+# process that only runs checkouts through PYTHONPATH and need not have uq4r importable.
 os.environ.setdefault("KINETO_LOG_LEVEL", "5")
 
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
 
 __all__ = [
     "DTYPES",
@@ -140,8 +143,6 @@ def _cpu_tensor_peak(fn: Callable[[], Any]) -> tuple[Any, int]:
     workspaces inside native kernels such as attention), so the running sum of signed
     sizes is the exact live-tensor curve; its maximum is the peak above the start.
     """
-    from torch.profiler import ProfilerActivity, profile
-
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         result = fn()
     events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events() if e.name() == "[memory]")
@@ -220,7 +221,7 @@ def _cpu_model() -> str:
 
 
 def _malloc_state() -> str:
-    from uq4r.malloc import tuned_settings
+    from uq4r.malloc import tuned_settings  # on first use (see the top)
 
     return "tuned (uq4r.malloc)" if tuned_settings() else "default"
 
@@ -258,7 +259,7 @@ def add_common_args(ap: Any) -> None:
 
 def precision_list(spec: str, device: torch.device) -> list[str]:
     """'fp32,bf16' / 'auto' ... -> resolved precision names in order, duplicates dropped (ValueError for unknown names)."""
-    from uq4r.precision import precision_name, resolve_precision
+    from uq4r.precision import precision_name, resolve_precision  # on first use (see the top)
 
     names: list[str] = []
     for part in str(spec).split(","):
@@ -273,7 +274,7 @@ def precision_list(spec: str, device: torch.device) -> list[str]:
 
 def precision_region(name: str, device: torch.device, model: torch.nn.Module | None = None) -> Any:
     """The region that runs ``model`` calls in precision ``name`` ('fp32' | 'bf16')."""
-    from uq4r.precision import inference_precision, resolve_precision
+    from uq4r.precision import inference_precision, resolve_precision  # on first use (see the top)
 
     return inference_precision(resolve_precision(name, device), device, model)
 
@@ -319,7 +320,7 @@ def build_model(
     The whole model is cast (weights and activations in ``dtype``), so the figures are the
     cost of low-precision inference rather than of autocast's per-op casting.
     """
-    from uq4r.config import load_config
+    from uq4r.config import load_config  # on first use (see the top)
     from uq4r.factory import create_model
 
     model = create_model(load_config(config, list(overrides)))
@@ -401,7 +402,7 @@ def setup(args: Any) -> tuple[torch.device, torch.dtype, str]:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     if getattr(args, "malloc", "tuned") == "tuned" and device.type == "cpu":
-        from uq4r.malloc import tune_cpu_malloc
+        from uq4r.malloc import tune_cpu_malloc  # on first use (see the top)
 
         tune_cpu_malloc()
     dtype = resolve_dtype(args.dtype)

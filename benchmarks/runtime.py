@@ -111,150 +111,167 @@ def _peak_mb(mem: dict[str, Any], key: str = "peak_bytes") -> float | None:
     return None if v is None else v / 2**20
 
 
+def _encode_vs_views(model, st: dict[str, Any], device: torch.device, dtype: torch.dtype):
+    """Sweep 1: encode time vs clip length T at S x S -> (rows, linear fit or None)."""
+    warmup, repeats, S = st["warmup"], st["repeats"], st["size"]
+    rows_t = []
+    for T in st["t_list"]:
+        x = C.random_clip(T, S, S, device, dtype)
+        ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
+        rows_t.append({"T": T, "H": S, "W": S, **{f"encode_{k}": v for k, v in C.summarize(ms).items()}})
+    fit_t = C.linear_fit([r["T"] for r in rows_t], [r["encode_median"] for r in rows_t]) if len(rows_t) > 1 else None
+    return rows_t, fit_t
+
+
+def _encode_vs_resolution(model, st: dict[str, Any], device: torch.device, dtype: torch.dtype):
+    """Sweep 2: encode time vs resolution at T views -> (rows, linear fit over megapixels or None)."""
+    warmup, repeats, T0 = st["warmup"], st["repeats"], st["views"]
+    rows_r = []
+    for H in st["res_list"]:
+        x = C.random_clip(T0, H, H, device, dtype)
+        ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
+        rows_r.append(
+            {
+                "T": T0,
+                "H": H,
+                "W": H,
+                "megapixels": H * H / 1e6,
+                **{f"encode_{k}": v for k, v in C.summarize(ms).items()},
+            }
+        )
+    fit_r = (
+        C.linear_fit([r["megapixels"] for r in rows_r], [r["encode_median"] for r in rows_r])
+        if len(rows_r) > 1
+        else None
+    )
+    return rows_r, fit_r
+
+
+def _sparse_query_sweep(model, st: dict[str, Any], x: torch.Tensor, device: torch.device, dtype: torch.dtype):
+    """Sweep 3: encode and decode of clip ``x`` timed separately per Q, interleaved -> (rows, decode fit, encode CV).
+
+    The Q values are interleaved round-robin (the order rotated every round), so slow drift of
+    a shared machine, or the after-effects of one size's decode, spread over every Q instead of
+    looking like a dependence of the encoding on Q.
+    """
+    warmup, repeats, chunk, T0, S = st["warmup"], st["repeats"], st["chunk_size"], st["views"], st["size"]
+    target = T0 // 2  # sparse queries: source view 0 -> the middle view (one pair)
+    qs = list(st["q_list"])
+    batches = {}
+    for Q in qs:
+        uv, s, t = C.random_queries(Q, T0, device)
+        batches[Q] = (uv.to(dtype), s, torch.full_like(t, target))
+    enc_ms: dict[int, list[float]] = {Q: [] for Q in qs}
+    dec_ms: dict[int, list[float]] = {Q: [] for Q in qs}
+    for i in range(warmup + repeats):
+        for Q in qs[i % len(qs) :] + qs[: i % len(qs)]:
+            uv, s, t = batches[Q]
+            enc, e = C.timed(lambda: model.encode(x), device)
+            out, d = C.timed(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
+            if i >= warmup:
+                enc_ms[Q].append(e)
+                dec_ms[Q].append(d)
+            del out  # free before the next size
+            enc = None  # (a `del` would confuse the closures that read enc)
+    rows_q = [
+        {
+            "mode": "S",
+            "Q": Q,
+            "chunks": -(-Q // chunk),
+            "H": S,
+            "W": S,
+            **{f"encode_{k}": v for k, v in C.summarize(enc_ms[Q]).items()},
+            **{f"decode_{k}": v for k, v in C.summarize(dec_ms[Q]).items()},
+        }
+        for Q in qs
+    ]
+    fit_q = C.linear_fit([r["Q"] / 1e3 for r in rows_q], [r["decode_median"] for r in rows_q])
+    return rows_q, fit_q, C.coefficient_of_variation([r["encode_median"] for r in rows_q])
+
+
+def _dense_sweep(model, st: dict[str, Any], device: torch.device, dtype: torch.dtype):
+    """Sweep 4: dense decoding of every pixel at several resolutions -> (rows, decode fit or None)."""
+    warmup, repeats, chunk, T0 = st["warmup"], st["repeats"], st["chunk_size"], st["views"]
+    target = T0 // 2
+    rows_d = []
+    for H in st["dense_list"]:
+        xd = C.random_clip(T0, H, H, device, dtype)
+        enc_ms = C.time_ms(lambda: model.encode(xd), device, warmup, repeats)
+        enc = model.encode(xd)
+        dec_ms = C.time_ms(
+            lambda: model.query_dense(enc, 0, target, stride=1, chunk_size=chunk), device, warmup, repeats
+        )
+        rows_d.append(
+            {
+                "mode": f"D-{H}^2",
+                "Q": H * H,
+                "chunks": -(-H * H // chunk),
+                "H": H,
+                "W": H,
+                **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
+                **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()},
+            }
+        )
+        enc = None  # free before the next size (a `del` would confuse closures that read enc)
+    fit_d = (
+        C.linear_fit([r["Q"] / 1e3 for r in rows_d], [r["decode_median"] for r in rows_d]) if len(rows_d) > 1 else None
+    )
+    return rows_d, fit_d
+
+
+def _chunk_memory(model, st: dict[str, Any], x: torch.Tensor, device: torch.device, dtype: torch.dtype):
+    """Sweep 5: peak memory of decoding one chunk, Q chunked and Q unchunked (the encoding of ``x`` held, not counted).
+
+    Returns (the memory table, working chunked / one chunk, working unchunked / one chunk, whole peaks
+    chunked / one chunk).
+    """
+    chunk, T0 = st["chunk_size"], st["views"]
+    enc = model.encode(x)
+    Qm = st["memory_q"]
+    uv, s, t = C.random_queries(Qm, T0, device, seed=1)
+    uv, t = uv.to(dtype), torch.full_like(t, T0 // 2)
+    out_one, mem_one = C.peak_memory(
+        lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device
+    )
+    out_c, mem_c = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
+    out_u, mem_u = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=Qm), device)
+    diffs = {k: (a.float() - b.float()).abs().max().item() for (k, a), (_, b) in zip(out_c.items(), out_u.items())}
+    # the returned outputs grow with Q whatever the chunking (the caller asked for them);
+    # the working memory of decoding is the peak above them
+    for mem, out in ((mem_one, out_one), (mem_c, out_c), (mem_u, out_u)):
+        mem["output_bytes"] = sum(v.numel() * v.element_size() for _, v in out.items())
+        mem["working_bytes"] = mem["peak_bytes"] - mem["output_bytes"]
+    memory = {"Q": Qm, "chunk_size": chunk, "method": mem_c["method"]}
+    for name, mem in (("one_chunk", mem_one), ("chunked", mem_c), ("unchunked", mem_u)):
+        memory[f"{name}_peak_mb"] = _peak_mb(mem)
+    for kind, key in (("output", "output_bytes"), ("working", "working_bytes"), ("rss_peak", "rss_peak_bytes")):
+        for name, mem in (("one_chunk", mem_one), ("chunked", mem_c), ("unchunked", mem_u)):
+            memory[f"{name}_{kind}_mb"] = _peak_mb(mem, key)
+    memory["max_abs_diff_per_output"] = diffs
+    ratios = (
+        mem_c["working_bytes"] / mem_one["working_bytes"],
+        mem_u["working_bytes"] / mem_one["working_bytes"],
+        mem_c["peak_bytes"] / mem_one["peak_bytes"],
+    )
+    return memory, ratios
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run every sweep -> the result dict (figures, fits, raw rows, machine, settings)."""
     device, dtype, config = C.setup(args)
     st = _settings(args, device)
-    warmup, repeats, chunk = st["warmup"], st["repeats"], st["chunk_size"]
     torch.manual_seed(0)
     model = C.build_model(config, device, dtype, args.override)
     T0, S = st["views"], st["size"]
-    target = T0 // 2  # sparse queries: source view 0 -> the middle view (one pair)
     res: dict[str, Any] = {"config": config, "dtype": args.dtype, "settings": st, "machine": C.machine_info(device)}
-
     with torch.inference_mode():
-        # 1. encode vs T
-        rows_t = []
-        for T in st["t_list"]:
-            x = C.random_clip(T, S, S, device, dtype)
-            ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
-            rows_t.append({"T": T, "H": S, "W": S, **{f"encode_{k}": v for k, v in C.summarize(ms).items()}})
-        fit_t = (
-            C.linear_fit([r["T"] for r in rows_t], [r["encode_median"] for r in rows_t]) if len(rows_t) > 1 else None
-        )
-
-        # 2. encode vs resolution
-        rows_r = []
-        for H in st["res_list"]:
-            x = C.random_clip(T0, H, H, device, dtype)
-            ms = C.time_ms(lambda: model.encode(x), device, warmup, repeats)
-            rows_r.append(
-                {
-                    "T": T0,
-                    "H": H,
-                    "W": H,
-                    "megapixels": H * H / 1e6,
-                    **{f"encode_{k}": v for k, v in C.summarize(ms).items()},
-                }
-            )
-        fit_r = (
-            C.linear_fit([r["megapixels"] for r in rows_r], [r["encode_median"] for r in rows_r])
-            if len(rows_r) > 1
-            else None
-        )
-
-        # 3. sparse query sweep: encode and decode timed separately in every repeat. The Q
-        # values are interleaved round-robin (the order rotated every round), so slow drift
-        # of a shared machine, or the after-effects of one size's decode, spread over every
-        # Q instead of looking like a dependence of the encoding on Q.
+        rows_t, fit_t = _encode_vs_views(model, st, device, dtype)
+        rows_r, fit_r = _encode_vs_resolution(model, st, device, dtype)
         x = C.random_clip(T0, S, S, device, dtype)
-        qs = list(st["q_list"])
-        batches = {}
-        for Q in qs:
-            uv, s, t = C.random_queries(Q, T0, device)
-            batches[Q] = (uv.to(dtype), s, torch.full_like(t, target))
-        enc_ms: dict[int, list[float]] = {Q: [] for Q in qs}
-        dec_ms: dict[int, list[float]] = {Q: [] for Q in qs}
-        for i in range(warmup + repeats):
-            for Q in qs[i % len(qs) :] + qs[: i % len(qs)]:
-                uv, s, t = batches[Q]
-                enc, e = C.timed(lambda: model.encode(x), device)
-                out, d = C.timed(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
-                if i >= warmup:
-                    enc_ms[Q].append(e)
-                    dec_ms[Q].append(d)
-                enc = out = None  # free before the next size (a `del` would confuse closures that read enc)
-        rows_q = [
-            {
-                "mode": "S",
-                "Q": Q,
-                "chunks": -(-Q // chunk),
-                "H": S,
-                "W": S,
-                **{f"encode_{k}": v for k, v in C.summarize(enc_ms[Q]).items()},
-                **{f"decode_{k}": v for k, v in C.summarize(dec_ms[Q]).items()},
-            }
-            for Q in qs
-        ]
-        fit_q = C.linear_fit([r["Q"] / 1e3 for r in rows_q], [r["decode_median"] for r in rows_q])
-        enc_cv = C.coefficient_of_variation([r["encode_median"] for r in rows_q])
-
-        # 4. dense decoding at several resolutions
-        rows_d = []
-        for H in st["dense_list"]:
-            xd = C.random_clip(T0, H, H, device, dtype)
-            enc_ms = C.time_ms(lambda: model.encode(xd), device, warmup, repeats)
-            enc = model.encode(xd)
-            dec_ms = C.time_ms(
-                lambda: model.query_dense(enc, 0, target, stride=1, chunk_size=chunk), device, warmup, repeats
-            )
-            rows_d.append(
-                {
-                    "mode": f"D-{H}^2",
-                    "Q": H * H,
-                    "chunks": -(-H * H // chunk),
-                    "H": H,
-                    "W": H,
-                    **{f"encode_{k}": v for k, v in C.summarize(enc_ms).items()},
-                    **{f"decode_{k}": v for k, v in C.summarize(dec_ms).items()},
-                }
-            )
-            enc = None  # free before the next size (a `del` would confuse closures that read enc)
-        fit_d = (
-            C.linear_fit([r["Q"] / 1e3 for r in rows_d], [r["decode_median"] for r in rows_d])
-            if len(rows_d) > 1
-            else None
-        )
-
-        # 5. peak memory with and without chunking at a large Q (encoding held, not counted)
-        enc = model.encode(x)
-        Qm = st["memory_q"]
-        uv, s, t = C.random_queries(Qm, T0, device, seed=1)
-        uv, t = uv.to(dtype), torch.full_like(t, target)
-        out_one, mem_one = C.peak_memory(
-            lambda: model.query(enc, uv[:, :chunk], s[:, :chunk], t[:, :chunk], chunk_size=chunk), device
-        )
-        out_c, mem_c = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=chunk), device)
-        out_u, mem_u = C.peak_memory(lambda: model.query(enc, uv, s, t, chunk_size=Qm), device)
-        diffs = {k: (a.float() - b.float()).abs().max().item() for (k, a), (_, b) in zip(out_c.items(), out_u.items())}
-        # the returned outputs grow with Q whatever the chunking (the caller asked for them);
-        # the working memory of decoding is the peak above them
-        for mem, out in ((mem_one, out_one), (mem_c, out_c), (mem_u, out_u)):
-            mem["output_bytes"] = sum(v.numel() * v.element_size() for _, v in out.items())
-            mem["working_bytes"] = mem["peak_bytes"] - mem["output_bytes"]
-        del out_one
-        memory = {
-            "Q": Qm,
-            "chunk_size": chunk,
-            "method": mem_c["method"],
-            "one_chunk_peak_mb": _peak_mb(mem_one),
-            "chunked_peak_mb": _peak_mb(mem_c),
-            "unchunked_peak_mb": _peak_mb(mem_u),
-            "one_chunk_output_mb": _peak_mb(mem_one, "output_bytes"),
-            "chunked_output_mb": _peak_mb(mem_c, "output_bytes"),
-            "unchunked_output_mb": _peak_mb(mem_u, "output_bytes"),
-            "one_chunk_working_mb": _peak_mb(mem_one, "working_bytes"),
-            "chunked_working_mb": _peak_mb(mem_c, "working_bytes"),
-            "unchunked_working_mb": _peak_mb(mem_u, "working_bytes"),
-            "one_chunk_rss_peak_mb": _peak_mb(mem_one, "rss_peak_bytes"),
-            "chunked_rss_peak_mb": _peak_mb(mem_c, "rss_peak_bytes"),
-            "unchunked_rss_peak_mb": _peak_mb(mem_u, "rss_peak_bytes"),
-            "max_abs_diff_per_output": diffs,
-        }
-        out_c = out_u = enc = None  # free (a `del` would confuse closures that read enc)
-
+        rows_q, fit_q, enc_cv = _sparse_query_sweep(model, st, x, device, dtype)
+        rows_d, fit_d = _dense_sweep(model, st, device, dtype)
+        memory, (chunk_ratio, unchunked_ratio, with_outputs_ratio) = _chunk_memory(model, st, x, device, dtype)
     res.update(_precision_sweep(model, st, device, dtype, C.precision_list(args.precision, device)))
-    chunk_ratio = mem_c["working_bytes"] / mem_one["working_bytes"]
     res.update(
         {
             "decode_ms_per_1k": fit_q["slope"],
@@ -262,9 +279,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "decode_r2": fit_q["r2"],
             "encode_cv_across_q": enc_cv,
             "chunk_peak_ratio": chunk_ratio,
-            "unchunked_peak_ratio": mem_u["working_bytes"] / mem_one["working_bytes"],
-            "chunk_peak_ratio_with_outputs": mem_c["peak_bytes"] / mem_one["peak_bytes"],
-            "chunk_max_abs_diff": max(diffs.values()),
+            "unchunked_peak_ratio": unchunked_ratio,
+            "chunk_peak_ratio_with_outputs": with_outputs_ratio,
+            "chunk_max_abs_diff": max(memory["max_abs_diff_per_output"].values()),
             "encode_ms_per_view": fit_t["slope"] if fit_t else None,
             "encode_views_r2": fit_t["r2"] if fit_t else None,
             "encode_ms_per_mp": fit_r["slope"] if fit_r else None,
@@ -350,13 +367,8 @@ def _pm(r: dict[str, Any], key: str) -> str:
     return f"{r[key + '_mean']:.2f} ± {r[key + '_std']:.2f} (med {r[key + '_median']:.2f})"
 
 
-def to_markdown(res: dict[str, Any]) -> str:
-    """The result dict -> markdown: the three sweeps, the fits and the memory table."""
-    st = res["settings"]
-    head = (
-        C.result_heading("runtime.py", res)
-        + f"; warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}"
-    )
+def _sweep_tables(res: dict[str, Any]) -> tuple[str, str, str]:
+    """Tables of encode vs views, encode vs resolution, encode / decode vs query count."""
     t1 = C.markdown_table(
         ["T", "H x W", "encode ms"], [[r["T"], f"{r['H']}x{r['W']}", _pm(r, "encode")] for r in res["encode_vs_views"]]
     )
@@ -371,11 +383,16 @@ def to_markdown(res: dict[str, Any]) -> str:
             for r in res["query_sweep"]
         ],
     )
+    return t1, t2, t3
+
+
+def _fits_table(res: dict[str, Any]) -> str:
+    """The fitted figures beside the paper's (A800 FP16, DA3-Giant)."""
 
     def f(v: Any, spec: str = ".3f") -> str:
         return "n/a" if v is None else format(v, spec)
 
-    fits = C.markdown_table(
+    return C.markdown_table(
         ["figure", "measured", "paper (A800 FP16, DA3-Giant)"],
         [
             [
@@ -401,6 +418,10 @@ def to_markdown(res: dict[str, Any]) -> str:
             ["encode CV across Q", f"{100 * res['encode_cv_across_q']:.2f} %", "1.20 %"],
         ],
     )
+
+
+def _memory_section(res: dict[str, Any]) -> tuple[str, str]:
+    """The peak-memory table of decoding and the line of ratios and targets under it."""
     mem = res["memory"]
     t4 = C.markdown_table(
         [
@@ -437,6 +458,11 @@ def to_markdown(res: dict[str, Any]) -> str:
         f"{'n/a' if with_out is None else f'{with_out:.3f}'}); chunked vs unchunked max |diff| = {res['chunk_max_abs_diff']:.3g}. "
         f"Peak method: {mem['method']}.\n\nTargets: {ok}"
     )
+    return t4, tail
+
+
+def _precision_table(res: dict[str, Any]) -> str:
+    """Encode / decode times per precision and the bf16 speed-up when both ran."""
     t5 = C.markdown_table(
         ["precision", "T", "H x W", "Q", "encode ms", "decode ms", "max |diff| vs first"],
         [
@@ -457,6 +483,18 @@ def to_markdown(res: dict[str, Any]) -> str:
             f"\n\nbf16 speed-up (interleaved): encode {res['bf16_speedup_encode']:.2f}x, "
             f"decode {res['bf16_speedup_decode']:.2f}x"
         )
+    return t5
+
+
+def to_markdown(res: dict[str, Any]) -> str:
+    """The result dict -> markdown: the three sweeps, the fits and the memory table."""
+    st = res["settings"]
+    head = (
+        C.result_heading("runtime.py", res)
+        + f"; warm-up {st['warmup']}, repeats {st['repeats']}, chunk {st['chunk_size']}"
+    )
+    t1, t2, t3 = _sweep_tables(res)
+    t4, tail = _memory_section(res)
     return "\n\n".join(
         [
             head,
@@ -467,12 +505,12 @@ def to_markdown(res: dict[str, Any]) -> str:
             "Encode / decode vs query count",
             t3,
             "Fits (medians)",
-            fits,
+            _fits_table(res),
             "Peak memory of decoding",
             t4,
             tail,
             "Precisions (uq4r.precision regions, interleaved)",
-            t5,
+            _precision_table(res),
         ]
     )
 
