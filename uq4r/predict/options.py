@@ -20,11 +20,11 @@ __all__ = [
 ]
 
 # Flow / motion-mask grid points per frame when no stride is given: ~1/16 of a 434 x 350 frame
-# (stride 4), which keeps 8 such frames of flow to a few seconds on two CPU cores (docs/predict.md).
+# (stride 4), so flow stays a small part of a CPU run (its cost: docs/predict.md).
 DEFAULT_FLOW_POINTS = 10_000
 # Depth grid points per frame when no depth stride is given: every pixel of frames up to ~224 x 224,
-# stride 2 at 504 x 378. Per-pixel depth queries were ~80 % of a 504-pixel run's time; the depth
-# maps written stay full size (bilinear between grid points).
+# stride 2 at 504 x 378, because per-pixel depth queries dominate a full-size run (docs/predict.md);
+# the depth maps written stay full size (bilinear between grid points).
 DEFAULT_DEPTH_POINTS = 50_000
 # Inputs longer than one window (docs/predict.md, "Long videos"): --max-side when none is given,
 # and depth queries per frame when neither --depth-points nor --depth-stride is (stride 2 at 252 x 196)
