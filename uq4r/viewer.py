@@ -19,8 +19,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from uq4r.export import load_predictions, read_ply
+from uq4r.geometry import matrix_to_quaternion_xyzw
+from uq4r.viz import track_colors
 
 __all__ = ["require_viser", "initial_view", "build_scene", "serve", "main"]
 
@@ -38,11 +41,6 @@ def require_viser():
 
 def _rot_to_wxyz(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) -> quaternions (N, 4) scalar first (viser's order)."""
-    # imported on first use: torch stays out of `uq4r view --help`
-    import torch
-
-    from uq4r.geometry import matrix_to_quaternion_xyzw
-
     q = matrix_to_quaternion_xyzw(torch.as_tensor(np.asarray(R, dtype=np.float64))).numpy()
     return np.concatenate([q[:, 3:], q[:, :3]], axis=1)
 
@@ -167,8 +165,6 @@ def build_scene(
     wxyz = _rot_to_wxyz(np.transpose(R, (0, 2, 1)))
     thumbs = pred["images"][:, :: max(1, H // 96), :: max(1, W // 96)]
     tr = pred["tracks_3d"].astype(np.float32)  # (T, Q, 3)
-    from uq4r.viz import track_colors  # imported on first use: OpenCV stays out of `uq4r view --help`
-
     tcol = track_colors(tr.shape[1])
     per_frame = max(1, max_points // max(T, 1))
     for i in range(T):  # one scene node per frame; the per-point work is vectorized inside

@@ -10,6 +10,8 @@ from typing import Any
 import torch
 
 from uq4r.checkpoint import load_model
+from uq4r.factory import create_model
+from uq4r.model import UniQuery4R
 
 __all__ = ["is_checkpoint_path", "load_predict_model", "free_cpu_threads"]
 
@@ -30,10 +32,6 @@ def load_predict_model(source: Any, config: Any = None) -> torch.nn.Module:
     Checkpoints go through ``uq4r.checkpoint.load_model`` (strict, weights-only); ``config``
     loads a checkpoint's weights into another config with the same strict check.
     """
-    # imported on first use: the model stack would double the import time of `uq4r predict --help`
-    from uq4r.factory import create_model
-    from uq4r.model import UniQuery4R
-
     if isinstance(source, UniQuery4R):
         return source
     if is_checkpoint_path(source):

@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
 from omegaconf import DictConfig
 
 from uq4r import safety
@@ -217,9 +218,7 @@ def _measured_steps(
         steps, per_step = int(stored["steps"]), float(stored["seconds_per_step"])
         how = f"stored in {out_dir / 'steps.json'}"
     else:
-        # imported only to probe: the sweep driver stays free of torch (`uq4r sweep --help`, --collect)
-        import torch
-
+        # imported only to probe: Lightning (uq4r.lit) adds seconds to every `uq4r sweep` / `uq4r compare` start
         from uq4r.lit.quickstart import probe_step_seconds
 
         threads = torch.get_num_threads()

@@ -29,6 +29,7 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from uq4r.errors import UserError
+from uq4r.eval.directions import higher_is_better
 from uq4r.provenance import flatten
 from uq4r.sweep.stats import PairedDiff, paired_difference
 
@@ -247,9 +248,6 @@ def _diff_text(d: Any) -> str:
 
 
 def _arrow(key: str) -> str:
-    # imported on first use: uq4r.eval loads torch, which `uq4r compare --help` does not need
-    from uq4r.eval.directions import higher_is_better
-
     try:
         return " ↑" if higher_is_better(key) else " ↓"
     except KeyError:

@@ -10,9 +10,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from uq4r.config import CONFIG_DIR, load_config, to_dict
+from uq4r.eval.directions import higher_is_better as declared
 
 __all__ = [
     "Variant",
@@ -349,9 +351,6 @@ def metric_higher_is_better(
         return False
     if name in higher_is_better:
         return True
-    # imported on first use: uq4r.eval loads torch, which `uq4r sweep --help` does not need
-    from uq4r.eval.directions import higher_is_better as declared
-
     try:
         return declared(name)
     except KeyError as err:
@@ -383,9 +382,7 @@ def validate(spec: SweepSpec, cli_overrides: Sequence[str] = ()) -> dict[tuple[s
     Returns {(variant name, seed): resolved config}; raises the first KeyError/TypeError/ValueError,
     prefixed with the variant's name, before anything trains.
     """
-    # imported only to validate: the sweep driver stays free of torch and Lightning otherwise (`uq4r sweep --help`)
-    import torch
-
+    # imported only to validate: Lightning (uq4r.lit) adds seconds to `uq4r compare` and `uq4r sweep --collect`
     from uq4r.lit.datamodule import UQ4RDataModule
     from uq4r.lit.module import UQ4RModule
 

@@ -18,6 +18,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 __all__ = [
     "PairedDiff",
     "betainc_reg",
@@ -169,8 +171,6 @@ def paired_difference(
         half = t_quantile(0.5 + level / 2.0, n - 1) * sd / math.sqrt(n)
         return PairedDiff(n, mu, sd, mu - half, mu + half, level, method)
     if method == "bootstrap":
-        import numpy as np  # bootstrap only: numpy stays out of `uq4r sweep --help`
-
         rng = np.random.default_rng(seed)
         arr = np.asarray(d, dtype=np.float64)
         means = arr[rng.integers(0, n, size=(n_boot, n))].mean(axis=1)

@@ -406,7 +406,7 @@ def write_results(out_dir: str | os.PathLike, spec: SweepSpec, title: str | None
 
 
 def _bar_chart(summ: Sequence[Mapping[str, Any]], spec: SweepSpec, path: Path, title: str) -> None:
-    # imported on first use: matplotlib would add most of the import time of `uq4r sweep --help`
+    # imported on first use: matplotlib adds seconds to every `uq4r sweep` / `uq4r compare` start
     import matplotlib
 
     matplotlib.use("Agg")

@@ -8,8 +8,11 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+import torch
 from omegaconf import DictConfig, OmegaConf
 
+from uq4r.checkpoint import read_checkpoint
+from uq4r.eval.clips import synthetic_eval_clips
 from uq4r.provenance import write_run_json
 from uq4r.sweep.state import JOB_JSON, atomic_write, read_job, set_status
 
@@ -78,12 +81,8 @@ def run_worker(run_dir: str | os.PathLike, progress: bool = False) -> dict[str, 
         raise FileNotFoundError(f"{run_dir / JOB_JSON} is missing or unreadable: not a sweep run folder")
     rank = int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", "0")))
     try:
-        # imported here, inside the try: the driver imports this module without torch (`uq4r sweep --help`),
-        # and a failing import is recorded in the run folder like any other failure
-        import torch
-
-        from uq4r.checkpoint import read_checkpoint
-        from uq4r.eval.clips import synthetic_eval_clips
+        # imported here, inside the try: the driver imports this module without Lightning (uq4r.lit adds
+        # seconds to every `uq4r sweep` / `uq4r compare` start), and a failing import is recorded in the run folder
         from uq4r.lit.fit_eval import fit_and_evaluate
 
         torch.set_float32_matmul_precision("high")
