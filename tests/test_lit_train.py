@@ -6,7 +6,8 @@ import torch
 from uq4r.config import load_config
 from uq4r.factory import load_model
 from uq4r.io.checkpoint import read_checkpoint
-from uq4r.lit.train import FrozenBackboneEval, fit, prepare
+from uq4r.lit.freezing import FrozenBackboneEval
+from uq4r.lit.train import fit, prepare
 
 TINY = [
     "model.dim=32",
