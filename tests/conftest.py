@@ -28,7 +28,14 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Import the ``--uq4r-plugin`` modules before the conformance tests list the registries."""
+    """Share the cores among xdist workers; import the ``--uq4r-plugin`` modules before the registries are listed."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
+        # each worker's torch would otherwise start one thread per core: n workers oversubscribe the cores n times,
+        # and the subprocesses that tests start inherit the same count
+        n = max(1, len(os.sched_getaffinity(0)) // workers)
+        os.environ["OMP_NUM_THREADS"] = str(n)
+        torch.set_num_threads(n)
     mods = [m.strip() for item in config.getoption("--uq4r-plugin") for m in item.split(",") if m.strip()]
     if mods:
         from uq4r.registry import import_modules

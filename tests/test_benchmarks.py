@@ -211,6 +211,7 @@ def test_backbones_without_reference_times_ours(tmp_path, keep_threads, monkeypa
     assert res["max_abs_diff_vs_fp32"]["fp32"] == 0 and 0 < res["max_abs_diff_vs_fp32"]["bf16"] < 1
 
 
+@pytest.mark.slow
 def test_train_throughput_smoke(tmp_path, keep_threads):
     from test_lit_train import TINY_QUICKSTART
 
@@ -229,6 +230,7 @@ def test_train_throughput_smoke(tmp_path, keep_threads):
     assert res["steps_per_s"] == res["precisions"]["fp32"]["steps_per_s"]
 
 
+@pytest.mark.slow
 def test_data_memory_smoke(tmp_path, keep_threads):
     D = _load("data_memory")
     path = tmp_path / "mem.json"

@@ -18,6 +18,9 @@ from pathlib import Path
 
 import pytest
 
+# runs docs/extending.md's commands as subprocesses of the full CLI, with training
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 PAGE = REPO / "docs" / "extending.md"
 BLOCK = re.compile(r"^```(\w+)(?: file=(\S+))?\n(.*?)^```$", re.S | re.M)
@@ -64,7 +67,6 @@ def test_page_is_one_worked_example():
         assert any(step in c for c in commands), f"the page does not run {step}"
 
 
-@pytest.mark.slow
 def test_following_the_page_end_to_end(tmp_path):
     blocks = _blocks()
     for _, name, code in blocks:

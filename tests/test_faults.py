@@ -119,6 +119,7 @@ def test_overwrite_replaces_only_a_folder_uq4r_wrote(frames, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames", "mine", "pred"]  # no temp / lock left
 
 
+@pytest.mark.slow
 def test_a_concurrent_run_on_the_same_out_fails_clearly(frames, tmp_path):
     out = tmp_path / "pred"
     with safety.output_lock(out):  # what a first, still running `uq4r predict --out pred` holds
@@ -149,6 +150,7 @@ def test_the_final_swap_never_replaces_what_appeared_or_changed_meanwhile(tmp_pa
     assert (done / "added_by_user.txt").read_text() == "theirs" and (done / "a.txt").read_text() == "1"
 
 
+@pytest.mark.slow
 def test_sigterm_of_predict_leaves_no_temp_folder(frames, tmp_path):
     out = tmp_path / "pred"
     proc = subprocess.Popen(
@@ -169,6 +171,7 @@ def test_sigterm_of_predict_leaves_no_temp_folder(frames, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
 
 
+@pytest.mark.slow
 def test_stale_temp_files_of_dead_processes_are_cleaned_at_next_start(tmp_path):
     dead = 2**22 + 12345  # above Linux's default pid_max: no such process
     out = tmp_path / "res"
@@ -192,6 +195,7 @@ def test_stale_temp_files_of_dead_processes_are_cleaned_at_next_start(tmp_path):
 
 
 # ----------------------------------------------------------------------------- data loss: train
+@pytest.mark.slow
 def test_train_refuses_an_existing_run_without_resume_or_overwrite(tmp_path, capsys):
     run = tmp_path / "run"
     ckpt = _train(run, "train.max_steps=4")
@@ -256,6 +260,7 @@ def _wait_for_step(proc: subprocess.Popen, step: int, lines: list[str]) -> None:
     raise AssertionError(f"training never reached step {step}:\n" + "".join(lines[-30:]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_saves_the_current_step_and_resume_continues_there(tmp_path, sig, code):
     run = tmp_path / "run"
@@ -287,6 +292,7 @@ def test_a_signal_saves_the_current_step_and_resume_continues_there(tmp_path, si
     assert read_checkpoint(run / "checkpoints" / "last.ckpt")["global_step"] == step + 2
 
 
+@pytest.mark.slow
 def test_slurm_requeue_signal_uses_lightnings_auto_requeue(tmp_path):
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -372,6 +378,7 @@ def test_a_checkpoint_that_runs_code_is_refused_and_runs_nothing(tmp_path, frame
     assert not (tmp_path / "p").exists() and not (tmp_path / "e").exists()
 
 
+@pytest.mark.slow
 def test_a_real_training_checkpoint_loads_weights_only(tmp_path):
     ckpt = _train(tmp_path / "run", "train.max_steps=2")
     state = torch.load(ckpt, map_location="cpu", weights_only=True)  # what every uq4r reader does
@@ -407,6 +414,7 @@ def test_bad_budgets_fail_before_anything_runs(tmp_path, capsys):
     assert "train.lr" in err  # before quickstart's untrained evaluation
 
 
+@pytest.mark.slow
 def test_a_non_finite_loss_stops_at_once_and_keeps_the_last_finite_checkpoint(tmp_path, monkeypatch, capsys):
     from uq4r.lit.module import UQ4RModule
 
@@ -433,6 +441,7 @@ def test_a_non_finite_loss_stops_at_once_and_keeps_the_last_finite_checkpoint(tm
     assert all(bool(torch.isfinite(v).all()) for v in state["state_dict"].values() if v.is_floating_point())
 
 
+@pytest.mark.slow
 def test_a_checkpoint_with_non_finite_weights_is_never_written(tmp_path, monkeypatch, capsys):
     import uq4r.lit.train as train
 
@@ -595,6 +604,7 @@ def test_quickstart_training_time_is_the_budget_less_what_ran_and_a_reserve():
 
 
 # ----------------------------------------------------------------------------- loud failures
+@pytest.mark.slow
 def test_user_errors_are_one_line_exit_2_and_debug_shows_the_traceback(frames, tmp_path):
     args = ["predict", str(frames), "--out", str(tmp_path / "p"), "--config", "uq4r_tiny", "--max-side", "0"]
     plain = _run(args)

@@ -7,6 +7,9 @@ import textwrap
 import pytest
 import torch
 
+# two training processes over gloo
+pytestmark = pytest.mark.slow
+
 SCRIPT = textwrap.dedent(
     """
     import sys
@@ -31,7 +34,6 @@ SCRIPT = textwrap.dedent(
 )
 
 
-@pytest.mark.slow
 def test_ddp_two_cpu_processes_identical_weights(tmp_path):
     from pathlib import Path
 

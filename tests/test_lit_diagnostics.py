@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import csv
 
+import pytest
 from test_lit_train import _cfg
 
 from uq4r.lit.train import fit
+
+# trains for a few steps through Lightning
+pytestmark = pytest.mark.slow
 
 
 def _rows(run) -> list[dict[str, str]]:

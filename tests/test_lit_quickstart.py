@@ -1,8 +1,12 @@
 import json
 
+import pytest
 from test_lit_train import TINY_QUICKSTART
 
 from uq4r.lit.quickstart import METRIC_KEYS, run_quickstart
+
+# trains on the clock for its budget
+pytestmark = pytest.mark.slow
 
 
 def test_quickstart_writes_metrics_table_and_pictures(tmp_path):

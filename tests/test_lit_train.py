@@ -39,6 +39,7 @@ def _cfg(*extra):
     return load_config("uq4r_tiny", TINY + list(extra))
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path):
     full = fit(_cfg("train.max_steps=6"), tmp_path / "full", progress=False)
     part_dir = tmp_path / "part"
@@ -52,6 +53,7 @@ def test_resume_continues_exactly(tmp_path):
         torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0, msg=k)
 
 
+@pytest.mark.slow
 def test_run_folder_holds_config_logs_and_atomic_checkpoint(tmp_path):
     ckpt = fit(_cfg("train.max_steps=2"), tmp_path, progress=False)
     assert (tmp_path / "config.yaml").is_file()
@@ -78,6 +80,7 @@ def test_bad_config_fails_before_training(override, match):
         prepare(_cfg(override))
 
 
+@pytest.mark.slow
 def test_frozen_backbone_leaves_the_optimizer_and_stays_in_eval_mode(tmp_path):
     module, _ = prepare(_cfg("train.freeze_backbone=true"))
     groups = {g["name"]: g for g in module.configure_optimizers()["optimizer"].param_groups}
@@ -107,6 +110,7 @@ def test_unfreeze_last_blocks_trains_only_those(tmp_path):
         prepare(_cfg("train.unfreeze_last_blocks=1"))
 
 
+@pytest.mark.slow
 def test_a_budget_as_a_cap_leaves_the_schedule_to_the_steps(tmp_path):
     """Sweeps pass their wall-clock cap with anneal_to_budget=False: the LR schedule must not read it."""
     import yaml

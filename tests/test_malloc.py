@@ -7,6 +7,9 @@ import sys
 
 import pytest
 
+# each test starts a fresh Python that imports torch
+pytestmark = pytest.mark.slow
+
 CODE = (
     "import uq4r.malloc as m; a = m.tune_cpu_malloc(); b = m.tune_cpu_malloc(); print(a == b == m.tuned_settings(), a)"
 )

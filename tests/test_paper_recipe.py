@@ -124,6 +124,7 @@ def test_dry_run_names_a_reader_typo_and_a_wrong_weights_file(toy, capsys):
     assert rc == 2 and "missing keys" in err and "detected vggt layout" in err and "frame_blocks.0.attn" in err
 
 
+@pytest.mark.slow
 def test_one_step_from_da3_weights_resume_and_eval_tables(toy, capsys):
     run = toy["root"] / "run_da3"
     base = [
@@ -172,6 +173,7 @@ def test_one_step_from_da3_weights_resume_and_eval_tables(toy, capsys):
     assert "WorldTrack scene flow" in out and "WorldTrack dynamic-point tracking" in out and "| trained |" in out
 
 
+@pytest.mark.slow
 def test_one_step_from_vggt_weights_with_a_frozen_backbone(toy, capsys):
     run = toy["root"] / "run_vggt"
     rc = uq4r(
@@ -200,6 +202,7 @@ def test_one_step_from_vggt_weights_with_a_frozen_backbone(toy, capsys):
     assert moved, "the camera head should train"
 
 
+@pytest.mark.slow
 def test_paper_config_dry_run_on_cpu_without_data(capsys):
     """The full-size paper model builds on the meta device; without data roots it trains on the generator."""
     assert uq4r(["train", "uq4r_paper", "--dry-run"]) == 0

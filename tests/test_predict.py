@@ -193,6 +193,7 @@ def test_chunking_respects_memory_budget(room):
     assert 0 in sizes  # the one probe per head that learns which head gives which output
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_and_mismatch(tmp_path, room):
     from uq4r.backbones.pretrained import CheckpointError
     from uq4r.checkpoint import save_model_checkpoint

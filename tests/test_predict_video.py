@@ -119,6 +119,7 @@ def test_cli_streams_a_video_into_the_same_outputs(tmp_path, video):
     assert not list(out.glob(".npz-parts"))
 
 
+@pytest.mark.slow
 def test_long_input_defaults(tmp_path, video, capsys):
     """More frames than one window and no --max-side: the long-input size and depth grid, said in the plan line."""
     out = tmp_path / "long"

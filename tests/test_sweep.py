@@ -76,6 +76,7 @@ def test_spec_seeds_labels_and_sweep_overrides(tmp_path):
         load_spec(_write_spec(tmp_path, eval={"num_clip": 1}))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "bad,match",
     [
@@ -208,6 +209,7 @@ def test_unequal_steps_between_variants_fail_validation(tmp_path):
         load_spec(_write_spec(tmp_path, reference="nope"))
 
 
+@pytest.mark.slow
 def test_budget_measures_steps_once_on_the_reference(tmp_path, monkeypatch, capsys):
     import uq4r.lit.quickstart as qs
 
@@ -335,6 +337,7 @@ def test_sweep_end_to_end_resumes_an_interrupted_run_and_isolates_a_failure(tmp_
     assert "Failed runs" not in (out / "results.md").read_text()
 
 
+@pytest.mark.slow
 def test_slurm_executor_through_submitit_local(tmp_path):
     pytest.importorskip("submitit")
     spec_path = _write_spec(
@@ -351,6 +354,7 @@ def test_slurm_executor_through_submitit_local(tmp_path):
     assert "| dir_mag |" in (out / "results.md").read_text()
 
 
+@pytest.mark.slow
 def test_shipped_specs_validate():
     shipped = ("flow_param", "supervised_tasks", "pyramid_blocks", "small_scale_recipe", "small_scale_extras")
     for name in (*shipped, "depth_images", "dense_depth_weight", "correspondence", "learning_rate", "match_window"):
