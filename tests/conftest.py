@@ -33,7 +33,8 @@ def pytest_configure(config: pytest.Config) -> None:
     if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
         # each worker's torch would otherwise start one thread per core: n workers oversubscribe the cores n times,
         # and the subprocesses that tests start inherit the same count
-        n = max(1, len(os.sched_getaffinity(0)) // workers)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        n = max(1, cores // workers)
         os.environ["OMP_NUM_THREADS"] = str(n)
         torch.set_num_threads(n)
     mods = [m.strip() for item in config.getoption("--uq4r-plugin") for m in item.split(",") if m.strip()]
