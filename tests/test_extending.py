@@ -18,9 +18,6 @@ from pathlib import Path
 
 import pytest
 
-# runs docs/extending.md's commands as subprocesses of the full CLI, with training
-pytestmark = pytest.mark.slow
-
 REPO = Path(__file__).resolve().parents[1]
 PAGE = REPO / "docs" / "extending.md"
 BLOCK = re.compile(r"^```(\w+)(?: file=(\S+))?\n(.*?)^```$", re.S | re.M)
@@ -67,6 +64,7 @@ def test_page_is_one_worked_example():
         assert any(step in c for c in commands), f"the page does not run {step}"
 
 
+@pytest.mark.slow
 def test_following_the_page_end_to_end(tmp_path):
     blocks = _blocks()
     for _, name, code in blocks:
@@ -90,6 +88,7 @@ def test_following_the_page_end_to_end(tmp_path):
     assert "motion_acc" in (tmp_path / "runs" / "motion_sweep" / "results.md").read_text()
 
 
+@pytest.mark.slow
 def test_a_head_that_breaks_its_declaration_fails_the_dry_run_naming_it(tmp_path):
     """The page's head with its squeeze removed returns (B, Q, 1): the dry run stops in one line naming the head."""
     files = {name: code for _, name, code in _blocks() if name}
