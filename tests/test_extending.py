@@ -88,6 +88,7 @@ def test_following_the_page_end_to_end(tmp_path):
     assert "motion_acc" in (tmp_path / "runs" / "motion_sweep" / "results.md").read_text()
 
 
+@pytest.mark.slow
 def test_a_head_that_breaks_its_declaration_fails_the_dry_run_naming_it(tmp_path):
     """The page's head with its squeeze removed returns (B, Q, 1): the dry run stops in one line naming the head."""
     files = {name: code for _, name, code in _blocks() if name}
