@@ -1,5 +1,6 @@
 """Two-process DDP on CPU (gloo) through Lightning: both ranks must end with identical weights."""
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -39,7 +40,9 @@ def test_ddp_two_cpu_processes_identical_weights(tmp_path):
 
     script = tmp_path / "ddp_run.py"
     script.write_text(SCRIPT.format(tests=str(Path(__file__).parent), out=str(tmp_path)))
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
+    # the checkout under test, not whichever one the editable install points at
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     w0 = torch.load(tmp_path / "rank0.pt")
     w1 = torch.load(tmp_path / "rank1.pt")
