@@ -1,12 +1,14 @@
-"""camera_head.match_motion: the matcher's view-0 -> view-t displacement field joins the camera token."""
+"""camera_head.match_motion: the matcher's view-0 -> view-t displacement field in the camera token or read out; fov_prior."""
 
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
 from torch import nn
 
-from uq4r.heads.camera import CameraHead, MatchMotion
+from uq4r.heads.camera import CameraHead, MatchMotion, apply_pose_change
 
 
 def _keys_shifted(h: int, w: int, shift: int) -> torch.Tensor:
@@ -65,3 +67,82 @@ def test_needs_keys_and_a_matcher():
     )
     with pytest.raises(ValueError, match="model.matcher"):
         create_model(cfg)
+
+
+def test_window_keeps_the_match_near_its_cell():
+    # view 1 is view 0 moved 3 cells right: the global match finds it, a window of 1 cell cannot, 3 cells can
+    h, w = 4, 8
+    keys = _keys_shifted(h, w, 3)
+
+    def dx(window: int | None) -> torch.Tensor:
+        m = MatchMotion(dim_out=8, grid=w, window=window, token=False, readout=True)
+        return m.features(keys, 200.0).reshape(1, 2, 3, w, w)[0, 1, 0, :, :5]  # columns that do not wrap
+
+    assert torch.allclose(dx(None), torch.full((w, 5), 6.0 / w), atol=1e-4)
+    assert torch.allclose(dx(3), torch.full((w, 5), 6.0 / w), atol=1e-4)
+    assert dx(1).abs().max() < 2.0 / w  # no match inside the window: at most its mean offset
+
+
+def test_readout_regresses_the_pose_change_directly():
+    torch.manual_seed(0)
+    mm = {"grid": 2, "hidden": 8, "readout": True, "token": False}
+    head = CameraHead(dim_in=16, trunk_depth=1, num_heads=2, match_motion=mm)
+    plain = CameraHead(dim_in=16, trunk_depth=1, num_heads=2)
+    plain.load_state_dict({k: v for k, v in head.state_dict().items() if not k.startswith("match_motion.")})
+    tok = torch.randn(1, 2, 16)
+    keys = nn.functional.normalize(torch.randn(1, 2, 4, 4, 8), dim=-1)
+    assert torch.allclose(head(tok, match_keys=keys)[-1], plain(tok)[-1])  # zero-initialized readout
+    assert head.match_motion is not None and head.match_motion.readout is not None
+    with torch.no_grad():
+        head.match_motion.readout.bias.copy_(torch.tensor([0.1, -0.2, 0.3, 0.0, 0.05, 0.0]))
+    outs, base = head(tok, match_keys=keys), plain(tok)
+    for a, b in zip(outs, base):  # every refinement step: t + dt, q <- (dq, 1) q
+        assert torch.allclose(a[..., :3], b[..., :3] + torch.tensor([0.1, -0.2, 0.3]), atol=1e-6)
+        assert torch.allclose(a, apply_pose_change(b, torch.tensor([0.1, -0.2, 0.3, 0.0, 0.05, 0.0]).expand(1, 2, 6)))
+
+
+def test_pose_change_composes_rotations():
+    enc = torch.zeros(1, 1, 9)
+    enc[..., 3:7] = torch.tensor([0.0, math.sin(0.1), 0.0, math.cos(0.1)])  # 0.2 rad about y
+    out = apply_pose_change(enc, torch.tensor([0.0, 0.0, 0.0, 0.0, math.tan(0.05), 0.0]).reshape(1, 1, 6))
+    q = out[..., 3:7] / out[..., 3:7].norm(dim=-1, keepdim=True)
+    assert torch.allclose(q, torch.tensor([0.0, math.sin(0.15), 0.0, math.cos(0.15)]).reshape(1, 1, 4), atol=1e-6)
+    assert torch.equal(apply_pose_change(enc, torch.zeros(1, 1, 6)), enc)
+    with pytest.raises(ValueError, match="pose change"):
+        apply_pose_change(enc, torch.zeros(1, 1, 7))
+
+
+def test_detach_stops_the_camera_gradient_at_the_keys():
+    for detach in (False, True):
+        torch.manual_seed(0)
+        head = CameraHead(
+            dim_in=16, trunk_depth=1, num_heads=2, match_motion={"grid": 2, "readout": True, "detach": detach}
+        )
+        assert head.match_motion is not None and head.match_motion.readout is not None
+        nn.init.normal_(head.match_motion.readout.weight)
+        keys = nn.functional.normalize(torch.randn(1, 2, 4, 4, 8), dim=-1).requires_grad_()
+        head(torch.randn(1, 2, 16), match_keys=keys)[-1].sum().backward()
+        assert (keys.grad is None) == detach
+        assert head.match_motion.readout.weight.grad is not None  # the readout itself still learns
+
+
+def test_bad_match_motion_options():
+    with pytest.raises(ValueError, match="nothing reads"):
+        MatchMotion(dim_out=8, token=False, readout=False)
+    with pytest.raises(ValueError, match="window"):
+        MatchMotion(dim_out=8, window=-1)
+
+
+def test_fov_prior_is_a_bounded_residual():
+    head = CameraHead(dim_in=16, trunk_depth=1, num_heads=2, fov_prior=[60.0, 30.0])
+    with torch.no_grad():
+        head.pose_branch.fc2.bias[7:].fill_(1e4)  # a raw FoV far past any relu / exp range
+        hi = head(torch.randn(1, 2, 16))[-1][..., 7:]
+        head.pose_branch.fc2.weight.zero_()
+        head.pose_branch.fc2.bias.zero_()
+        mid = head(torch.randn(1, 2, 16))[-1][..., 7:]
+    assert torch.allclose(hi, torch.full_like(hi, math.radians(90.0)))
+    assert torch.allclose(mid, torch.full_like(mid, math.radians(60.0)))  # the prior at a zero raw FoV
+    for bad in ([60.0], [20.0, 30.0], [170.0, 20.0]):
+        with pytest.raises(ValueError, match="fov_prior"):
+            CameraHead(dim_in=16, trunk_depth=1, num_heads=2, fov_prior=bad)

@@ -1,4 +1,4 @@
-"""Camera loss options: the Huber component error (loss.terms.camera.robust / huber_delta)."""
+"""Camera loss options: the Huber component error (robust / huber_delta) and the pixel-space part (pixel_weight)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from uq4r.losses.camera import CameraLoss, camera_step_loss, component_error
+from uq4r.losses.camera import CameraLoss, PixelTargets, camera_step_loss, component_error
 
 
 def test_huber_values_by_hand():
@@ -54,3 +54,55 @@ def test_bad_options_fail_at_build():
         CameraLoss(robust="l2")
     with pytest.raises(ValueError, match="huber_delta"):
         CameraLoss(robust="huber", huber_delta=0.0)
+    with pytest.raises(ValueError, match="pixel_weight"):
+        CameraLoss(pixel_weight=-1.0)
+    with pytest.raises(ValueError, match="pixel_delta"):
+        CameraLoss(pixel_weight=1.0, pixel_delta=0.0)
+
+
+def _pixels(depth: float = 2.0, f: float = 50.0, T: int = 2, H: int = 16, W: int = 16) -> PixelTargets:
+    K = torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]]).expand(1, T, 3, 3)
+    return PixelTargets(torch.full((1, T, H, W), depth), torch.ones(1, T, H, W, dtype=torch.bool), K, 4, 2.0)
+
+
+def test_pixel_part_of_a_sideways_step_by_hand():
+    # view 1 moved 0.1 along x at depth 2, f = 50: every pixel moves f * 0.1 / 2 = 2.5 px in u, 0 in v.
+    # Predicted as no motion: Huber(2.5, delta 2) = 1.5 for u, 0 for v, mean 0.75, both ordered pairs
+    gt = _encoding([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [0.0, 0.0])
+    pred = _encoding([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [0.0, 0.0])
+    px = _pixels()
+    loss, parts = camera_step_loss(pred, gt[..., :3], gt[..., 3:7], gt[..., 7:], pixels=px, pixel_weight=2.0)
+    assert parts["pixels"].item() == pytest.approx(0.75, rel=1e-5)
+    assert loss.item() == pytest.approx(parts["translation"].item() + 2.0 * 0.75, rel=1e-5)
+    _, exact = camera_step_loss(gt, gt[..., :3], gt[..., 3:7], gt[..., 7:], pixels=px, pixel_weight=2.0)
+    assert exact["pixels"].item() == pytest.approx(0.0, abs=1e-6)
+    _, off = camera_step_loss(pred, gt[..., :3], gt[..., 3:7], gt[..., 7:], pixels=px, pixel_weight=0.0)
+    assert "pixels" not in off  # off by default: the paper's loss
+
+
+def test_pixel_part_weights_translation_by_depth():
+    # the same step seen on a wall twice as far moves every pixel half as far
+    gt = _encoding([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [0.0, 0.0])
+    pred = _encoding([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [0.0, 0.0])
+    near = camera_step_loss(pred, gt[..., :3], gt[..., 3:7], gt[..., 7:], pixels=_pixels(1.0), pixel_weight=1.0)[1]
+    far = camera_step_loss(pred, gt[..., :3], gt[..., 3:7], gt[..., 7:], pixels=_pixels(4.0), pixel_weight=1.0)[1]
+    # 5 px (Huber 4) near, 1.25 px (Huber 0.390625) far, v unmoved: halves of those
+    assert near["pixels"].item() == pytest.approx(2.0, rel=1e-5)
+    assert far["pixels"].item() == pytest.approx(0.390625 / 2, rel=1e-5)
+
+
+def test_pixel_part_needs_depth_in_the_batch():
+    term = CameraLoss(pixel_weight=1.0)
+    assert "depth" in term.requires_batch and "depth" not in CameraLoss().requires_batch
+
+    class Enc:
+        cameras = [_encoding([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [0.0, 0.0])]
+        image_size = (16, 16)
+
+    ext = torch.eye(4).expand(1, 2, 4, 4)
+    batch = {"extrinsics": ext, "intrinsics": _pixels().K, "images": torch.zeros(1, 2, 3, 16, 16)}
+    with pytest.raises(KeyError, match="depth"):
+        term.compute(None, Enc(), batch)
+    px = _pixels()
+    value = term.compute(None, Enc(), {**batch, "depth": px.depth, "depth_valid": px.valid})
+    assert value.logs["pixels_last"].item() == pytest.approx(0.75, rel=1e-5)

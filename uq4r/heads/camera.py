@@ -23,6 +23,12 @@ head has learned it. The camera loss reads these rebased encodings: it compares 
 its gradients are the same as on the raw encodings (tests/test_heads_camera.py holds it); the FoV
 entries pass through unchanged. The head's own ``forward`` is left as VGGT's (parity tests).
 
+Small-scale options, off by default (VGGT's head; docs/cameras.md measures them):
+``match_motion`` (:class:`MatchMotion`) gives the head the matcher's view-0 -> view-t displacement
+field, in the camera token and / or as a direct linear pose readout composed onto every step's
+output (:func:`apply_pose_change`); ``fov_prior`` replaces ``fl_act`` on the FoV by a bounded
+residual around a prior FoV.
+
 FoV to focal length (:func:`encoding_to_matrices`, used by ``EncodedClip.camera_matrices``):
 the FoV activation (``relu`` by default) reaches 0, where ``f = (W / 2) / tan(fov / 2)`` is
 infinite, and nothing keeps it below pi. The FoV is clamped into ``[FOV_MIN, FOV_MAX]`` =
@@ -34,7 +40,8 @@ are clamped; the encodings (and the loss on the FoV) keep the raw activation.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -49,6 +56,7 @@ from uq4r.registry import HEADS
 __all__ = [
     "CameraHead",
     "MatchMotion",
+    "apply_pose_change",
     "activate_pose",
     "POSE_ACTS",
     "FOV_MIN",
@@ -119,40 +127,100 @@ def encoding_to_matrices(enc: Tensor, height: int, width: int) -> tuple[Tensor, 
 class MatchMotion(nn.Module):
     """Matching keys (B, T, h, w, c) of every view -> (B, T, dim_out): a summary of each view's 2D motion from view 0.
 
-    Every cell of view 0 is soft-argmax matched in view t over the whole view (cosine logits times
-    the matcher's temperature); the displacement field and each match's peak probability are
-    average-pooled to a ``grid`` x ``grid`` layout and an MLP maps them to the camera token's width.
-    The camera token then sees the correspondence the matcher is trained for (a shift for a pan,
-    an expansion for a dolly, parallax for an orbit). The last layer starts at zero: the head
-    starts as it is without it.
+    Every cell of view 0 is soft-argmax matched in view t (cosine logits times the matcher's
+    temperature), over the whole view or, with ``window``, over the cells at most ``window`` cells
+    away in x and y (the matcher's own search window: it is trained to match there, not globally);
+    the displacement field and each match's peak probability are average-pooled to a ``grid`` x
+    ``grid`` layout (:meth:`features`). ``token``: an MLP maps them to the camera token's width,
+    so the camera token sees the correspondence the matcher is trained for (a shift for a pan, an
+    expansion for a dolly, parallax for an orbit). ``readout``: a linear map of the same features
+    regresses each view's pose change directly (:meth:`pose`, translation and quaternion xyz), as a
+    small rotation or translation moves the field linearly. ``detach`` stops the camera loss at the
+    matcher's keys. Every last layer starts at zero: the head starts as it is without it.
     """
 
-    def __init__(self, dim_out: int, grid: int = 8, hidden: int = 128) -> None:
+    # the pooled displacements are fractions of the image (a 3 deg pan is ~0.1); the readout sees O(1) inputs
+    READOUT_GAIN = 10.0
+
+    def __init__(
+        self,
+        dim_out: int,
+        grid: int = 8,
+        hidden: int = 128,
+        window: int | None = None,
+        token: bool = True,
+        readout: bool = False,
+        detach: bool = False,
+    ) -> None:
         super().__init__()
         if int(grid) < 1 or int(hidden) < 1:
             raise ValueError(f"camera_head.match_motion: grid and hidden must be >= 1, got {grid}, {hidden}")
+        if window is not None and int(window) < 0:
+            raise ValueError(f"camera_head.match_motion.window must be >= 0 cells or null, got {window}")
+        if not (token or readout):
+            raise ValueError("camera_head.match_motion: token and readout are both false: nothing reads the motion")
         self.grid = int(grid)
+        self.window = None if window is None else int(window)
+        self.detach = bool(detach)
         c = 3 * self.grid * self.grid
-        self.mlp = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, int(hidden)), nn.GELU(), nn.Linear(int(hidden), dim_out))
-        last = self.mlp[-1]
-        assert isinstance(last, nn.Linear)
-        nn.init.zeros_(last.weight)
-        nn.init.zeros_(last.bias)
+        self.mlp: nn.Sequential | None = None
+        if token:
+            last = nn.Linear(int(hidden), dim_out)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+            self.mlp = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, int(hidden)), nn.GELU(), last)
+        self.readout: nn.Linear | None = None
+        if readout:
+            self.readout = nn.Linear(c, 6)  # no LayerNorm: it would divide out the size of the motion
+            nn.init.zeros_(self.readout.weight)
+            nn.init.zeros_(self.readout.bias)
 
-    def forward(self, keys: Tensor, scale: Tensor | float) -> Tensor:
-        """keys (B, T, h, w, c) unit matching keys, scale () logit temperature -> (B, T, dim_out)."""
+    def features(self, keys: Tensor, scale: Tensor | float) -> Tensor:
+        """keys (B, T, h, w, c) unit matching keys, scale () logit temperature -> pooled motion (B, T, 3 grid^2)."""
         if keys.ndim != 5:
             raise ValueError(f"match_motion keys must be (B, T, h, w, c), got shape {tuple(keys.shape)}")
         from uq4r.decoders.position import token_centres
 
+        if self.detach:
+            keys = keys.detach()
+            scale = scale.detach() if isinstance(scale, Tensor) else scale
         B, T, h, w, c = keys.shape
         k = keys.reshape(B, T, h * w, c).float()
-        p = (scale * (k[:, :1] @ k.transpose(-1, -2))).softmax(-1)  # [b, t, i, j]: view-0 cell i in view-t cell j
+        logits = scale * (k[:, :1] @ k.transpose(-1, -2))  # [b, t, i, j]: view-0 cell i in view-t cell j
+        if self.window is not None:
+            yx = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1).reshape(-1, 2)
+            near = (yx[:, None] - yx[None]).abs().amax(-1) <= self.window
+            logits = logits.masked_fill(~near.to(keys.device), float("-inf"))
+        p = logits.softmax(-1)
         centres = token_centres(h, w, device=keys.device)  # (N, 2)
         disp = p @ centres - centres  # (B, T, N, 2)
         feat = torch.cat([disp, p.amax(-1, keepdim=True)], -1).reshape(B * T, h, w, 3).permute(0, 3, 1, 2)
-        pooled = nn.functional.adaptive_avg_pool2d(feat, self.grid).reshape(B, T, -1)
-        return self.mlp(pooled).to(keys.dtype)
+        return nn.functional.adaptive_avg_pool2d(feat, self.grid).reshape(B, T, -1)
+
+    def token(self, pooled: Tensor) -> Tensor:
+        """pooled (B, T, 3 grid^2) -> camera-token addition (B, T, dim_out) (zero without ``token``)."""
+        return self.mlp(pooled) if self.mlp is not None else pooled.new_zeros(())
+
+    def pose(self, pooled: Tensor) -> Tensor | None:
+        """pooled (B, T, 3 grid^2) -> pose change (B, T, 6): translation, quaternion xyz (None without ``readout``)."""
+        if self.readout is None:
+            return None
+        disp, peak = pooled.reshape(*pooled.shape[:2], 3, -1).split([2, 1], dim=2)
+        x = torch.cat([disp * self.READOUT_GAIN, peak], dim=2).reshape(pooled.shape)
+        return self.readout(x)
+
+    def forward(self, keys: Tensor, scale: Tensor | float) -> Tensor:
+        """keys (B, T, h, w, c) unit matching keys, scale () logit temperature -> (B, T, dim_out) token addition."""
+        return self.token(self.features(keys, scale)).to(keys.dtype)
+
+
+def apply_pose_change(enc: Tensor, change: Tensor) -> Tensor:
+    """Encodings (B, T, 9), change (B, T, 6) translation + quaternion xyz -> (B, T, 9): ``t + dt``, ``(dq, 1) q``."""
+    if change.shape != (*enc.shape[:-1], 6):
+        raise ValueError(f"a pose change must be {(*enc.shape[:-1], 6)}, got shape {tuple(change.shape)}")
+    dq = torch.cat([change[..., 3:], torch.ones_like(change[..., :1])], -1)
+    q = geometry.quaternion_multiply_xyzw(dq, enc[..., 3:7])
+    return torch.cat([enc[..., :3] + change[..., :3], q, enc[..., 7:]], -1)
 
 
 @HEADS.register("camera", test_config={"dim_in": 32, "trunk_depth": 1, "num_heads": 2})
@@ -173,7 +241,8 @@ class CameraHead(nn.Module):
         fl_act: str = "relu",
         num_iterations: int = 4,
         pose_encoding_type: str = "absT_quaR_FoV",
-        match_motion: Mapping[str, int] | None = None,
+        match_motion: Mapping[str, Any] | None = None,
+        fov_prior: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         if pose_encoding_type != "absT_quaR_FoV":
@@ -198,6 +267,15 @@ class CameraHead(nn.Module):
         self.pose_branch = Mlp(dim_in, dim_in // 2, self.target_dim)
         # off by default (VGGT's head); {grid, hidden}: the matcher's view-0 -> view-t motion joins the token
         self.match_motion = MatchMotion(dim_in, **dict(match_motion)) if match_motion else None
+        # off by default (``fl_act``); [centre, half range] in degrees: FoV = centre + half range * tanh(raw),
+        # a bounded residual around a prior that cannot die at 0 as relu's does
+        self.fov_prior: tuple[float, float] | None = None
+        if fov_prior is not None:
+            if len(fov_prior) != 2 or not 0 < float(fov_prior[1]) < float(fov_prior[0]) < 180 - float(fov_prior[1]):
+                raise ValueError(
+                    f"camera_head.fov_prior must be [centre, half range] deg inside (0, 180), got {fov_prior}"
+                )
+            self.fov_prior = (math.radians(float(fov_prior[0])), math.radians(float(fov_prior[1])))
 
     @staticmethod
     def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -220,10 +298,13 @@ class CameraHead(nn.Module):
         """camera_tokens (B, T, C) (un-normalized) [, match_keys (B, T, h, w, c)] -> ``num_iterations`` x (B, T, 9)."""
         if camera_tokens.ndim != 3 or camera_tokens.shape[-1] != self.dim_in:
             raise ValueError(f"camera_tokens must be (B, T, {self.dim_in}), got shape {tuple(camera_tokens.shape)}")
+        change: Tensor | None = None
         if self.match_motion is not None:
             if match_keys is None:
                 raise ValueError("camera_head.match_motion needs the matcher's keys: set model.matcher")
-            camera_tokens = camera_tokens + self.match_motion(match_keys, match_scale)
+            pooled = self.match_motion.features(match_keys, match_scale)
+            camera_tokens = camera_tokens + self.match_motion.token(pooled).to(camera_tokens.dtype)
+            change = self.match_motion.pose(pooled)
         iters = self.num_iterations if num_iterations is None else int(num_iterations)
         if iters < 1:
             raise ValueError(f"num_iterations must be >= 1, got {iters}")
@@ -238,8 +319,19 @@ class CameraHead(nn.Module):
             x = gate * (normed * (1 + scale) + shift) + tokens
             delta = self.pose_branch(self.trunk_norm(self.trunk(x)))
             raw = delta if raw is None else raw + delta
-            out.append(activate_pose(raw, *self.acts))
+            enc = self._activate(raw)
+            out.append(enc if change is None else apply_pose_change(enc, change.to(enc.dtype)))
         return out
 
+    def _activate(self, raw: Tensor) -> Tensor:
+        """Raw (B, T, 9) -> activated (B, T, 9): ``acts``, the FoV around ``fov_prior`` when set."""
+        enc = activate_pose(raw, *self.acts)
+        if self.fov_prior is None:
+            return enc
+        centre, half = self.fov_prior
+        return torch.cat([enc[..., :7], centre + half * torch.tanh(raw[..., 7:])], -1)
+
     def extra_repr(self) -> str:
-        return f"dim_in={self.dim_in}, num_iterations={self.num_iterations}, acts={self.acts}"
+        return (
+            f"dim_in={self.dim_in}, num_iterations={self.num_iterations}, acts={self.acts}, fov_prior={self.fov_prior}"
+        )

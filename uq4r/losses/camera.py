@@ -28,7 +28,7 @@ as the images say anything about the motion (docs/small_scale.md, "Cameras at sm
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -38,7 +38,15 @@ from uq4r.geometry import extrinsics_intrinsics_to_encoding, quaternion_multiply
 from uq4r.losses.base import LossTerm, LossValue, image_size, masked_mean, require
 from uq4r.registry import LOSSES
 
-__all__ = ["CameraLoss", "quaternion_multiply_xyzw", "relative_poses", "camera_step_loss", "component_error"]
+__all__ = [
+    "CameraLoss",
+    "quaternion_multiply_xyzw",
+    "relative_poses",
+    "camera_step_loss",
+    "component_error",
+    "reprojection_error",
+    "PixelTargets",
+]
 
 
 def _canonical(q: Tensor) -> Tensor:
@@ -75,6 +83,60 @@ def component_error(diff: Tensor, robust: str = "l1", delta: float = 0.05) -> Te
     return torch.where(a < delta, 0.5 * a * a / delta, a - 0.5 * delta)
 
 
+class PixelTargets(NamedTuple):
+    """What the pixel-space pose part needs: view depths (B, T, H, W), validity, intrinsics (B, T, 3, 3)."""
+
+    depth: Tensor
+    valid: Tensor
+    K: Tensor
+    stride: int = 8
+    delta: float = 2.0
+
+
+def reprojection_error(pt: Tensor, pq: Tensor, gt_t: Tensor, gt_q: Tensor, px: PixelTargets, pairs: Tensor) -> Tensor:
+    """Relative poses (B, R, T, 3) / (B, R, T, 4), pred and true -> (B,): mean Huber pixel error of reprojection.
+
+    A stride-``px.stride`` grid of every view r's pixels is lifted with r's true depth and moved into
+    view i by the predicted and by the true relative pose ``E_i E_r^-1``; both are projected with
+    view i's true intrinsics and compared per pixel coordinate (Huber, ``px.delta`` pixels), over
+    valid depths in front of both cameras and the ordered pairs ``pairs`` (B, R, T).
+    """
+    B, T, H, W = px.depth.shape
+    s = int(px.stride)
+    ys = torch.arange(s // 2, H, s, device=pt.device)
+    xs = torch.arange(s // 2, W, s, device=pt.device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    d = px.depth[:, :, gy, gx].flatten(2).float()  # (B, R, P)
+    ok = px.valid[:, :, gy, gx].flatten(2) & torch.isfinite(d) & (d > 0)
+    K = px.K.float()
+    rays = torch.stack(
+        [
+            (gx.flatten().float()[None, None] - K[..., 0, 2:3]) / K[..., 0, 0:1],
+            (gy.flatten().float()[None, None] - K[..., 1, 2:3]) / K[..., 1, 1:2],
+            torch.ones(B, T, gx.numel(), device=pt.device),
+        ],
+        -1,
+    )  # (B, R, P, 3)
+    X = torch.where(ok[..., None], rays * d[..., None], rays)  # invalid depths are masked below
+
+    def to_pixels(t: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+        R = quaternion_xyzw_to_matrix(q)  # (B, R, T, 3, 3)
+        Y = torch.einsum("brtij,brpj->brtpi", R, X) + t[:, :, :, None, :]  # (B, R, T, P, 3)
+        z = Y[..., 2]
+        zc = z.clamp_min(1e-2)  # a predicted point behind view i: a large, finite error
+        Ki = K[:, None, :, None]  # view i's intrinsics, (B, 1, T, 1, 3, 3)
+        u = Ki[..., 0, 0] * Y[..., 0] / zc + Ki[..., 0, 2]
+        v = Ki[..., 1, 1] * Y[..., 1] / zc + Ki[..., 1, 2]
+        return torch.stack([u, v], -1), z
+
+    uv_p, _ = to_pixels(pt, pq)
+    with torch.no_grad():
+        uv_g, z_g = to_pixels(gt_t, gt_q)
+    mask = ok[:, :, None, :] & (z_g > 1e-2) & pairs[..., None]  # (B, R, T, P)
+    e = component_error(uv_p - uv_g, "huber", float(px.delta)).mean(-1)
+    return masked_mean(e, mask, dim=(1, 2, 3))
+
+
 def camera_step_loss(
     pred: Tensor,
     gt_t: Tensor,
@@ -83,8 +145,13 @@ def camera_step_loss(
     weights: tuple[float, float, float] = (1.0, 10.0, 0.5),
     robust: str = "l1",
     huber_delta: float = 0.05,
+    pixels: PixelTargets | None = None,
+    pixel_weight: float = 0.0,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """pred (B, T, 9) encodings; gt_t (B, T, 3), gt_q (B, T, 4) unit, gt_fov (B, T, 2) -> (loss (B,), parts (B,) each)."""
+    """pred (B, T, 9) encodings; gt_t (B, T, 3), gt_q (B, T, 4) unit, gt_fov (B, T, 2) -> (loss (B,), parts (B,) each).
+
+    With ``pixels`` and ``pixel_weight`` > 0 a reprojection part (:func:`reprojection_error`, pixels) joins.
+    """
     if pred.ndim != 3 or pred.shape[-1] != 9:
         raise ValueError(f"predicted cameras must be (B, T, 9), got {tuple(pred.shape)}")
 
@@ -101,14 +168,18 @@ def camera_step_loss(
     l_q = masked_mean(err(pq - gt_q_rel).mean(-1), pairs, dim=(1, 2)) if T > 1 else pred.new_zeros(B)
     l_f = err(pred[..., 7:9] - gt_fov).mean(dim=(1, 2))
     loss = weights[0] * l_t + weights[1] * l_q + weights[2] * l_f
-    return loss, {"translation": l_t, "rotation": l_q, "fov": l_f}
+    parts = {"translation": l_t, "rotation": l_q, "fov": l_f}
+    if pixels is not None and pixel_weight > 0 and T > 1:
+        parts["pixels"] = reprojection_error(pt, pq, gt_t_rel, gt_q_rel, pixels, pairs)
+        loss = loss + pixel_weight * parts["pixels"]
+    return loss, parts
 
 
 @LOSSES.register("camera", test_config={})
 class CameraLoss(LossTerm):
     """L_pi: pi^3-style relative-pose L1 on translation / quaternion / FoV over refinement steps."""
 
-    requires_batch = ("extrinsics", "intrinsics")
+    requires_batch: tuple[str, ...] = ("extrinsics", "intrinsics")
 
     def __init__(
         self,
@@ -120,12 +191,27 @@ class CameraLoss(LossTerm):
         step_gamma: float = 0.6,
         robust: str = "l1",
         huber_delta: float = 0.05,
+        pixel_weight: float = 0.0,
+        pixel_stride: int = 8,
+        pixel_delta: float = 2.0,
     ) -> None:
         super().__init__(weight, overrides)
         self.part_weights = (float(translation_weight), float(rotation_weight), float(fov_weight))
         self.step_gamma = float(step_gamma)
         component_error(torch.zeros(1), str(robust), float(huber_delta))  # bad values fail at build time
         self.robust, self.huber_delta = str(robust), float(huber_delta)
+        if float(pixel_weight) < 0 or int(pixel_stride) < 1 or not float(pixel_delta) > 0:
+            raise ValueError(
+                "loss.terms.camera: pixel_weight must be >= 0, pixel_stride >= 1 and pixel_delta > 0, got "
+                f"{pixel_weight}, {pixel_stride}, {pixel_delta}"
+            )
+        self.pixel_weight, self.pixel_stride, self.pixel_delta = (
+            float(pixel_weight),
+            int(pixel_stride),
+            float(pixel_delta),
+        )
+        if self.pixel_weight > 0:  # the reprojection part lifts pixels with the true depth
+            self.requires_batch = (*type(self).requires_batch, "depth", "depth_valid")
 
     def requirements(self) -> list[Requirement]:
         """enc.cameras: one (B, T, 9) encoding per refinement step, from model.camera_head."""
@@ -143,6 +229,11 @@ class CameraLoss(LossTerm):
         with torch.no_grad():
             gt = extrinsics_intrinsics_to_encoding(ext, K, H, W)
         gt_t, gt_q, gt_fov = gt[..., :3], gt[..., 3:7], gt[..., 7:9]
+        pixels = None
+        if self.pixel_weight > 0:
+            depth = require(batch, "depth", (B, T, H, W))
+            valid = require(batch, "depth_valid", (B, T, H, W), torch.bool)
+            pixels = PixelTargets(depth, valid, K, self.pixel_stride, self.pixel_delta)
         n = len(cameras)
         total = ext.new_zeros(B)
         parts_last: dict[str, Tensor] = {}
@@ -150,7 +241,15 @@ class CameraLoss(LossTerm):
             if cam.shape != (B, T, 9):
                 raise ValueError(f"camera step {k} must be (B, T, 9) = ({B}, {T}, 9), got {tuple(cam.shape)}")
             loss_k, parts = camera_step_loss(
-                cam.float(), gt_t, gt_q, gt_fov, self.part_weights, self.robust, self.huber_delta
+                cam.float(),
+                gt_t,
+                gt_q,
+                gt_fov,
+                self.part_weights,
+                self.robust,
+                self.huber_delta,
+                pixels,
+                self.pixel_weight,
             )
             total = total + self.step_gamma ** (n - 1 - k) * loss_k
             parts_last = parts
