@@ -22,7 +22,15 @@ Small-scale option (off by default, the paper's L1): ``robust: huber`` replaces 
 no translation (pans, static cameras) and half no rotation (dollies, static cameras) pin the
 conditional median -- L1's optimum -- at "no motion" until the model tells motions apart with
 confidence; the quadratic zone makes the optimum the conditional mean, which leaves zero as soon
-as the images say anything about the motion (docs/small_scale.md, "Cameras at small scale").
+as the images say anything about the motion (docs/cameras.md).
+
+Small-scale option (off by default): ``pixel_weight`` > 0 adds a reprojection part in pixels
+(:func:`reprojection_error`): a grid of each view's pixels, lifted with the true depth, moved by the
+predicted and by the true relative pose and projected with the true intrinsics. Its units put a
+rotation and a translation on the scale of the image motion they cause (a 3 deg pan is ~5 px at
+112 px; a translation counts in proportion to the inverse depth it is seen at), where the
+clip-normalized encoding makes both 0.01-0.05. Set ``translation_weight`` / ``rotation_weight`` to
+0 for the pixel part alone.
 """
 
 from __future__ import annotations
