@@ -23,6 +23,12 @@ model:
   # update joins q_c. The paper's corr head (an MLP on q_c) did not beat "no 2D motion" at this scale.
   matcher: {name: global_match, level: 1, window: 4}
   # model.refiner {name: local_correlation} is not part of it: no gain in the leave-one-out sweep
+  camera_head:
+    # the matcher's view-0 -> view-t displacement field, within its own +-4-cell window, pooled 4 x 4, into the
+    # camera token and read out linearly as each view's pose change; the camera loss stops at the matcher's keys.
+    # Without it the head outputs one constant pose (docs/cameras.md)
+    match_motion: {grid: 4, hidden: 128, window: 4, readout: true, detach: true}
+    fov_prior: [60.0, 30.0]     # FoV = 60 deg + 30 deg * tanh(raw): relu's horizontal FoV died at 0 (docs/cameras.md)
 loss:
   terms:
     # no depth term on the dataset's queries (3/4 of them on moving objects, below): query depth is
@@ -38,6 +44,9 @@ loss:
     # flow cos 0.56 -> 0.61 at 400 steps for depth r 0.63 -> 0.60 (ablations/learning_rate.yaml)
     match_nll: {name: match_nll, weight: 3.0}
     dense_depth_images: {name: dense_depth_silog, queries: images, weight: 30.0}  # ... on data.train.depth_images
+    # Huber (not L1) on the clip-normalized relative poses: with half the clips not translating and half not
+    # rotating, L1's optimum (the conditional median) is "no motion" (docs/cameras.md)
+    camera: {robust: huber, huber_delta: 0.05}
 data:
   train:
     datasets:
