@@ -173,6 +173,7 @@ def test_refiner_in_the_model_needs_a_corr_head():
         "backbone.num_heads": 2,
         # the refiner reads the paper's corr head from q_c (the recipe's corr head reads the matcher)
         "matcher": None,
+        "camera_head.match_motion": None,  # it reads the matcher's keys
         "heads.corr": {"name": "mlp", "input": "qc", "out_channels": 2, "activation": "identity"},
     }
     model = uq4r.create_model("quickstart", **small, refiner={"name": "local_correlation"})

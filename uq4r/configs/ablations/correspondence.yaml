@@ -17,8 +17,8 @@ overrides:
   - train.warmup_steps=40
   - train.checkpoint_every=200
 variants:
-  - {name: mlp_corr, label: "corr head regresses the position (paper)", overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}", "loss.terms.match_nll=null"]}
-  - {name: corr_offset, label: "corr = uv + displacement head", overrides: ["model.matcher=null", "model.heads.corr={name: corr_offset, input: qc_uv}", "loss.terms.match_nll=null"]}
+  - {name: mlp_corr, label: "corr head regresses the position (paper)", overrides: ["model.matcher=null", "model.camera_head.match_motion=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}", "loss.terms.match_nll=null"]}
+  - {name: corr_offset, label: "corr = uv + displacement head", overrides: ["model.matcher=null", "model.camera_head.match_motion=null", "model.heads.corr={name: corr_offset, input: qc_uv}", "loss.terms.match_nll=null"]}
   - name: global_match
     label: "+ global soft-argmax match (stride 4), corr = match + residual"
     overrides: ["model.matcher={name: global_match, level: 1}", "model.heads.corr={name: corr_from_match, input: qc_match}", "loss.terms.match_nll=null"]
@@ -39,7 +39,7 @@ variants:
                 "loss.terms.match_nll={name: match_nll, weight: 0.25}"]
   - name: mlp_l1
     label: "paper corr head + correspondence kernel alpha 1"
-    overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}",
+    overrides: ["model.matcher=null", "model.camera_head.match_motion=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}",
                 "loss.terms.correspondence.alpha=1.0", "loss.terms.match_nll=null"]
 seeds: [2024, 12024]
 budget_minutes: 30            # a safety cap only: max_steps ends every run

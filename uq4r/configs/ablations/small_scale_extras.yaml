@@ -18,7 +18,7 @@ variants:
   - {name: recipe, label: "full recipe (quickstart)", overrides: []}
   - name: plus_refiner
     label: "+ local-correlation refiner (on the paper corr head: it refines from q_c alone)"
-    overrides: ["model.refiner={name: local_correlation}", "model.matcher=null", "loss.terms.match_nll=null",
+    overrides: ["model.refiner={name: local_correlation}", "model.matcher=null", "model.camera_head.match_motion=null", "loss.terms.match_nll=null",
                 "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}"]
   - {name: target_stride4, label: "+ M_t from the stride-4 level", overrides: ["model.target_level=1"]}
   - {name: query_position, label: "+ Fourier uv on q_s (paper default)", overrides: ["model.query_position=true"]}

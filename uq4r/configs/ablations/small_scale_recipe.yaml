@@ -31,9 +31,9 @@ variants:
     label: "- uniform-pixel depth queries"
     overrides: ["loss.terms.depth_uniform=null", "train.uniform_depth_queries=0"]
   - name: no_matcher
-    label: "- matcher + match_nll (paper corr head)"
+    label: "- matcher + match_nll (paper corr head; the camera head without the matcher's motion)"
     overrides: ["model.matcher=null", "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}",
-                "loss.terms.match_nll=null"]
+                "loss.terms.match_nll=null", "model.camera_head.match_motion=null"]
   - name: dense_weight_1
     label: "dense depth terms at weight 1 (not 30)"
     overrides: ["loss.terms.dense_depth.weight=1.0", "loss.terms.dense_depth_images.weight=1.0"]
@@ -54,6 +54,7 @@ variants:
                 "model.heads.depth={name: depth, input: qs}", "loss.terms.dense_depth_images=null",
                 "data.train.depth_images.num=0", "loss.terms.depth_uniform=null", "train.uniform_depth_queries=0",
                 "model.query_position=true", "model.matcher=null", "loss.terms.match_nll=null",
+                "model.camera_head.match_motion=null", "model.camera_head.fov_prior=null", "loss.terms.camera.robust=l1",
                 "model.heads.corr={name: mlp, input: qc, out_channels: 2, activation: identity}", "train.lr=5.0e-4",
                 "data.train.datasets.synthetic.dynamic_query_fraction=0.5", "loss.terms.depth={name: depth, weight: 1.0}"]
 seeds: [2024, 12024]
