@@ -121,6 +121,56 @@ def _uniform(g: torch.Generator, lo: float, hi: float, *shape: int) -> Tensor:
     return lo + (hi - lo) * torch.rand(shape if shape else (1,), generator=g)
 
 
+def _camera_path(g: torch.Generator, room_half: Tensor, camera_motion: str, T: int) -> tuple[str, Tensor, Tensor]:
+    """Camera motion of a scene drawn from ``g`` -> (kind, look-at point (3,), camera-to-world (T, 4, 4), room frame).
+
+    ``camera_motion`` "random" picks one of CAMERA_MOTIONS; each motion has a random sign.
+    """
+    kind = camera_motion
+    if kind == "random":
+        kind = CAMERA_MOTIONS[int(torch.randint(0, len(CAMERA_MOTIONS), (1,), generator=g))]
+    look = torch.cat([_uniform(g, -0.3, 0.3), _uniform(g, -0.2, 0.5), _uniform(g, -0.3, 0.3)])
+    r_max = float(room_half[[0, 2]].min()) - 0.6
+    radius = float(_uniform(g, 2.4, max(2.5, r_max)))
+    az0 = float(_uniform(g, -math.pi, math.pi))
+    cam_y = float(_uniform(g, -0.6, 0.2))
+    i = torch.arange(T, dtype=torch.float32)
+    steps = max(T - 1, 1)
+
+    def on_circle(az: Tensor, r: float) -> Tensor:
+        return torch.stack([look[0] + r * torch.sin(az), torch.full_like(az, cam_y), look[2] - r * torch.cos(az)], -1)
+
+    sign = 1.0 if float(torch.rand(1, generator=g)) < 0.5 else -1.0
+    if kind == "orbit":
+        rate = sign * math.radians(float(_uniform(g, 1.5, 4.0))) * min(1.0, 24.0 / steps)
+        centers = on_circle(az0 + rate * i, radius)
+        c2w = _look_at(centers, look.expand(T, 3))
+    elif kind == "dolly":
+        c0 = on_circle(torch.tensor([az0]), radius)
+        fwd = torch.nn.functional.normalize(look - c0[0], dim=0)
+        step = sign * float(_uniform(g, 0.04, 0.1)) * min(1.0, 16.0 / steps)
+        centers = c0 + (i - (T - 1) / 2)[:, None] * step * fwd
+        c2w = _look_at(centers, centers + fwd)
+    elif kind == "pan":
+        c0 = on_circle(torch.tensor([az0]), radius).expand(T, 3)
+        rate = sign * math.radians(float(_uniform(g, 1.0, 3.0))) * min(1.0, 16.0 / steps)
+        yaw = (i - (T - 1) / 2) * rate
+        base = look - c0[0]
+        dirs = torch.stack(
+            [
+                base[0] * torch.cos(yaw) - base[2] * torch.sin(yaw),
+                base[1].expand(T),
+                base[0] * torch.sin(yaw) + base[2] * torch.cos(yaw),
+            ],
+            -1,
+        )
+        c2w = _look_at(c0, c0 + dirs)
+    else:
+        c0 = on_circle(torch.tensor([az0]), radius).expand(T, 3)
+        c2w = _look_at(c0, look.expand(T, 3))
+    return kind, look, c2w
+
+
 class SyntheticScene:
     """One procedurally sampled dynamic scene; deterministic for ``seed``.
 
@@ -153,51 +203,10 @@ class SyntheticScene:
         T = self.T
         # ---- room, camera -------------------------------------------------------------
         self.room_half = torch.cat([_uniform(g, 3.0, 5.0), _uniform(g, 1.6, 2.5), _uniform(g, 3.0, 5.0)])
-        kind = camera_motion
-        if kind == "random":
-            kind = CAMERA_MOTIONS[int(torch.randint(0, len(CAMERA_MOTIONS), (1,), generator=g))]
+        kind, look, c2w = _camera_path(g, self.room_half, camera_motion, T)
         self.camera_motion = kind
-        look = torch.cat([_uniform(g, -0.3, 0.3), _uniform(g, -0.2, 0.5), _uniform(g, -0.3, 0.3)])
-        r_max = float(self.room_half[[0, 2]].min()) - 0.6
-        radius = float(_uniform(g, 2.4, max(2.5, r_max)))
-        az0 = float(_uniform(g, -math.pi, math.pi))
-        cam_y = float(_uniform(g, -0.6, 0.2))
         i = torch.arange(T, dtype=torch.float32)
         steps = max(T - 1, 1)
-
-        def on_circle(az: Tensor, r: float) -> Tensor:
-            return torch.stack(
-                [look[0] + r * torch.sin(az), torch.full_like(az, cam_y), look[2] - r * torch.cos(az)], -1
-            )
-
-        sign = 1.0 if float(torch.rand(1, generator=g)) < 0.5 else -1.0
-        if kind == "orbit":
-            rate = sign * math.radians(float(_uniform(g, 1.5, 4.0))) * min(1.0, 24.0 / steps)
-            centers = on_circle(az0 + rate * i, radius)
-            c2w = _look_at(centers, look.expand(T, 3))
-        elif kind == "dolly":
-            c0 = on_circle(torch.tensor([az0]), radius)
-            fwd = torch.nn.functional.normalize(look - c0[0], dim=0)
-            step = sign * float(_uniform(g, 0.04, 0.1)) * min(1.0, 16.0 / steps)
-            centers = c0 + (i - (T - 1) / 2)[:, None] * step * fwd
-            c2w = _look_at(centers, centers + fwd)
-        elif kind == "pan":
-            c0 = on_circle(torch.tensor([az0]), radius).expand(T, 3)
-            rate = sign * math.radians(float(_uniform(g, 1.0, 3.0))) * min(1.0, 16.0 / steps)
-            yaw = (i - (T - 1) / 2) * rate
-            base = look - c0[0]
-            dirs = torch.stack(
-                [
-                    base[0] * torch.cos(yaw) - base[2] * torch.sin(yaw),
-                    base[1].expand(T),
-                    base[0] * torch.sin(yaw) + base[2] * torch.cos(yaw),
-                ],
-                -1,
-            )
-            c2w = _look_at(c0, c0 + dirs)
-        else:
-            c0 = on_circle(torch.tensor([az0]), radius).expand(T, 3)
-            c2w = _look_at(c0, look.expand(T, 3))
         self.cam_c2w = c2w  # (T,4,4), room frame
         fov_h = math.radians(float(_uniform(g, float(fov_deg[0]), float(fov_deg[1]))))
         f = (self.W / 2.0) / math.tan(fov_h / 2.0)
