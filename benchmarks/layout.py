@@ -3,7 +3,7 @@
     python benchmarks/layout.py [--before DIR] [--tests] [--json PATH]
 
 ``--before DIR`` measures a second checkout (e.g. a ``git worktree`` at an older commit) in the
-same table; ``--tests`` also times ``pytest -m "not slow"`` and the whole suite of each checkout
+same table; ``--tests`` also times ``pytest -m "not slow"`` and the whole suite of this checkout
 (the README's command, with the project's ``addopts``), one after the other.
 """
 
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     """Print the table; write JSON with ``--json``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", type=Path, help="a second checkout to measure beside this one")
-    ap.add_argument("--tests", action="store_true", help="also time the fast tier and the whole suite")
+    ap.add_argument("--tests", action="store_true", help="also time this checkout's fast tier and whole suite")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     roots = {"after": Path(__file__).resolve().parents[1]}
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {"machine": machine_info(torch.device("cpu")), "checkouts": {}}
     for name, root in roots.items():
         entry = code_stats(root)
-        if args.tests:
+        if args.tests and name == "after":
             entry["fast_tier"] = time_tests(root, "-m", "not slow")
             entry["whole_suite"] = time_tests(root)
         result["checkouts"][name] = entry
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [[k] + [result["checkouts"][n][k] for n in roots] for k in keys]
     if args.tests:
         for tier in ("fast_tier", "whole_suite"):
-            rows.append([f"{tier} wall s"] + [result["checkouts"][n][tier]["wall_s"] for n in roots])
+            rows.append([f"{tier} wall s"] + [result["checkouts"][n].get(tier, {}).get("wall_s", "-") for n in roots])
     print(markdown_table(["figure", *roots], rows))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")

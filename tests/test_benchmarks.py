@@ -113,7 +113,7 @@ def test_runtime_smoke(tmp_path, keep_threads, capsys):
     assert modes.count("S") == len(res["settings"]["q_list"]) and "D-28^2" in modes
     assert all(r["decode_n"] == res["settings"]["repeats"] for r in res["query_sweep"])
     assert res["machine"]["torch"] == torch.__version__ and res["machine"]["logical_cores"] >= 1
-    # both precisions timed in the same run, and bf16 outputs stay near fp32 (tests/test_precision.py bounds them)
+    # both precisions timed in the same run, and bf16 outputs stay near fp32 (tests/runtime/test_precision.py bounds them)
     assert [r["precision"] for r in res["precision_sweep"]] == ["fp32", "bf16"]
     assert res["bf16_speedup_decode"] > 0 and res["bf16_speedup_encode"] > 0
     assert (

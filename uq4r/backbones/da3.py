@@ -1,7 +1,7 @@
 """DA3-style multi-view ViT backbone (Depth Anything 3's DINOv2 encoder), timm-style family file.
 
 Architecture (checked tensor for tensor against ByteDance-Seed/Depth-Anything-3 @ 2c21ea8 =
-PyPI ``depth-anything-3`` 0.1.1, see ``tests/test_backbones_da3.py``):
+PyPI ``depth-anything-3`` 0.1.1, see ``tests/backbones/test_backbones_da3.py``):
 
 * 14 px conv patch embedding, a cls token and a learned absolute position embedding on a
   square grid (``img_size // patch_size``), resampled to the input grid bicubically with

@@ -20,7 +20,7 @@ What the model hands out (``UniQuery4R.encode`` -> ``EncodedClip.cameras``) goes
 (``E_i E_0^-1``), so view 0's camera is the identity by construction, not only as far as the
 head has learned it. The camera loss reads these rebased encodings: it compares relative poses
 ``E_i E_r^-1`` only, which a common right factor ``E_0^-1`` leaves unchanged, so the loss value and
-its gradients are the same as on the raw encodings (tests/test_heads_camera.py holds it); the FoV
+its gradients are the same as on the raw encodings (tests/heads/test_heads_camera.py holds it); the FoV
 entries pass through unchanged. The head's own ``forward`` is left as VGGT's (parity tests).
 
 Small-scale options, off by default (VGGT's head; docs/cameras.md measures them):

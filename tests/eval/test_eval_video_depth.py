@@ -7,7 +7,7 @@ uq4r.eval.metrics): valid = gt > 0 and gt < 70 m on Sintel, aligned depth clampe
 least-squares steps from mean(gt) / mean(pred), ``scale&shift`` = Adam (lr 1e-4, 1000 steps) on
 the L1 loss from the median scale, sequences weighted by valid pixels (``np.average(...,
 weights=valid_pixels)``). The toy folder follows MPI-Sintel's ``sintel_io.py`` (see
-tests/test_eval_camera_benchmark.py for the writers and their source).
+tests/eval/test_eval_camera_benchmark.py for the writers and their source).
 """
 
 from __future__ import annotations

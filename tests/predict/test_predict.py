@@ -94,7 +94,7 @@ def test_npz_keys_and_shapes_match_docs(predicted):
     np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.tile(np.eye(3), (T, 1, 1)), atol=1e-4)
     assert (pred["depth_conf"] >= 1).all()
     # the docs page lists every key
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "predict.md").read_text()
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "predict.md").read_text()
     assert all(f"`{k}`" in doc for k in NPZ_KEYS)
 
 
@@ -375,7 +375,7 @@ def test_default_precision_and_threads(room):
     import os
 
     assert 1 <= n <= len(os.sched_getaffinity(0))
-    # bf16 products stay near fp32 (tolerances of tests/test_precision.py) and come back as float32
+    # bf16 products stay near fp32 (tolerances of tests/runtime/test_precision.py) and come back as float32
     frames, _, _ = read_input_frames(room, max_side=42, frames=slice(0, 3))
     a = Predictor(p.model, device="cpu", track_grid=2, flow_stride=3, precision="fp32").predict(frames)
     b = Predictor(p.model, device="cpu", track_grid=2, flow_stride=3, precision="bf16").predict(frames)

@@ -225,7 +225,7 @@ def test_eval_metrics_of_a_checkpoint_agree_in_bf16_and_fp32(tmp_path) -> None:
     from uq4r.factory import load_model
     from uq4r.runtime.precision import PrecisionModel
 
-    ckpt = Path(__file__).parent / "data" / "compat_v0_1_0.ckpt"
+    ckpt = Path(__file__).parents[1] / "fixtures" / "compat_v0_1_0.ckpt"
     model = load_model(ckpt)
     clips = synthetic_eval_clips(num_clips=2, num_views=3, height=56, width=56, num_tracks=64)
     fp32 = evaluate(model, clips, depth_stride=2)

@@ -31,7 +31,7 @@ from uq4r.layers import (
 )
 from uq4r.registry import BACKBONES, HEADS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 # ----------------------------------------------------------------------------- rope

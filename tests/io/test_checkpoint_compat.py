@@ -1,4 +1,4 @@
-"""A checkpoint written by uq4r 0.1.0 (tests/data/make_compat_checkpoint.py) still loads and predicts the same."""
+"""A checkpoint written by uq4r 0.1.0 (tests/fixtures/make_compat_checkpoint.py) still loads and predicts the same."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 from uq4r.factory import load_model
 from uq4r.io.checkpoint import read_checkpoint
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "fixtures"
 
 
 def test_v0_1_0_checkpoint_loads_with_its_config() -> None:

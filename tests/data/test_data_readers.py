@@ -1,7 +1,7 @@
 """Readers: files written from the generator read back equal; malformed files fail clearly or are skipped.
 
-PointOdyssey and Dynamic Replica: tests/test_data_pointodyssey.py, tests/test_data_dynamic_replica.py;
-Kubric and TAPVid-3D: tests/test_data_kubric.py, tests/test_data_tapvid3d.py.
+PointOdyssey and Dynamic Replica: tests/data/test_data_pointodyssey.py, tests/data/test_data_dynamic_replica.py;
+Kubric and TAPVid-3D: tests/data/test_data_kubric.py, tests/data/test_data_tapvid3d.py.
 """
 
 from __future__ import annotations
