@@ -11,6 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# each case starts a fresh Python that imports torch
+pytestmark = pytest.mark.slow
+
 # run as the console script does (argv[0] "uq4r": no component registration at import)
 PROBE = """
 import json, sys

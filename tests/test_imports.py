@@ -216,14 +216,15 @@ IO_MAY_IMPORT = {"uq4r.errors", "uq4r._version", "uq4r.config"}
 def test_io_builds_no_model() -> None:
     """uq4r/io imports only io, errors, the version and config; the model imports nothing of io (the factory
     loads published weights and checkpoints into it)."""
+    graph = import_graph()
     bad = [
         f"{mod} imports {t}"
         for mod in MODULES
         if _in(mod, "uq4r.io")
-        for t in import_graph()[mod]
+        for t in graph[mod]
         if not _in(t, "uq4r.io") and t not in IO_MAY_IMPORT
     ]
-    bad += [f"uq4r.model imports {t}" for t in import_graph()["uq4r.model"] if _in(t, "uq4r.io") or t == "uq4r.factory"]
+    bad += [f"uq4r.model imports {t}" for t in graph["uq4r.model"] if _in(t, "uq4r.io") or t == "uq4r.factory"]
     assert not bad, "\n".join(sorted(bad))
 
 
