@@ -251,3 +251,32 @@ def test_predict_video_smoke(tmp_path, keep_threads):
     assert set(cases) == {"after", "after_intrinsics"}
     assert all(c["returncode"] == 0 and c["intrinsics_finite"] for c in cases.values())
     assert cases["after_intrinsics"]["intrinsics_max_abs_diff_to_given"] < 1e-3
+
+
+def test_camera_kinds_rotation_error_of_a_known_offset() -> None:
+    """A prediction whose view 1 is off by a 10 deg yaw scores 10 deg on pair (0, 1), 0 on the rest; bad shapes fail."""
+    ck = _load("camera_kinds")
+    a = math.radians(10.0)
+    yaw = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
+    true = torch.eye(4).repeat(3, 1, 1)
+    pred = true.clone()
+    pred[1, :3, :3] = yaw
+    # pairs (0,1) and (1,2) are each 10 deg off, (0,2) exact: mean 20/3
+    assert math.isclose(ck.pair_rotation_error(pred, true), 20.0 / 3.0, abs_tol=1e-4)  # float32 input
+    assert ck.pair_rotation_error(true, true) == 0.0
+    with pytest.raises(ValueError, match="poses must both be"):
+        ck.pair_rotation_error(pred[:, :3], true)
+
+
+def test_layout_counts_a_long_function_and_an_inner_import(tmp_path: Path) -> None:
+    """layout.code_stats on a toy package: one function of 81 lines with one uq4r import inside, one root module."""
+    lay = _load("layout")
+    pkg = tmp_path / "uq4r"
+    pkg.mkdir()
+    body = "\n".join(["def f():", "    from uq4r import x", "    import os"] + ["    y = 1"] * 78)
+    (pkg / "mod.py").write_text(body + "\n")
+    (tmp_path / "README.md").write_text("a\nb\n")
+    stats = lay.code_stats(tmp_path)
+    assert stats["root_modules"] == 1 and stats["functions_over_80_lines"] == 1
+    assert stats["in_function_imports"] == 2 and stats["in_function_imports_of_uq4r"] == 1
+    assert stats["readme_lines"] == 2

@@ -1,0 +1,137 @@
+"""Cameras of a checkpoint per camera motion, beside the rows a camera estimate must beat.
+
+    python benchmarks/camera_kinds.py CKPT [--pose-from-queries] [--json PATH]
+
+Held-out generator clips of the quickstart's regime (fast objects, 112 px, T = 4), one camera
+motion each: 4 orbit, 4 dolly, 4 pan, 2 static (``SyntheticScene`` seeds 1,000,000 + 10,000 k for
+kind k, so each kind has its own clips). Rows: ``static_camera``, ``constant_velocity``,
+``pose_from_gt`` and the checkpoint's camera head (and, with ``--pose-from-queries``, the pose
+solver on its own points). Columns: ``evaluate()``'s ``"<key>|<kind>"`` camera keys (AUC@30, ATE,
+RPE_t, RPE_r; a dolly's collinear centres leave ATE / RPE undefined, a fixed centre leaves all of
+them undefined) and, for every kind, the mean relative-rotation error over view pairs i < j (deg).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_info, markdown_table  # noqa: E402
+
+from uq4r.eval.clips import synthetic_eval_clips  # noqa: E402
+from uq4r.eval.evaluation import evaluate  # noqa: E402
+from uq4r.factory import load_model  # noqa: E402
+
+KINDS = ("orbit", "dolly", "pan", "static")
+CLIPS_PER_KIND = {"orbit": 4, "dolly": 4, "pan": 4, "static": 2}
+KEYS = ("auc@30", "ate", "rpe_trans", "rpe_rot")
+
+
+def balanced_clips() -> list[dict[str, Any]]:
+    """The 14 held-out clips, grouped by camera motion (each kind from its own seed range)."""
+    clips: list[dict[str, Any]] = []
+    for k, kind in enumerate(KINDS):
+        clips += synthetic_eval_clips(
+            num_clips=CLIPS_PER_KIND[kind],
+            num_views=4,
+            height=112,
+            width=112,
+            seed=1_000_000 + 10_000 * k,
+            object_speed=(0.15, 0.4),
+            camera_motion=kind,
+        )
+    return clips
+
+
+def pair_rotation_error(pred_w2c: torch.Tensor, true_w2c: torch.Tensor) -> float:
+    """World-to-camera (T, 4, 4) each -> mean angle (deg) between predicted and true relative rotations, pairs i < j."""
+    if pred_w2c.shape != true_w2c.shape or pred_w2c.shape[-2:] != (4, 4):
+        raise ValueError(f"poses must both be (T, 4, 4), got {tuple(pred_w2c.shape)} and {tuple(true_w2c.shape)}")
+    P, G = pred_w2c[:, :3, :3].double(), true_w2c[:, :3, :3].double()
+    T = P.shape[0]
+    i, j = torch.triu_indices(T, T, offset=1)
+    rel_p = P[j] @ P[i].transpose(-1, -2)
+    rel_g = G[j] @ G[i].transpose(-1, -2)
+    d = rel_p.transpose(-1, -2) @ rel_g
+    cos = ((d.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    return float(torch.rad2deg(torch.acos(cos)).mean())
+
+
+def rotation_errors(clips: list[dict[str, Any]], poses: list[torch.Tensor]) -> dict[str, float]:
+    """Clips + predicted world-to-camera (T, 4, 4) per clip -> {"rot_err_deg|<kind>": mean over the kind's clips}."""
+    out: dict[str, float] = {}
+    for kind in KINDS:
+        errs = [pair_rotation_error(p, c["extrinsics"]) for c, p in zip(clips, poses) if c["camera_motion"] == kind]
+        out[f"rot_err_deg|{kind}"] = sum(errs) / len(errs) if errs else math.nan
+    return out
+
+
+def head_poses(model: torch.nn.Module, clips: list[dict[str, Any]]) -> list[torch.Tensor]:
+    """The camera head's world(= view 0)-to-camera (T, 4, 4) of every clip."""
+    with torch.no_grad():
+        return [model.encode(c["images"][None].float()).camera_matrices()[0][0] for c in clips]
+
+
+def measure(ckpt: Path | None, pose_from_queries: bool) -> dict[str, dict[str, float]]:
+    """Checkpoint (or None: baselines only) -> {row: {"<key>|<kind>" and pooled keys: value}}."""
+    clips = balanced_clips()
+    rows: dict[str, dict[str, float]] = {}
+    static = [torch.eye(4).repeat(len(c["images"]), 1, 1) for c in clips]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # NaN keys of undefined kinds are expected here
+        for name in ("static_camera", "constant_velocity", "pose_from_gt"):
+            rows[name] = evaluate(None, clips, predictor=name)
+        rows["static_camera"].update(rotation_errors(clips, static))
+        if ckpt is not None:
+            model = load_model(str(ckpt)).eval()
+            rows["camera head"] = evaluate(model, clips, depth_stride=2)
+            rows["camera head"].update(rotation_errors(clips, head_poses(model, clips)))
+            if pose_from_queries:
+                rows["pose_from_queries"] = evaluate(model, clips, depth_stride=4, camera_estimator="pose_from_queries")
+    return rows
+
+
+COLUMNS = [
+    ("auc@30|orbit", "AUC@30 orbit ↑"),
+    ("ate|orbit", "ATE orbit ↓"),
+    ("rpe_trans|orbit", "RPE_t orbit ↓"),
+    ("rpe_rot|orbit", "RPE_r orbit (deg) ↓"),
+    ("auc@30|dolly", "AUC@30 dolly ↑"),
+    ("rot_err_deg|orbit", "rot err orbit (deg)"),
+    ("rot_err_deg|dolly", "rot err dolly (deg)"),
+    ("rot_err_deg|pan", "rot err pan (deg)"),
+    ("rot_err_deg|static", "rot err static (deg)"),
+    ("auc@30", "AUC@30 pooled ↑"),
+    ("ate", "ATE pooled ↓"),
+    ("rpe_rot", "RPE_r pooled (deg) ↓"),
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the table; write JSON with ``--json``."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path, nargs="?", help="a uq4r checkpoint (omitted: the baseline rows only)")
+    ap.add_argument("--pose-from-queries", action="store_true", help="add the pose solver on the model's own points")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        ap.error(f"no checkpoint file {args.checkpoint}")
+    rows = measure(args.checkpoint, args.pose_from_queries)
+    table = [[name] + [r.get(key, math.nan) for key, _ in COLUMNS] for name, r in rows.items()]
+    print(markdown_table(["row"] + [label for _, label in COLUMNS], table))
+    if args.json:
+        result = {"machine": machine_info(torch.device("cpu")), "checkpoint": str(args.checkpoint), "rows": rows}
+        args.json.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
