@@ -210,11 +210,11 @@ def test_no_cycles_between_subpackages() -> None:
 
 
 # what uq4r/io may import besides itself: it reads and writes files and builds no model
-IO_MAY_IMPORT = {"uq4r.errors", "uq4r._version", "uq4r.config"}
+IO_MAY_IMPORT = {"uq4r.errors", "uq4r._version", "uq4r.config", "uq4r.registry"}
 
 
 def test_io_builds_no_model() -> None:
-    """uq4r/io imports only io, errors, the version and config; the model imports nothing of io (the factory
+    """uq4r/io imports only io, errors, the version, config and the registry (its config helpers); the model imports nothing of io (the factory
     loads published weights and checkpoints into it)."""
     graph = import_graph()
     bad = [

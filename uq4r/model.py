@@ -28,7 +28,7 @@ from uq4r.contracts import QUERY_FIELDS, RAW_KEY_ALIASES, HeadInput, canonical_r
 from uq4r.decoders.position import token_centres
 from uq4r.decoders.sampling import sample_views
 from uq4r.heads.camera import encoding_to_matrices, rebase_to_first_view
-from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIONS, PYRAMIDS, REFINERS, _to_plain
+from uq4r.registry import BACKBONES, DECODERS, FUSIONS, HEADS, MATCHERS, POSITIONS, PYRAMIDS, REFINERS, to_plain
 from uq4r.runtime.inputs import param_dtype, prepare_images
 
 if TYPE_CHECKING:
@@ -262,7 +262,7 @@ class UniQuery4R(nn.Module):
         """Query heads with what each reads (``head_inputs``), and the dense heads computed in ``encode``."""
         self.heads = nn.ModuleDict()
         self.head_inputs: dict[str, HeadInput] = {}
-        for hname, hcfg in _to_plain(dict(heads)).items():
+        for hname, hcfg in to_plain(dict(heads)).items():
             if hcfg is None:  # a head switched off by an override (heads.corr=null)
                 continue
             hcfg = dict(hcfg)
@@ -273,7 +273,7 @@ class UniQuery4R(nn.Module):
                 extra["key"] = hname
             self.heads[hname] = HEADS.build(hcfg, **extra)
         self.dense_heads = nn.ModuleDict()
-        for dname, dcfg in (_to_plain(dict(dense_heads or {}))).items():
+        for dname, dcfg in (to_plain(dict(dense_heads or {}))).items():
             if dcfg is not None:
                 self.dense_heads[dname] = HEADS.build(_with_defaults(HEADS, dcfg, dim=self.dim))
 
@@ -591,7 +591,7 @@ class UniQuery4R(nn.Module):
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> UniQuery4R:
         """Build from the ``model`` node of a config (plain dict or OmegaConf)."""
-        cfg = dict(_to_plain(cfg))
+        cfg = dict(to_plain(cfg))
         accepted = set(inspect.signature(cls.__init__).parameters) - {"self"}
         bad = sorted(set(cfg) - accepted)
         if bad:
@@ -639,7 +639,7 @@ _HEAD_READERS: dict[HeadInput, Callable[[_HeadContext], tuple[Any, ...]]] = {
 
 def _with_defaults(registry, cfg: Mapping[str, Any] | str, **defaults: Any) -> dict[str, Any]:
     """Fill in derived kwargs (widths) that the component accepts and the config left out."""
-    cfg = {"name": cfg} if isinstance(cfg, str) else dict(_to_plain(cfg))
+    cfg = {"name": cfg} if isinstance(cfg, str) else dict(to_plain(cfg))
     ctor = registry.get(cfg.get("name", ""))
     for k, v in defaults.items():
         if k not in cfg and _accepts(ctor, k):

@@ -56,6 +56,7 @@ __all__ = [
     "import_plugin",
     "import_modules",
     "import_submodules",
+    "to_plain",
     "load_entry_point_plugins",
 ]
 
@@ -203,7 +204,7 @@ class Registry:
         """Build from ``{name: ..., **kwargs}`` (or a bare name); ``extra`` fills in kwargs."""
         if isinstance(cfg, str):
             cfg = {"name": cfg}
-        cfg = _to_plain(cfg)
+        cfg = to_plain(cfg)
         if not isinstance(cfg, dict) or "name" not in cfg:
             raise KeyError(f"A {self.kind} config needs a 'name' key, got {cfg!r}")
         cfg = dict(cfg)
@@ -226,7 +227,7 @@ def _same_definition(a: Any, b: Any) -> bool:
     return (getattr(a, "__module__", None), qa) == (getattr(b, "__module__", None), qb)
 
 
-def _to_plain(cfg: Any) -> Any:
+def to_plain(cfg: Any) -> Any:
     """OmegaConf containers -> plain dict/list, anything else unchanged."""
     try:
         from omegaconf import DictConfig, ListConfig, OmegaConf  # here: `uq4r --help` loads the registry, not yaml

@@ -47,6 +47,7 @@ import torch
 from torch import Tensor, nn
 
 from uq4r import geometry
+from uq4r.decoders.position import token_centres
 from uq4r.io.weights import strip_prefix
 from uq4r.layers.activations import ACTIVATIONS, get_activation
 from uq4r.layers.block import Block
@@ -162,6 +163,7 @@ class MatchMotion(nn.Module):
         self.grid = int(grid)
         self.window = None if window is None else int(window)
         self.detach = bool(detach)
+        self._near_masks: dict[tuple[int, int, str], Tensor] = {}
         c = 3 * self.grid * self.grid
         self.mlp: nn.Sequential | None = None
         if token:
@@ -179,8 +181,6 @@ class MatchMotion(nn.Module):
         """keys (B, T, h, w, c) unit matching keys, scale () logit temperature -> pooled motion (B, T, 3 grid^2)."""
         if keys.ndim != 5:
             raise ValueError(f"match_motion keys must be (B, T, h, w, c), got shape {tuple(keys.shape)}")
-        from uq4r.decoders.position import token_centres
-
         if self.detach:
             keys = keys.detach()
             scale = scale.detach() if isinstance(scale, Tensor) else scale
@@ -188,14 +188,21 @@ class MatchMotion(nn.Module):
         k = keys.reshape(B, T, h * w, c).float()
         logits = scale * (k[:, :1] @ k.transpose(-1, -2))  # [b, t, i, j]: view-0 cell i in view-t cell j
         if self.window is not None:
-            yx = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1).reshape(-1, 2)
-            near = (yx[:, None] - yx[None]).abs().amax(-1) <= self.window
-            logits = logits.masked_fill(~near.to(keys.device), float("-inf"))
+            logits = logits.masked_fill(~self._near(h, w, keys.device), float("-inf"))
         p = logits.softmax(-1)
         centres = token_centres(h, w, device=keys.device)  # (N, 2)
         disp = p @ centres - centres  # (B, T, N, 2)
         feat = torch.cat([disp, p.amax(-1, keepdim=True)], -1).reshape(B * T, h, w, 3).permute(0, 3, 1, 2)
         return nn.functional.adaptive_avg_pool2d(feat, self.grid).reshape(B, T, -1)
+
+    def _near(self, h: int, w: int, device: torch.device) -> Tensor:
+        """(h*w, h*w) bool: cell j within ``window`` cells of cell i in x and y; built once per grid and device."""
+        key = (h, w, str(device))
+        if key not in self._near_masks:
+            assert self.window is not None  # only called with a window
+            yx = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"), -1).reshape(-1, 2)
+            self._near_masks[key] = ((yx[:, None] - yx[None]).abs().amax(-1) <= self.window).to(device)
+        return self._near_masks[key]
 
     def token(self, pooled: Tensor) -> Tensor:
         """pooled (B, T, 3 grid^2) -> camera-token addition (B, T, dim_out) (zero without ``token``)."""

@@ -31,6 +31,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from uq4r.registry import to_plain
+
 __all__ = [
     "RUN_JSON",
     "git_info",
@@ -149,27 +151,15 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def _plain(cfg: Any) -> Any:
-    """A resolved config as plain containers (DictConfig -> dict), anything else as is."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(cfg, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        pass
-    return cfg
-
-
 def config_hash(cfg: Any) -> str:
     """SHA-256 (hex) of the resolved config's canonical JSON (sorted keys): equal configs, equal hashes."""
-    text = json.dumps(_plain(cfg), sort_keys=True, separators=(",", ":"), default=str)
+    text = json.dumps(to_plain(cfg), sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def flatten(node: Any, prefix: str = "") -> dict[str, Any]:
     """Nested mappings -> {"a.b.c": leaf}; lists stay leaves."""
-    node = _plain(node)
+    node = to_plain(node)
     if isinstance(node, Mapping):
         if not node and prefix:
             return {prefix: {}}
@@ -199,7 +189,7 @@ def _base_of(cfg: Any, base: Any) -> tuple[str | None, Any]:
 
     name = base
     if name is None:
-        plain = _plain(cfg)
+        plain = to_plain(cfg)
         name = plain.get("name") if isinstance(plain, Mapping) else None
     if name is None:
         return None, None
@@ -221,7 +211,7 @@ def collect_provenance(
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``run.json`` record for a run of ``cfg`` (a resolved config or None): code, machine, config, hash, diff."""
-    plain = _plain(cfg) if cfg is not None else None
+    plain = to_plain(cfg) if cfg is not None else None
     if seeds is None:
         seeds = {"seed": plain.get("seed")} if isinstance(plain, Mapping) and "seed" in plain else {}
     if precision is None and isinstance(plain, Mapping):

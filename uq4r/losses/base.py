@@ -36,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from uq4r.contracts import Requirement, check_composition
-from uq4r.registry import LOSSES, _to_plain
+from uq4r.registry import LOSSES, to_plain
 
 __all__ = [
     "LossValue",
@@ -193,7 +193,7 @@ class LossTerm(nn.Module, metaclass=abc.ABCMeta):
         # which query set the term reads: the dataset's sampled queries, or an extra set the
         # training step decodes (``uniform``: train.uniform_depth_queries pixel-centre queries)
         self.queries = queries
-        overrides = _to_plain(overrides) or {}
+        overrides = to_plain(overrides) or {}
         if not isinstance(overrides, Mapping):
             raise ValueError(f"overrides must map dataset name -> weight, got {type(overrides).__name__}")
         self.overrides = {normalize_dataset_name(k): float(v) for k, v in overrides.items()}
@@ -283,10 +283,10 @@ class TotalLoss(nn.Module):
 
     def __init__(self, terms: Mapping[str, Mapping[str, Any] | None], outer: Mapping[str, float] | None = None) -> None:
         super().__init__()
-        terms = _to_plain(terms)
+        terms = to_plain(terms)
         if not isinstance(terms, Mapping):
             raise ValueError(f"terms must map key -> term config, got {type(terms).__name__}")
-        outer = dict(_to_plain(outer) or {})
+        outer = dict(to_plain(outer) or {})
         unknown = sorted(set(outer) - set(terms))
         if unknown:
             raise KeyError(f"outer multipliers for unknown loss term(s) {unknown}; terms are {sorted(terms)}")
