@@ -377,9 +377,16 @@ class AtomicOutput:
 
 @contextlib.contextmanager
 def sigterm_as_exit() -> Iterator[None]:
-    """Turn SIGTERM into ``SystemExit(143)`` for the ``with`` body, so ``finally`` clean-ups run."""
+    """Turn SIGTERM into ``SystemExit(143)`` for the ``with`` body, so ``finally`` clean-ups run.
+
+    The exit raised by the handler can land inside a library's own clean-up (OmegaConf building a
+    node, for one) and come out as another error; whatever leaves the body after a SIGTERM is
+    turned back into ``SystemExit(143)``, so the caller sees a kill, not a config error.
+    """
+    received: list[int] = []
 
     def handler(signum: int, frame: Any) -> None:
+        received.append(signum)
         raise SystemExit(128 + signum)
 
     try:
@@ -389,5 +396,9 @@ def sigterm_as_exit() -> Iterator[None]:
         return
     try:
         yield
+    except BaseException as e:
+        if received and not (isinstance(e, SystemExit) and e.code == 128 + received[0]):
+            raise SystemExit(128 + received[0]) from e
+        raise
     finally:
         signal.signal(signal.SIGTERM, prev)

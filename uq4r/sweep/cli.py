@@ -7,13 +7,11 @@ import contextlib
 import json
 import math
 import os
-import signal
 import sys
 import time
 import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 import torch
 from omegaconf import DictConfig
@@ -53,10 +51,6 @@ def _print_grid(spec: SweepSpec, cfgs: Mapping[tuple[str, int], DictConfig], cli
             f"(max_steps {cfg.train.max_steps}, seeds {spec.seeds})"
         )
     print(f"  metrics: {', '.join(spec.metrics)}; eval {spec.eval}")
-
-
-def _raise_on_sigterm(signum: int, frame: Any) -> None:
-    raise SystemExit(128 + signum)
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -283,8 +277,8 @@ def _run_and_collect(a: argparse.Namespace, spec: SweepSpec, runs: list[Run], ou
     t0 = time.perf_counter()
     if a.executor == "local":
         # a `kill` of the driver must not orphan its trainings: SIGTERM unwinds run_local's cleanup
-        signal.signal(signal.SIGTERM, _raise_on_sigterm)
-        codes = run_local(todo, a.max_parallel)
+        with safety.sigterm_as_exit():
+            codes = run_local(todo, a.max_parallel)
     else:
         codes = run_slurm(todo, out_dir, spec.slurm, wait=not a.no_wait, cluster=a.submitit_cluster)
         if a.no_wait:
