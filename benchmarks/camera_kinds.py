@@ -1,6 +1,6 @@
 """Cameras of a checkpoint per camera motion, beside the rows a camera estimate must beat.
 
-    python benchmarks/camera_kinds.py CKPT [--pose-from-queries] [--json PATH]
+    python benchmarks/camera_kinds.py CKPT [--pose-from-queries] [--override KEY=VALUE ...] [--json PATH]
 
 Held-out generator clips of the quickstart's regime (fast objects, 112 px, T = 4), one camera
 motion each: 4 orbit, 4 dolly, 4 pan, 2 static (``SyntheticScene`` seeds 1,000,000 + 10,000 k for
@@ -9,6 +9,9 @@ kind k, so each kind has its own clips). Rows: ``static_camera``, ``constant_vel
 solver on its own points). Columns: ``evaluate()``'s ``"<key>|<kind>"`` camera keys (AUC@30, ATE,
 RPE_t, RPE_r; a dolly's collinear centres leave ATE / RPE undefined, a fixed centre leaves all of
 them undefined) and, for every kind, the mean relative-rotation error over view pairs i < j (deg).
+``--override`` applies config keys that leave the weights as they are to the checkpoint's model
+(``model.camera_head.motion_prior=constant_velocity``: the head's poses projected onto one constant
+rate per clip, after training without it).
 """
 
 from __future__ import annotations
@@ -80,7 +83,9 @@ def head_poses(model: torch.nn.Module, clips: list[dict[str, Any]]) -> list[torc
         return [model.encode(c["images"][None].float()).camera_matrices()[0][0] for c in clips]
 
 
-def measure(ckpt: Path | None, pose_from_queries: bool) -> dict[str, dict[str, float]]:
+def measure(
+    ckpt: Path | None, pose_from_queries: bool, overrides: list[str] | None = None
+) -> dict[str, dict[str, float]]:
     """Checkpoint (or None: baselines only) -> {row: {"<key>|<kind>" and pooled keys: value}}."""
     clips = balanced_clips()
     rows: dict[str, dict[str, float]] = {}
@@ -91,7 +96,7 @@ def measure(ckpt: Path | None, pose_from_queries: bool) -> dict[str, dict[str, f
             rows[name] = evaluate(None, clips, predictor=name)
         rows["static_camera"].update(rotation_errors(clips, static))
         if ckpt is not None:
-            model = load_model(str(ckpt)).eval()
+            model = load_model(str(ckpt), overrides=overrides or ()).eval()
             rows["camera head"] = evaluate(model, clips, depth_stride=2)
             rows["camera head"].update(rotation_errors(clips, head_poses(model, clips)))
             if pose_from_queries:
@@ -120,15 +125,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, nargs="?", help="a uq4r checkpoint (omitted: the baseline rows only)")
     ap.add_argument("--pose-from-queries", action="store_true", help="add the pose solver on the model's own points")
+    ap.add_argument("--override", nargs="+", default=[], metavar="KEY=VALUE", help="config keys for the checkpoint")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     if args.checkpoint is not None and not args.checkpoint.is_file():
         ap.error(f"no checkpoint file {args.checkpoint}")
-    rows = measure(args.checkpoint, args.pose_from_queries)
+    rows = measure(args.checkpoint, args.pose_from_queries, args.override)
     table = [[name] + [r.get(key, math.nan) for key, _ in COLUMNS] for name, r in rows.items()]
     print(markdown_table(["row"] + [label for _, label in COLUMNS], table))
     if args.json:
-        result = {"machine": machine_info(torch.device("cpu")), "checkpoint": str(args.checkpoint), "rows": rows}
+        result = {
+            "machine": machine_info(torch.device("cpu")),
+            "checkpoint": str(args.checkpoint),
+            "overrides": args.override,
+            "rows": rows,
+        }
         args.json.write_text(json.dumps(result, indent=1, default=float) + "\n")
     return 0
 

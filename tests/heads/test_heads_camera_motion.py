@@ -1,4 +1,4 @@
-"""camera_head.match_motion: the matcher's view-0 -> view-t displacement field in the camera token or read out; fov_prior."""
+"""camera_head.match_motion (the matcher's view-0 -> view-t field in the token or read out), fov_prior, motion_prior."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from uq4r.heads.camera import CameraHead, MatchMotion, apply_pose_change
+from uq4r.geometry.lie import constant_rate_fit, se3_log
+from uq4r.heads.camera import CameraHead, MatchMotion, apply_pose_change, rebase_to_first_view
 
 
 def _keys_shifted(h: int, w: int, shift: int) -> torch.Tensor:
@@ -146,3 +147,30 @@ def test_fov_prior_is_a_bounded_residual():
     for bad in ([60.0], [20.0, 30.0], [170.0, 20.0]):
         with pytest.raises(ValueError, match="fov_prior"):
             CameraHead(dim_in=16, trunk_depth=1, num_heads=2, fov_prior=bad)
+
+
+def test_constant_velocity_prior_outputs_one_rate_per_clip_read_from_the_input():
+    torch.manual_seed(0)
+    head = CameraHead(dim_in=16, trunk_depth=1, num_heads=2, motion_prior="constant_velocity")
+    plain = CameraHead(dim_in=16, trunk_depth=1, num_heads=2)
+    plain.load_state_dict(head.state_dict())
+    with torch.no_grad():
+        head.pose_branch.fc2.weight.normal_(0, 0.5)  # poses far from the identity, different per view
+        plain.pose_branch.fc2.weight.copy_(head.pose_branch.fc2.weight)
+    tok = torch.randn(2, 5, 16, requires_grad=True)
+    outs = head(tok)
+    raw = rebase_to_first_view(plain(tok)[-1])
+    for enc in outs:
+        assert torch.allclose(enc[:, 0, :7], torch.tensor([0.0] * 6 + [1.0]), atol=1e-6)  # view 0: identity
+        omega, rho = se3_log(enc[..., 3:7], enc[..., :3])
+        k = torch.arange(5.0)[None, :, None]
+        # every view's twist is k times view 1's: one constant rate per clip
+        assert torch.allclose(omega, k * omega[:, 1:2], atol=1e-5) and torch.allclose(rho, k * rho[:, 1:2], atol=1e-5)
+    q_fit, t_fit = constant_rate_fit(raw[..., 3:7], raw[..., :3])
+    assert torch.allclose(outs[-1][..., :3], t_fit, atol=1e-5) and torch.allclose(outs[-1][..., 3:7], q_fit, atol=1e-5)
+    assert torch.allclose(outs[-1][..., 7:], raw[..., 7:])  # the FoV of each view is kept
+    assert (outs[-1][0, 1:] - outs[-1][1, 1:]).abs().max() > 1e-3  # the rate differs between clips
+    outs[-1][..., :7].sum().backward()
+    assert torch.isfinite(tok.grad).all() and tok.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="motion_prior"):
+        CameraHead(dim_in=16, trunk_depth=1, num_heads=2, motion_prior="constant_acceleration")

@@ -27,7 +27,10 @@ Small-scale options, off by default (VGGT's head; docs/cameras.md measures them)
 ``match_motion`` (:class:`MatchMotion`) gives the head the matcher's view-0 -> view-t displacement
 field, in the camera token and / or as a direct linear pose readout composed onto every step's
 output (:func:`apply_pose_change`); ``fov_prior`` replaces ``fl_act`` on the FoV by a bounded
-residual around a prior FoV.
+residual around a prior FoV; ``motion_prior: constant_velocity`` projects every step's poses (relative
+to view 0) onto the closest camera moving at one constant rate, ``E_k = exp(k xi)``
+(:func:`constant_velocity_encoding`): the rate is still read from the images, only the shape of
+the trajectory is fixed.
 
 FoV to focal length (:func:`encoding_to_matrices`, used by ``EncodedClip.camera_matrices``):
 the FoV activation (``relu`` by default) reaches 0, where ``f = (W / 2) / tan(fov / 2)`` is
@@ -48,6 +51,7 @@ from torch import Tensor, nn
 
 from uq4r import geometry
 from uq4r.decoders.position import token_centres
+from uq4r.geometry.lie import constant_rate_fit
 from uq4r.io.weights import strip_prefix
 from uq4r.layers.activations import ACTIVATIONS, get_activation
 from uq4r.layers.block import Block
@@ -58,6 +62,8 @@ __all__ = [
     "CameraHead",
     "MatchMotion",
     "apply_pose_change",
+    "constant_velocity_encoding",
+    "MOTION_PRIORS",
     "activate_pose",
     "POSE_ACTS",
     "FOV_MIN",
@@ -69,6 +75,9 @@ __all__ = [
 # bounds of the FoV (radians) before it becomes a focal length: finite, positive intrinsics
 FOV_MIN = math.radians(1.0)
 FOV_MAX = math.radians(170.0)
+
+# ``camera_head.motion_prior`` values (null: none, VGGT's head)
+MOTION_PRIORS = ("constant_velocity",)
 
 # VGGT's camera head accepts these activations only; they come from the shared table.
 POSE_ACT_NAMES = ("linear", "relu", "exp", "inv_log")
@@ -230,6 +239,17 @@ def apply_pose_change(enc: Tensor, change: Tensor) -> Tensor:
     return torch.cat([enc[..., :3] + change[..., :3], q, enc[..., 7:]], -1)
 
 
+def constant_velocity_encoding(enc: Tensor) -> Tensor:
+    """Encodings (B, T, 9) -> (B, T, 9) rebased to view 0 and projected onto a constant-rate camera (FoV kept).
+
+    The least-squares rate of the views' twists against their index (``uq4r.geometry.lie``); a clip
+    of two views is only rebased. Gradients reach every view's pose through the fitted rate.
+    """
+    rebased = rebase_to_first_view(enc)
+    q, t = constant_rate_fit(rebased[..., 3:7], rebased[..., :3])
+    return torch.cat([t, q, rebased[..., 7:]], -1)
+
+
 @HEADS.register("camera", test_config={"dim_in": 32, "trunk_depth": 1, "num_heads": 2})
 class CameraHead(nn.Module):
     """Camera tokens (B, T, C) -> ``num_iterations`` x (B, T, 9) refined camera encodings."""
@@ -250,6 +270,7 @@ class CameraHead(nn.Module):
         pose_encoding_type: str = "absT_quaR_FoV",
         match_motion: Mapping[str, Any] | None = None,
         fov_prior: Sequence[float] | None = None,
+        motion_prior: str | None = None,
     ) -> None:
         super().__init__()
         if pose_encoding_type != "absT_quaR_FoV":
@@ -283,6 +304,10 @@ class CameraHead(nn.Module):
                     f"camera_head.fov_prior must be [centre, half range] deg inside (0, 180), got {fov_prior}"
                 )
             self.fov_prior = (math.radians(float(fov_prior[0])), math.radians(float(fov_prior[1])))
+        if motion_prior is not None and motion_prior not in MOTION_PRIORS:
+            raise ValueError(f"camera_head.motion_prior must be null or one of {MOTION_PRIORS}, got '{motion_prior}'")
+        # off by default; a prior on the trajectory's shape, right for a short clip of a smoothly moving camera
+        self.motion_prior = motion_prior
 
     @staticmethod
     def checkpoint_filter_fn(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -327,7 +352,8 @@ class CameraHead(nn.Module):
             delta = self.pose_branch(self.trunk_norm(self.trunk(x)))
             raw = delta if raw is None else raw + delta
             enc = self._activate(raw)
-            out.append(enc if change is None else apply_pose_change(enc, change.to(enc.dtype)))
+            enc = enc if change is None else apply_pose_change(enc, change.to(enc.dtype))
+            out.append(constant_velocity_encoding(enc) if self.motion_prior else enc)
         return out
 
     def _activate(self, raw: Tensor) -> Tensor:
@@ -340,5 +366,6 @@ class CameraHead(nn.Module):
 
     def extra_repr(self) -> str:
         return (
-            f"dim_in={self.dim_in}, num_iterations={self.num_iterations}, acts={self.acts}, fov_prior={self.fov_prior}"
+            f"dim_in={self.dim_in}, num_iterations={self.num_iterations}, acts={self.acts}, fov_prior={self.fov_prior}, "
+            f"motion_prior={self.motion_prior}"
         )
