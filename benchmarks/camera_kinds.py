@@ -1,12 +1,14 @@
 """Cameras of a checkpoint per camera motion, beside the rows a camera estimate must beat.
 
-    python benchmarks/camera_kinds.py CKPT [--pose-from-queries] [--override KEY=VALUE ...] [--json PATH]
+    python benchmarks/camera_kinds.py CKPT [--pose-from-queries] [--estimator NAME ...] [--override KEY=VALUE ...]
+        [--json PATH]
 
 Held-out generator clips of the quickstart's regime (fast objects, 112 px, T = 4), one camera
 motion each: 4 orbit, 4 dolly, 4 pan, 2 static (``SyntheticScene`` seeds 1,000,000 + 10,000 k for
 kind k, so each kind has its own clips). Rows: ``static_camera``, ``constant_velocity``,
-``pose_from_gt`` and the checkpoint's camera head (and, with ``--pose-from-queries``, the pose
-solver on its own points). Columns: ``evaluate()``'s ``"<key>|<kind>"`` camera keys (AUC@30, ATE,
+``pose_from_gt`` and the checkpoint's camera head (and, with ``--estimator``, the pose solvers on
+its own query outputs: ``pose_from_queries``, ``pose_from_correspondence``; ``--pose-from-queries``
+is ``--estimator pose_from_queries``). Columns: ``evaluate()``'s ``"<key>|<kind>"`` camera keys (AUC@30, ATE,
 RPE_t, RPE_r; a dolly's collinear centres leave ATE / RPE undefined, a fixed centre leaves all of
 them undefined) and, for every kind, the mean relative-rotation error over view pairs i < j (deg).
 ``--override`` applies config keys that leave the weights as they are to the checkpoint's model
@@ -31,6 +33,7 @@ from _common import machine_info, markdown_table  # noqa: E402
 
 from uq4r.eval.clips import synthetic_eval_clips  # noqa: E402
 from uq4r.eval.evaluation import evaluate  # noqa: E402
+from uq4r.eval.scoring import CAMERA_ESTIMATOR_CHOICES  # noqa: E402
 from uq4r.factory import load_model  # noqa: E402
 
 KINDS = ("orbit", "dolly", "pan", "static")
@@ -84,7 +87,7 @@ def head_poses(model: torch.nn.Module, clips: list[dict[str, Any]]) -> list[torc
 
 
 def measure(
-    ckpt: Path | None, pose_from_queries: bool, overrides: list[str] | None = None
+    ckpt: Path | None, estimators: list[str] | tuple[str, ...] = (), overrides: list[str] | None = None
 ) -> dict[str, dict[str, float]]:
     """Checkpoint (or None: baselines only) -> {row: {"<key>|<kind>" and pooled keys: value}}."""
     clips = balanced_clips()
@@ -99,8 +102,8 @@ def measure(
             model = load_model(str(ckpt), overrides=overrides or ()).eval()
             rows["camera head"] = evaluate(model, clips, depth_stride=2)
             rows["camera head"].update(rotation_errors(clips, head_poses(model, clips)))
-            if pose_from_queries:
-                rows["pose_from_queries"] = evaluate(model, clips, depth_stride=4, camera_estimator="pose_from_queries")
+            for name in estimators:
+                rows[name] = evaluate(model, clips, depth_stride=4, camera_estimator=name)
     return rows
 
 
@@ -125,12 +128,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, nargs="?", help="a uq4r checkpoint (omitted: the baseline rows only)")
     ap.add_argument("--pose-from-queries", action="store_true", help="add the pose solver on the model's own points")
+    ap.add_argument(
+        "--estimator",
+        action="append",
+        default=[],
+        choices=[c for c in CAMERA_ESTIMATOR_CHOICES if c != "head"],
+        help="add a row of this pose solver on the model's own query outputs (repeatable)",
+    )
     ap.add_argument("--override", nargs="+", default=[], metavar="KEY=VALUE", help="config keys for the checkpoint")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     if args.checkpoint is not None and not args.checkpoint.is_file():
         ap.error(f"no checkpoint file {args.checkpoint}")
-    rows = measure(args.checkpoint, args.pose_from_queries, args.override)
+    estimators = list(dict.fromkeys((["pose_from_queries"] if args.pose_from_queries else []) + args.estimator))
+    rows = measure(args.checkpoint, estimators, args.override)
     table = [[name] + [r.get(key, math.nan) for key, _ in COLUMNS] for name, r in rows.items()]
     print(markdown_table(["row"] + [label for _, label in COLUMNS], table))
     if args.json:

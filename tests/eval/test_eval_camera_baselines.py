@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import pytest
 import torch
 
 from uq4r.eval import camera_baselines as cb
@@ -105,3 +106,46 @@ def test_evaluate_reports_camera_keys_per_motion_kind():
     assert math.isclose(out["auc@30|orbit"], (per_seq[0]["auc@30"] + per_seq[1]["auc@30"]) / 2)
     assert math.isclose(out["auc@30|dolly"], per_seq[2]["auc@30"])
     assert "auc@30" in cv and "auc@30|orbit" in cv
+
+
+class _OracleModel:
+    """A model whose queries are the generator's exact ground truth: depth of view s, correspondence in view t."""
+
+    def __init__(self, scene) -> None:
+        self.scene = scene
+
+    def query(self, enc, uv, s, t, chunk_size=None, heads=None):
+        from uq4r.model import QueryOutput
+
+        uv, t = uv[0], torch.as_tensor(t)[0]
+        zero = torch.zeros_like(t)
+        corr = self.scene.query(uv, zero, t)["target_uv"]
+        depth = self.scene.query(uv, zero, zero)["target_point"][:, 2]  # world = view 0's camera
+        return QueryOutput(corr=corr[None], depth=depth[None])
+
+
+def test_pose_from_correspondence_recovers_the_true_poses_from_exact_queries():
+    from types import SimpleNamespace
+
+    from uq4r.data.synthetic import SyntheticScene
+    from uq4r.geometry import invert_extrinsics
+
+    scene = SyntheticScene(seed=7, num_views=4, height=56, width=56, camera_motion="orbit", object_speed=(0.15, 0.4))
+    K = scene.K.double()
+    enc = SimpleNamespace(
+        image_size=(56, 56),
+        num_views=4,
+        targets=torch.zeros(1),
+        cameras=[None],
+        camera_matrices=lambda: (None, K[None]),
+    )
+    E = cb.pose_from_correspondence(_OracleModel(scene), enc, stride=4)
+    G = invert_extrinsics(scene.cam_c2w.double())
+    G = G @ torch.linalg.inv(G[:1])
+    assert torch.allclose(E[0], torch.eye(4, dtype=torch.float64))
+    # moving objects' pixels are RANSAC's outliers; the camera comes out of the static room
+    d = E[1:] @ torch.linalg.inv(G[1:])
+    rot = torch.rad2deg(torch.acos(((d[:, :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+    assert rot.max() < 0.05 and (E[1:, :3, 3] - G[1:, :3, 3]).norm(dim=-1).max() < 2e-3
+    with pytest.raises(ValueError, match="camera head"):
+        cb.pose_from_correspondence(_OracleModel(scene), SimpleNamespace(cameras=[], image_size=(56, 56)))

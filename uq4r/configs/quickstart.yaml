@@ -29,6 +29,9 @@ model:
     # Without it the head outputs one constant pose (docs/cameras.md)
     match_motion: {grid: 4, hidden: 128, window: 4, readout: true, detach: true}
     fov_prior: [60.0, 30.0]     # FoV = 60 deg + 30 deg * tanh(raw): relu's horizontal FoV died at 0 (docs/cameras.md)
+    # each clip's poses are exp(k xi) for one rate xi read from the images: per-view poses were right on average
+    # but uneven (orbit ATE 0.069 -> 0.003 at 8 minutes, docs/cameras.md)
+    motion_prior: constant_velocity
 loss:
   terms:
     # no depth term on the dataset's queries (3/4 of them on moving objects, below): query depth is

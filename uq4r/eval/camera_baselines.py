@@ -12,6 +12,10 @@ All poses are world(=view 0)-to-camera extrinsics (T, 4, 4) with view 0 the iden
   pixels of view k queried with s = t = k, the point head gives the point in the world and the
   depth head (with the predicted intrinsics) the same point in camera k; a RANSAC-weighted
   Procrustes fit maps one onto the other.
+* ``pose_from_correspondence``: each view's pose by PnP (RANSAC + Gauss-Newton,
+  ``uq4r.geometry.pnp``): a grid of view-0 pixels lifted with the model's own view-0 depth and the
+  camera head's intrinsics, against the model's own correspondences of those pixels in view k
+  (s = 0, t = k). It uses the 2D output the model is best at instead of two 3D ones.
 * ``pose_from_gt``: the same solver on ground-truth correspondences (ground-truth track positions
   in the world and their ground-truth depth in each view): the solver's upper reference.
 """
@@ -26,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from uq4r.geometry import invert_extrinsics, normalized_to_pixel, pixel_grid, pixel_to_normalized
+from uq4r.geometry.pnp import ransac_pnp
 
 __all__ = [
     "CAMERA_ESTIMATORS",
@@ -36,6 +41,7 @@ __all__ = [
     "weighted_procrustes",
     "ransac_procrustes",
     "pose_from_queries",
+    "pose_from_correspondence",
     "pose_from_gt",
 ]
 
@@ -191,6 +197,41 @@ def pose_from_queries(
     return E @ invert_extrinsics(E[:1])
 
 
+def pose_from_correspondence(
+    model: Any, enc: Any, stride: int = 8, chunk_size: int | None = None, seed: int = 0, **ransac: Any
+) -> Tensor:
+    """(T, 4, 4) world(= view 0)-to-camera poses of item 0 of ``enc`` by PnP on the model's own depth and correspondences.
+
+    A grid of view-0 pixels is queried with s = 0 and t = k for every view k: the depth head gives
+    their view-0 depth (lifted with view 0's predicted intrinsics to points in the world), the
+    correspondence head their pixel in view k; :func:`uq4r.geometry.pnp.ransac_pnp` solves view k
+    with view k's intrinsics. Correspondences that leave the image are left out. View 0 is the identity.
+    """
+    if not enc.cameras:
+        raise ValueError("pose_from_correspondence needs intrinsics: the model has no camera head")
+    H, W = enc.image_size
+    T = enc.num_views
+    device = enc.targets.device
+    uv = pixel_grid(H, W, int(stride), device=device)  # (P, 2) normalized pixel centres of view 0
+    P = uv.shape[0]
+    t = torch.arange(T, device=device).repeat_interleave(P)
+    q = model.query(enc, uv.repeat(T, 1)[None], 0, t[None], chunk_size, heads=["corr", "depth"])
+    z0 = q.require("depth")[0].reshape(T, P)[0].double().cpu()  # source depth: the same for every t
+    target = normalized_to_pixel(q.require("corr")[0].reshape(T, P, 2).float(), H, W).double().cpu()
+    _, K = enc.camera_matrices()
+    K = K[0].double().cpu()
+    X = _unproject(normalized_to_pixel(uv, H, W).double().cpu()[None], z0[None], K[:1])[0]  # (P, 3) in view 0
+    inside = (target[..., 0] >= -0.5) & (target[..., 0] <= W - 0.5) & (target[..., 1] >= -0.5)
+    inside &= target[..., 1] <= H - 0.5
+    ok = inside & (z0 > 0)[None] & torch.isfinite(target).all(-1)
+    out = torch.eye(4, dtype=torch.float64).repeat(T, 1, 1)
+    if T > 1:
+        g = torch.Generator().manual_seed(int(seed))
+        E, _ = ransac_pnp(X.expand(T - 1, P, 3), target[1:], K[1:], ok[1:].double(), generator=g, **ransac)
+        out[1:] = E
+    return out
+
+
 def pose_from_gt(clip: dict[str, Any], seed: int = 0, **ransac: Any) -> Tensor:
     """(T, 4, 4) poses from ground-truth correspondences of an evaluation clip (its tracks and depth maps).
 
@@ -223,5 +264,6 @@ CAMERA_ESTIMATORS: dict[str, Callable[..., Tensor]] = {
     "static_camera": static_camera,
     "constant_velocity": constant_velocity,
     "pose_from_queries": pose_from_queries,
+    "pose_from_correspondence": pose_from_correspondence,
     "pose_from_gt": pose_from_gt,
 }

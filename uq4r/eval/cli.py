@@ -13,6 +13,7 @@ import torch
 
 from uq4r.eval.clips import EVAL_SEED, load_folder_clips, synthetic_eval_clips
 from uq4r.eval.evaluation import evaluate, write_report
+from uq4r.eval.scoring import CAMERA_ESTIMATOR_CHOICES
 from uq4r.runtime.precision import PrecisionModel, add_precision_argument, precision_name, resolve_precision
 
 __all__ = ["main", "BENCHMARKS"]
@@ -109,8 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--camera-estimator",
         default="head",
-        choices=("head", "pose_from_queries"),
-        help="the model's cameras: its camera head, or solved per view from its own point + depth queries",
+        choices=CAMERA_ESTIMATOR_CHOICES,
+        help="the model's cameras: its camera head, or solved per view from its own queries (point + depth "
+        "Procrustes, or depth + correspondence PnP)",
     )
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     # fp32 by default: recorded evaluation numbers stay comparable; bf16 differences are bounded in tests

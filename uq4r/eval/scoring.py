@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from uq4r.eval import camera_baselines as cb
-from uq4r.eval.camera_baselines import pose_from_queries
+from uq4r.eval.camera_baselines import CAMERA_ESTIMATORS
 from uq4r.eval.clips import first_frames
 from uq4r.eval.diagnostics import corr_px_errors, depth_pearson, flow_cos, flow_in_views, gt_track_uv, pearson
 from uq4r.eval.directions import registered_metrics
@@ -53,7 +53,8 @@ __all__ = [
 # camera-only rows: the poses a camera head must beat, and the pose solver on ground truth (eval/camera_baselines.py)
 CAMERA_PREDICTORS = ("static_camera", "constant_velocity", "pose_from_gt")
 PREDICTORS = ("model", "zero_motion", "constant_depth", *CAMERA_PREDICTORS)
-CAMERA_ESTIMATOR_CHOICES = ("head", "pose_from_queries")
+# where the model's cameras come from: its head, or a solver on its own query outputs
+CAMERA_ESTIMATOR_CHOICES = ("head", "pose_from_queries", "pose_from_correspondence")
 TRACK_KEYS = (
     "dyn_point_apd",
     "dyn_point_epe",
@@ -385,15 +386,15 @@ def _model_track_metrics(
 def _model_camera_metrics(
     model: UniQuery4R, enc: Any, clip: dict[str, Any], chunk_size: int | None, camera_estimator: str, who: str
 ) -> dict[str, float]:
-    """Camera numbers of the model's cameras (head or ``pose_from_queries``); {} for a clip without poses."""
+    """Camera numbers of the model's cameras (head or a solver, ``camera_estimator``); {} for a clip without poses."""
     T = int(clip["images"].shape[0])
     # a folder clip without poses has no camera numbers at all: keys omitted, not NaN
     has_cameras = bool(clip.get("has_cameras", True))
     if has_cameras and enc.cameras and T >= 2:
-        if camera_estimator == "pose_from_queries":
-            w2c0 = pose_from_queries(model, enc, chunk_size=chunk_size)
-        else:
+        if camera_estimator == "head":
             w2c0 = enc.camera_matrices()[0][0].cpu()
+        else:
+            w2c0 = CAMERA_ESTIMATORS[camera_estimator](model, enc, chunk_size=chunk_size)
         return _camera_metrics(w2c0, clip["extrinsics"], float(clip.get("scale", 1.0)), who)
     if has_cameras and T < 2:
         warnings.warn(
@@ -446,8 +447,9 @@ def evaluate_clip(
 ) -> dict[str, float]:
     """All protocol numbers of one evaluation clip -> {metric: float} (keys by predictor and available GT).
 
-    ``camera_estimator`` picks where the model's cameras come from: its camera head, or
-    ``pose_from_queries`` (each view solved from the model's own point and depth queries).
+    ``camera_estimator`` picks where the model's cameras come from: its camera head,
+    ``pose_from_queries`` (each view solved from the model's own point and depth queries) or
+    ``pose_from_correspondence`` (PnP on its view-0 depth and correspondences).
     """
     _check_eval_args(predictor, camera_estimator, max_targets, depth_stride)
     validate_eval_clip(clip, index)
