@@ -106,3 +106,27 @@ def test_pixel_part_needs_depth_in_the_batch():
     px = _pixels()
     value = term.compute(None, Enc(), {**batch, "depth": px.depth, "depth_valid": px.valid})
     assert value.logs["pixels_last"].item() == pytest.approx(0.75, rel=1e-5)
+
+
+def test_direction_part_is_scale_free_and_skips_cameras_that_do_not_move():
+    gt = _encoding([[0.0, 0.0, 0.0], [0.0, 0.0, 0.03]], [0.0, 0.0])  # a dolly step of 0.03
+
+    def direction(t1: list[float], truth: torch.Tensor = gt) -> float:
+        pred = _encoding([[0.0, 0.0, 0.0], t1], [0.0, 0.0])
+        args = (truth[..., :3], truth[..., 3:7], truth[..., 7:])
+        _, parts = camera_step_loss(pred, *args, robust="huber", direction_weight=1.0, direction_eps=1e-4)
+        return parts["direction"].item()
+
+    assert direction([0.0, 0.0, 0.3]) == pytest.approx(0.0, abs=1e-4)  # right direction, 10x too long
+    assert direction([0.0, 0.0, 0.003]) == pytest.approx(0.0, abs=1e-3)  # right direction, 10x too short
+    assert direction([0.0, 0.0, -0.03]) == pytest.approx(2.0, abs=1e-4)  # backwards
+    assert direction([0.03, 0.0, 0.0]) == pytest.approx(1.0, abs=1e-4)  # sideways
+    pan = _encoding([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [0.0, 2.0])
+    assert direction([0.03, 0.0, 0.0], pan) == 0.0  # no true translation: no direction to score
+    # the eps-softened length keeps the gradient of a zero prediction finite
+    pred = _encoding([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [0.0, 0.0]).requires_grad_(True)
+    loss, _ = camera_step_loss(pred, gt[..., :3], gt[..., 3:7], gt[..., 7:], direction_weight=1.0)
+    loss.sum().backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad[0, 1, 2] < 0  # pushes view 1 forward along +z
+    with pytest.raises(ValueError, match="direction_weight"):
+        CameraLoss(direction_weight=-1.0)

@@ -478,6 +478,27 @@ def test_cli_known_intrinsics_used_for_every_output(tmp_path, room):
         assert d.max() < 1e-5
 
 
+
+def test_motion_prior_flag_makes_the_cameras_one_constant_rate_and_is_recorded(tmp_path, room):
+    from uq4r.geometry.lie import se3_log
+
+    # 4 frames: with 2, any path is a constant rate
+    args = [*SMALL[:5], "0:4", *SMALL[6:]]
+    out = tmp_path / "cv"
+    assert main([str(room), "--out", str(out), *args, "--motion-prior", "constant_velocity"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["camera_motion_prior"] == "constant_velocity"
+    E = torch.from_numpy(load_predictions(out)["extrinsics_w2c"]).double()  # (T, 4, 4), view 0 the identity
+    q = geometry.matrix_to_quaternion_xyzw(E[:, :3, :3])
+    omega, rho = se3_log(q, E[:, :3, 3])
+    k = torch.arange(4, dtype=torch.float64)[:, None]
+    assert torch.allclose(omega, k * omega[1], atol=1e-4) and torch.allclose(rho, k * rho[1], atol=1e-4)
+    plain = tmp_path / "plain"
+    assert main([str(room), "--out", str(plain), *args]) == 0  # uq4r_tiny has no prior: the checkpoint's own
+    assert json.loads((plain / "meta.json").read_text())["camera_motion_prior"] is None
+    E0 = torch.from_numpy(load_predictions(plain)["extrinsics_w2c"]).double()
+    assert not torch.allclose(E0, E, atol=1e-4)
+
 # -- every head's output in predictions.npz (issue 32.4) ------------------------------------------
 def _register_motion_head():
     from torch import nn

@@ -24,6 +24,13 @@ conditional median -- L1's optimum -- at "no motion" until the model tells motio
 confidence; the quadratic zone makes the optimum the conditional mean, which leaves zero as soon
 as the images say anything about the motion (docs/cameras.md).
 
+Small-scale option (off by default): ``direction_weight`` > 0 adds a part on the *direction* of each
+pair's relative translation, ``1 - t_pred . t_true / (|t_pred|_eps |t_true|)`` with
+``|t|_eps = sqrt(|t|^2 + direction_eps^2)``, over the pairs whose true translation is longer than
+``direction_eps`` (none on a pan or a static camera). After the clip normalization a dolly moves by
+0.01-0.05 per view, so the Huber / L1 parts ask little of it; this part is scale-free, as AUC's
+translation error is (its sign counts here, which the metric ignores).
+
 Small-scale option (off by default): ``pixel_weight`` > 0 adds a reprojection part in pixels
 (:func:`reprojection_error`): a grid of each view's pixels, lifted with the true depth, moved by the
 predicted and by the true relative pose and projected with the true intrinsics. Its units put a
@@ -53,6 +60,7 @@ __all__ = [
     "camera_step_loss",
     "component_error",
     "reprojection_error",
+    "direction_error",
     "PixelTargets",
 ]
 
@@ -155,10 +163,13 @@ def camera_step_loss(
     huber_delta: float = 0.05,
     pixels: PixelTargets | None = None,
     pixel_weight: float = 0.0,
+    direction_weight: float = 0.0,
+    direction_eps: float = 0.005,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """pred (B, T, 9) encodings; gt_t (B, T, 3), gt_q (B, T, 4) unit, gt_fov (B, T, 2) -> (loss (B,), parts (B,) each).
 
-    With ``pixels`` and ``pixel_weight`` > 0 a reprojection part (:func:`reprojection_error`, pixels) joins.
+    With ``pixels`` and ``pixel_weight`` > 0 a reprojection part (:func:`reprojection_error`, pixels) joins;
+    with ``direction_weight`` > 0 a translation-direction part (:func:`direction_error`).
     """
     if pred.ndim != 3 or pred.shape[-1] != 9:
         raise ValueError(f"predicted cameras must be (B, T, 9), got {tuple(pred.shape)}")
@@ -180,7 +191,22 @@ def camera_step_loss(
     if pixels is not None and pixel_weight > 0 and T > 1:
         parts["pixels"] = reprojection_error(pt, pq, gt_t_rel, gt_q_rel, pixels, pairs)
         loss = loss + pixel_weight * parts["pixels"]
+    if direction_weight > 0 and T > 1:
+        parts["direction"] = direction_error(pt, gt_t_rel, pairs, direction_eps)
+        loss = loss + direction_weight * parts["direction"]
     return loss, parts
+
+
+def direction_error(pt: Tensor, gt_t: Tensor, pairs: Tensor, eps: float = 0.005) -> Tensor:
+    """Relative translations pt, gt_t (B, R, T, 3), pairs (B, R, T) -> (B,) mean 1 - cosine over moving pairs.
+
+    Pairs whose true translation is at most ``eps`` long are left out (a clip with none scores 0);
+    ``eps`` also softens the predicted length, so a near-zero prediction gets a bounded gradient.
+    """
+    g_len = gt_t.norm(dim=-1)
+    cos = (pt * gt_t).sum(-1) / ((pt.pow(2).sum(-1) + eps**2).sqrt() * g_len.clamp_min(1e-12))
+    mask = pairs & (g_len > eps)
+    return masked_mean(1.0 - cos, mask, dim=(1, 2))
 
 
 @LOSSES.register("camera", test_config={})
@@ -202,8 +228,16 @@ class CameraLoss(LossTerm):
         pixel_weight: float = 0.0,
         pixel_stride: int = 8,
         pixel_delta: float = 2.0,
+        direction_weight: float = 0.0,
+        direction_eps: float = 0.005,
     ) -> None:
         super().__init__(weight, overrides)
+        if float(direction_weight) < 0 or not float(direction_eps) > 0:
+            raise ValueError(
+                f"loss.terms.camera: direction_weight must be >= 0 and direction_eps > 0, got {direction_weight}, "
+                f"{direction_eps}"
+            )
+        self.direction_weight, self.direction_eps = float(direction_weight), float(direction_eps)
         self.part_weights = (float(translation_weight), float(rotation_weight), float(fov_weight))
         self.step_gamma = float(step_gamma)
         component_error(torch.zeros(1), str(robust), float(huber_delta))  # bad values fail at build time
@@ -258,6 +292,8 @@ class CameraLoss(LossTerm):
                 self.huber_delta,
                 pixels,
                 self.pixel_weight,
+                self.direction_weight,
+                self.direction_eps,
             )
             total = total + self.step_gamma ** (n - 1 - k) * loss_k
             parts_last = parts

@@ -200,6 +200,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="CPU torch threads (default: the cores of this process's affinity that are idle now)",
     )
+    p.add_argument(
+        "--motion-prior",
+        choices=("checkpoint", "none", "constant_velocity"),
+        default="checkpoint",
+        help="camera_head.motion_prior: as the checkpoint was trained (default), none, or one constant rate per window",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for --config (random weights)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
@@ -222,6 +228,9 @@ def _announce(
         msg += f"; long input: --max-side {LONG_INPUT_MAX_SIDE} (pass --max-side {DEFAULT_MAX_SIDE} for the full size)"
     if len(src) > predictor.options.window and predictor.options.depth_points == LONG_INPUT_DEPTH_POINTS:
         msg += f", depth {LONG_INPUT_DEPTH_POINTS:,} points per frame (--depth-points / --full-density for more)"
+    if getattr(getattr(predictor.model, "camera_head", None), "motion_prior", None):
+        # a prior on the shape of the camera path: right for short smooth clips, not for a shaky or turning one
+        msg += "; cameras: one constant rate per window (camera_head.motion_prior; --motion-prior none to turn it off)"
     if not show:
         return None
     probe = src.read(0, min(T, 2))
@@ -286,6 +295,10 @@ def _load_predictor(a: argparse.Namespace) -> tuple[Predictor, int | None]:
         predictor = Predictor.from_checkpoint(a.checkpoint, device=a.device, **opts)
     else:
         predictor = Predictor(a.config, device=a.device, **opts)
+    head = getattr(predictor.model, "camera_head", None)
+    if a.motion_prior != "checkpoint" and head is not None:
+        # a pure function of the head's poses, no weights: any checkpoint takes either value
+        head.motion_prior = None if a.motion_prior == "none" else a.motion_prior
     threads = None
     if predictor.device.type == "cpu":
         tune_cpu_malloc()  # a whole process of decoding: reuse freed memory (UQ4R_MALLOC=default: off)
@@ -353,6 +366,7 @@ def _meta(
         "intrinsics_input": None if K_input is None else K_input.tolist(),
         "device": str(predictor.device),
         "precision": predictor.precision,
+        "camera_motion_prior": getattr(getattr(predictor.model, "camera_head", None), "motion_prior", None),
         "threads": threads,
         "estimated_seconds": None if estimate is None else round(estimate["total"], 2),
         "seconds": seconds,
