@@ -478,7 +478,6 @@ def test_cli_known_intrinsics_used_for_every_output(tmp_path, room):
         assert d.max() < 1e-5
 
 
-
 def test_motion_prior_flag_makes_the_cameras_one_constant_rate_and_is_recorded(tmp_path, room):
     from uq4r.geometry.lie import se3_log
 
@@ -498,6 +497,7 @@ def test_motion_prior_flag_makes_the_cameras_one_constant_rate_and_is_recorded(t
     assert json.loads((plain / "meta.json").read_text())["camera_motion_prior"] is None
     E0 = torch.from_numpy(load_predictions(plain)["extrinsics_w2c"]).double()
     assert not torch.allclose(E0, E, atol=1e-4)
+
 
 # -- every head's output in predictions.npz (issue 32.4) ------------------------------------------
 def _register_motion_head():
