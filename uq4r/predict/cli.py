@@ -297,6 +297,8 @@ def _load_predictor(a: argparse.Namespace) -> tuple[Predictor, int | None]:
         predictor = Predictor(a.config, device=a.device, **opts)
     head = getattr(predictor.model, "camera_head", None)
     if a.motion_prior != "checkpoint" and head is not None:
+        if not hasattr(head, "motion_prior"):
+            raise UserError(f"--motion-prior: this model's camera head ({type(head).__name__}) has no motion_prior")
         # a pure function of the head's poses, no weights: any checkpoint takes either value
         head.motion_prior = None if a.motion_prior == "none" else a.motion_prior
     threads = None

@@ -86,6 +86,12 @@ variants:
                 "model.camera_head.match_motion={grid: 4, hidden: 128, window: 4, readout: true, detach: true}",
                 "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
                 "loss.terms.camera.huber_delta=0.05", "loss.terms.camera.direction_weight=0.1"]
+  - name: constant_rate_grid8
+    label: "constant rate, the field pooled 8 x 8 (192 readout inputs in place of 48)"
+    overrides: ["model.camera_head.motion_prior=constant_velocity",
+                "model.camera_head.match_motion={grid: 8, hidden: 128, window: 4, readout: true, detach: true}",
+                "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
+                "loss.terms.camera.huber_delta=0.05"]
 seeds: [2024, 12024]
 budget_minutes: 60            # a safety cap only: max_steps ends every run
 eval: {num_clips: 12, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
