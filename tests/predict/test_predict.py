@@ -499,6 +499,24 @@ def test_motion_prior_flag_makes_the_cameras_one_constant_rate_and_is_recorded(t
     assert not torch.allclose(E0, E, atol=1e-4)
 
 
+def test_motion_prior_on_a_head_without_the_option_is_refused(tmp_path, room, monkeypatch, capsys):
+    from uq4r.predict import cli
+
+    class NoPriorHead(torch.nn.Module):
+        """A plugin camera head that knows nothing of motion priors."""
+
+    class WithPluginHead(cli.Predictor):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.model.camera_head = NoPriorHead()
+
+    monkeypatch.setattr(cli, "Predictor", WithPluginHead)
+    out = tmp_path / "x"
+    err = _run_fail([str(room), "--out", str(out), *SMALL, "--motion-prior", "none"], capsys)
+    assert "--motion-prior" in err and "NoPriorHead" in err and "no motion_prior" in err
+    assert not out.exists()
+
+
 # -- every head's output in predictions.npz (issue 32.4) ------------------------------------------
 def _register_motion_head():
     from torch import nn
