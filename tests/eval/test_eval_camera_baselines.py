@@ -117,7 +117,8 @@ class _OracleModel:
     def query(self, enc, uv, s, t, chunk_size=None, heads=None):
         from uq4r.model import QueryOutput
 
-        uv, t = uv[0], torch.as_tensor(t)[0]
+        uv = uv[0]
+        t = torch.as_tensor(t).reshape(-1).expand(uv.shape[0])  # an int t means every query
         zero = torch.zeros_like(t)
         corr = self.scene.query(uv, zero, t)["target_uv"]
         depth = self.scene.query(uv, zero, zero)["target_point"][:, 2]  # world = view 0's camera

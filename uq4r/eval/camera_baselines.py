@@ -155,6 +155,13 @@ def ransac_procrustes(
     return weighted_procrustes(s, d, w * keep.double())
 
 
+def _predicted_intrinsics(enc: Any, who: str) -> Tensor:
+    """(T, 3, 3) float64 CPU intrinsics of item 0 from the camera head; ValueError naming ``who`` without one."""
+    if not enc.cameras:
+        raise ValueError(f"{who} needs intrinsics: the model has no camera head")
+    return enc.camera_matrices()[1][0].double().cpu()
+
+
 def _unproject(uv: Tensor, z: Tensor, K: Tensor) -> Tensor:
     """Pixels uv (T, Q, 2), depth z (T, Q), intrinsics K (T, 3, 3) -> camera points (T, Q, 3)."""
     fx, fy, cx, cy = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None]
@@ -183,11 +190,7 @@ def pose_from_queries(
     world = q.require("point")[0].reshape(T, P, 3).double().cpu()
     z = q.require("depth")[0].reshape(T, P).double().cpu()
     conf = q.point_conf[0].reshape(T, P).double().cpu() if q.point_conf is not None else torch.ones(T, P)
-    if enc.cameras:
-        _, K = enc.camera_matrices()
-        K = K[0].double().cpu()
-    else:
-        raise ValueError("pose_from_queries needs intrinsics: the model has no camera head")
+    K = _predicted_intrinsics(enc, "pose_from_queries")
     cam = _unproject(uv_px.double()[None].expand(T, -1, -1), z, K)
     ok = torch.isfinite(cam).all(-1) & torch.isfinite(world).all(-1) & (z > 0)
     g = torch.Generator().manual_seed(int(seed))
@@ -207,28 +210,27 @@ def pose_from_correspondence(
     correspondence head their pixel in view k; :func:`uq4r.geometry.pnp.ransac_pnp` solves view k
     with view k's intrinsics. Correspondences that leave the image are left out. View 0 is the identity.
     """
-    if not enc.cameras:
-        raise ValueError("pose_from_correspondence needs intrinsics: the model has no camera head")
+    K = _predicted_intrinsics(enc, "pose_from_correspondence")
     H, W = enc.image_size
     T = enc.num_views
+    out = torch.eye(4, dtype=torch.float64).repeat(T, 1, 1)
+    if T < 2:
+        return out
     device = enc.targets.device
     uv = pixel_grid(H, W, int(stride), device=device)  # (P, 2) normalized pixel centres of view 0
     P = uv.shape[0]
-    t = torch.arange(T, device=device).repeat_interleave(P)
-    q = model.query(enc, uv.repeat(T, 1)[None], 0, t[None], chunk_size, heads=["corr", "depth"])
-    z0 = q.require("depth")[0].reshape(T, P)[0].double().cpu()  # source depth: the same for every t
-    target = normalized_to_pixel(q.require("corr")[0].reshape(T, P, 2).float(), H, W).double().cpu()
-    _, K = enc.camera_matrices()
-    K = K[0].double().cpu()
+    # source depth does not depend on t: one query per pixel; correspondences in views 1..T-1 only
+    z0 = model.query(enc, uv[None], 0, 0, chunk_size, heads=["depth"]).require("depth")[0].double().cpu()
+    t = torch.arange(1, T, device=device).repeat_interleave(P)
+    corr = model.query(enc, uv.repeat(T - 1, 1)[None], 0, t[None], chunk_size, heads=["corr"]).require("corr")
+    target = normalized_to_pixel(corr[0].reshape(T - 1, P, 2).float(), H, W).double().cpu()
     X = _unproject(normalized_to_pixel(uv, H, W).double().cpu()[None], z0[None], K[:1])[0]  # (P, 3) in view 0
     inside = (target[..., 0] >= -0.5) & (target[..., 0] <= W - 0.5) & (target[..., 1] >= -0.5)
     inside &= target[..., 1] <= H - 0.5
     ok = inside & (z0 > 0)[None] & torch.isfinite(target).all(-1)
-    out = torch.eye(4, dtype=torch.float64).repeat(T, 1, 1)
-    if T > 1:
-        g = torch.Generator().manual_seed(int(seed))
-        E, _ = ransac_pnp(X.expand(T - 1, P, 3), target[1:], K[1:], ok[1:].double(), generator=g, **ransac)
-        out[1:] = E
+    g = torch.Generator().manual_seed(int(seed))
+    E, _ = ransac_pnp(X.expand(T - 1, P, 3), target, K[1:], ok.double(), generator=g, **ransac)
+    out[1:] = E
     return out
 
 

@@ -61,21 +61,26 @@ def so3_exp(omega: Tensor) -> Tensor:
     return torch.cat([half_sinc[..., None] * omega, w[..., None]], -1)
 
 
-def _v_coefficients(omega: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(a, b, c) of V = I + a W + b W^2 and V^-1 = I - W / 2 + c W^2, W = [omega]x."""
+def _v_coefficients(omega: Tensor) -> tuple[Tensor, Tensor]:
+    """(a, b) of V = I + a W + b W^2, W = [omega]x."""
     th2, th, small = _angle(omega)
     a = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2.clamp_min(_SMALL))
     b = torch.where(small, 1.0 / 6.0 - th2 / 120.0, (th - torch.sin(th)) / (th2.clamp_min(_SMALL) * th))
+    return a, b
+
+
+def _v_inverse_coefficient(omega: Tensor) -> Tensor:
+    """c of V^-1 = I - W / 2 + c W^2, W = [omega]x."""
+    th2, th, small = _angle(omega)
     c_exact = (1.0 - th * torch.sin(th) / (2.0 * (1.0 - torch.cos(th)).clamp_min(1e-12))) / th2.clamp_min(_SMALL)
-    c = torch.where(small, 1.0 / 12.0 + th2 / 720.0, c_exact)
-    return a, b, c
+    return torch.where(small, 1.0 / 12.0 + th2 / 720.0, c_exact)
 
 
 def se3_log(q: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
     """Rigid motions as (quaternion (..., 4), translation (..., 3)) -> twists (omega (..., 3), rho (..., 3))."""
     _check(t, 3, "translation")
     omega = so3_log(q)
-    _, _, c = _v_coefficients(omega)
+    c = _v_inverse_coefficient(omega)
     W = _hat(omega)
     rho = t - 0.5 * (W @ t[..., None]).squeeze(-1) + c[..., None] * (W @ (W @ t[..., None])).squeeze(-1)
     return omega, rho
@@ -84,7 +89,7 @@ def se3_log(q: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
 def se3_exp(omega: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
     """Twists (omega (..., 3), rho (..., 3)) -> (quaternion (..., 4) xyzw, translation (..., 3))."""
     _check(rho, 3, "twist translation")
-    a, b, _ = _v_coefficients(omega)
+    a, b = _v_coefficients(omega)
     W = _hat(omega)
     Wr = (W @ rho[..., None]).squeeze(-1)
     t = rho + a[..., None] * Wr + b[..., None] * (W @ Wr[..., None]).squeeze(-1)

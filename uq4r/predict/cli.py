@@ -211,6 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _motion_prior(predictor: Predictor) -> str | None:
+    """The camera head's ``motion_prior`` (None without a camera head or without the option)."""
+    return getattr(getattr(predictor.model, "camera_head", None), "motion_prior", None)
+
+
 def _announce(
     predictor: Predictor, src: FrameSource, threads: int | None, show: bool, long_default: bool
 ) -> dict[str, float] | None:
@@ -228,7 +233,7 @@ def _announce(
         msg += f"; long input: --max-side {LONG_INPUT_MAX_SIDE} (pass --max-side {DEFAULT_MAX_SIDE} for the full size)"
     if len(src) > predictor.options.window and predictor.options.depth_points == LONG_INPUT_DEPTH_POINTS:
         msg += f", depth {LONG_INPUT_DEPTH_POINTS:,} points per frame (--depth-points / --full-density for more)"
-    if getattr(getattr(predictor.model, "camera_head", None), "motion_prior", None):
+    if _motion_prior(predictor):
         # a prior on the shape of the camera path: right for short smooth clips, not for a shaky or turning one
         msg += "; cameras: one constant rate per window (camera_head.motion_prior; --motion-prior none to turn it off)"
     if not show:
@@ -368,7 +373,7 @@ def _meta(
         "intrinsics_input": None if K_input is None else K_input.tolist(),
         "device": str(predictor.device),
         "precision": predictor.precision,
-        "camera_motion_prior": getattr(getattr(predictor.model, "camera_head", None), "motion_prior", None),
+        "camera_motion_prior": _motion_prior(predictor),
         "threads": threads,
         "estimated_seconds": None if estimate is None else round(estimate["total"], 2),
         "seconds": seconds,

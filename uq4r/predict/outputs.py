@@ -28,6 +28,7 @@ import numpy as np
 from uq4r.io import export
 from uq4r.predict import viz
 from uq4r.predict.options import PredictOptions
+from uq4r.predict.windows import STATIC_KEYS
 
 __all__ = ["write_outputs", "PredictionWriter", "EXTRA_KEY_PREFIXES"]
 
@@ -36,17 +37,7 @@ ProgressFn = Callable[[str, int, int], None]
 # predictions.npz keys beyond export.NPZ_KEYS: other heads' outputs (uq4r.predict.predictor)
 EXTRA_KEY_PREFIXES = ("heads.", "dense.")
 # written once, from the first chunk (or the end): not per frame
-_STATIC_KEYS = (
-    "track_queries",
-    "track_source",
-    "flow_stride",
-    "metres_per_unit",
-    "motion_threshold_m",
-    "image_size",
-    "original_size",
-    "windows",
-    "window_sim3",
-)
+_STATIC_KEYS = (*STATIC_KEYS, "windows", "window_sim3")
 _PLY_DTYPE = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("confidence", "<f4")]
 )

@@ -55,6 +55,7 @@ from uq4r.geometry.motion import motion_masks_from_flow
 from uq4r.io.export import world_points
 
 __all__ = [
+    "STATIC_KEYS",
     "window_ranges",
     "sim3_matrix",
     "transform_prediction",
@@ -66,7 +67,8 @@ __all__ = [
 _PER_FRAME = ("images", "extrinsics_w2c", "intrinsics", "depth", "depth_conf")
 _TRACK = ("tracks_3d", "tracks_2d", "track_visibility", "track_vis_prob", "track_conf")
 _FIT = ("depth", "intrinsics", "extrinsics_w2c", "depth_conf")
-_STATIC = (
+# keys a window's predictions carry once, not per frame (the writer adds the stitch's own two)
+STATIC_KEYS = (
     "track_queries",
     "track_source",
     "flow_stride",
@@ -238,7 +240,7 @@ class WindowStream:
         if len(ranges) == 1:
             pred = self._predict(0, self.source.read(0, T), track_source=self.track_source)
             per, track, flow = _frame_keys(pred)
-            self.static = {k: pred[k] for k in _STATIC if k in pred}
+            self.static = {k: pred[k] for k in STATIC_KEYS if k in pred}
             self.sims = [np.eye(4)]
             yield {"start": 0, **{k: pred[k] for k in (*per, *track, *flow, "motion_mask", "flow_pairs")}}
             return
@@ -251,7 +253,7 @@ class WindowStream:
             if k == 0:
                 pred = self._predict(0, self.source.read(a, b), track_source=self.track_source)
                 sim = (1.0, np.eye(3), np.zeros(3))
-                self.static = {key: pred[key] for key in _STATIC if key in pred}
+                self.static = {key: pred[key] for key in STATIC_KEYS if key in pred}
             else:
                 prev_end = ranges[k - 1][1]
                 handoff = prev_end - 1  # last frame the merged result already holds
