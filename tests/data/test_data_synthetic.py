@@ -199,3 +199,54 @@ def test_object_speed_scales_the_motion():
         return moving.max().item()
 
     assert max_flow((0.3, 0.3)) > 2 * max_flow((0.05, 0.05))
+
+
+def test_camera_mix_and_speed_leave_default_clips_unchanged():
+    """The options draw from their own generator: a clip without them is bit-identical, with them it differs."""
+    for seed in range(6):
+        plain = SyntheticScene(seed, 3, 8, 8)
+        same = SyntheticScene(seed, 3, 8, 8, camera_weights={}, camera_speed={})
+        assert torch.equal(plain.cam_c2w, same.cam_c2w) and torch.equal(plain.obj_c, same.obj_c)
+    kinds = {SyntheticScene(seed, 3, 8, 8).camera_motion for seed in range(12)}
+    assert len(kinds) > 1
+    for seed in range(12):  # every clip a dolly when only the dolly has weight
+        assert SyntheticScene(seed, 3, 8, 8, camera_weights={"dolly": 1.0}).camera_motion == "dolly"
+
+
+def test_camera_weights_set_the_mix():
+    ds = SyntheticDataset(num_clips=300, num_views=2, height=4, width=4, camera_weights={"dolly": 3, "pan": 1})
+    kinds = [ds.scene(i).camera_motion for i in range(len(ds))]
+    assert set(kinds) == {"dolly", "pan"}
+    assert 0.65 < kinds.count("dolly") / len(kinds) < 0.85  # 3:1 drawn, 0.75 expected
+
+
+@pytest.mark.parametrize("kind", ["orbit", "dolly", "pan"])
+def test_camera_speed_scales_each_kinds_motion(kind):
+    """A factor range [f, f] multiplies the kind's per-view step (dolly: metres) or rate (orbit, pan: angle)."""
+
+    def step(scene):
+        E = scene.cam_c2w.double()
+        rel = torch.linalg.inv(E[0]) @ E[1]
+        angle = torch.arccos(((rel[:3, :3].diagonal().sum() - 1) / 2).clamp(-1, 1))
+        return float(angle if kind == "pan" else rel[:3, 3].norm())
+
+    base = SyntheticScene(11, 3, 8, 8, camera_motion=kind)
+    fast = SyntheticScene(11, 3, 8, 8, camera_motion=kind, camera_speed={kind: [2.5, 2.5]})
+    # the dolly and pan scale exactly; an orbit's chord 2 r sin(a / 2) scales with the angle a to within 1e-3
+    assert step(fast) == pytest.approx(2.5 * step(base), rel=1e-3)
+    other = "pan" if kind != "pan" else "dolly"
+    assert torch.equal(
+        SyntheticScene(11, 3, 8, 8, camera_motion=other, camera_speed={kind: [2.5, 2.5]}).cam_c2w,
+        SyntheticScene(11, 3, 8, 8, camera_motion=other).cam_c2w,
+    )
+
+
+def test_bad_camera_mix_is_named():
+    with pytest.raises(ValueError, match="camera_weights names one of"):
+        SyntheticDataset(camera_weights={"spin": 1.0})
+    with pytest.raises(ValueError, match="camera_speed one of"):
+        SyntheticDataset(camera_speed={"static": [1, 2]})
+    with pytest.raises(ValueError, match="positive sum"):
+        SyntheticDataset(camera_weights={"orbit": 0.0})
+    with pytest.raises(ValueError, match=r"camera_speed.dolly must be \[lo, hi\]"):
+        SyntheticDataset(camera_speed={"dolly": [2.0, 1.0]})

@@ -24,7 +24,7 @@ moving pixels cover only ~5-20 % of an image) and ``self_pair_fraction`` of the 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +40,7 @@ from uq4r.registry import DATASETS
 __all__ = [
     "CAMERA_MOTIONS",
     "PRIMITIVES",
+    "check_camera_mix",
     "SyntheticClip",
     "SyntheticScene",
     "SyntheticDataset",
@@ -121,14 +122,51 @@ def _uniform(g: torch.Generator, lo: float, hi: float, *shape: int) -> Tensor:
     return lo + (hi - lo) * torch.rand(shape if shape else (1,), generator=g)
 
 
-def _camera_path(g: torch.Generator, room_half: Tensor, camera_motion: str, T: int) -> tuple[str, Tensor, Tensor]:
+def check_camera_mix(
+    weights: Mapping[str, float] | None, speed: Mapping[str, Sequence[float]] | None
+) -> tuple[dict[str, float], dict[str, tuple[float, float]]]:
+    """``camera_weights`` {kind: weight >= 0}, ``camera_speed`` {kind: [lo, hi] factor > 0} -> checked copies."""
+    w = {str(k): float(v) for k, v in dict(weights or {}).items()}
+    sp = {str(k): tuple(float(x) for x in v) for k, v in dict(speed or {}).items()}
+    bad = sorted(set(w) - set(CAMERA_MOTIONS)) + sorted(set(sp) - set(CAMERA_MOTIONS[:3]))
+    if bad:
+        raise ValueError(
+            f"camera_weights names one of {CAMERA_MOTIONS} and camera_speed one of {CAMERA_MOTIONS[:3]}, got {bad}"
+        )
+    if w and (min(w.values()) < 0 or sum(w.values()) <= 0):
+        raise ValueError(f"camera_weights must be >= 0 with a positive sum, got {w}")
+    for k, v in sp.items():
+        if len(v) != 2 or not 0 < v[0] <= v[1]:
+            raise ValueError(f"camera_speed.{k} must be [lo, hi] with 0 < lo <= hi, got {list(v)}")
+    return w, sp  # type: ignore[return-value]
+
+
+def _camera_path(
+    g: torch.Generator,
+    room_half: Tensor,
+    camera_motion: str,
+    T: int,
+    side: torch.Generator | None = None,
+    weights: Mapping[str, float] | None = None,
+    speed: Mapping[str, tuple[float, float]] | None = None,
+) -> tuple[str, Tensor, Tensor]:
     """Camera motion of a scene drawn from ``g`` -> (kind, look-at point (3,), camera-to-world (T, 4, 4), room frame).
 
     ``camera_motion`` "random" picks one of CAMERA_MOTIONS; each motion has a random sign.
+    ``weights`` (with "random") and ``speed`` (a factor range on the kind's rate or step) draw from
+    ``side``, so ``g``'s stream, and every clip made without them, stays as it was.
     """
     kind = camera_motion
     if kind == "random":
         kind = CAMERA_MOTIONS[int(torch.randint(0, len(CAMERA_MOTIONS), (1,), generator=g))]
+        if weights:
+            assert side is not None
+            p = torch.tensor([float(weights.get(k, 0.0)) for k in CAMERA_MOTIONS])
+            kind = CAMERA_MOTIONS[int(torch.multinomial(p, 1, generator=side))]
+    factor = 1.0
+    if speed and kind in speed:
+        assert side is not None
+        factor = float(_uniform(side, *speed[kind]))
     look = torch.cat([_uniform(g, -0.3, 0.3), _uniform(g, -0.2, 0.5), _uniform(g, -0.3, 0.3)])
     r_max = float(room_half[[0, 2]].min()) - 0.6
     radius = float(_uniform(g, 2.4, max(2.5, r_max)))
@@ -142,18 +180,18 @@ def _camera_path(g: torch.Generator, room_half: Tensor, camera_motion: str, T: i
 
     sign = 1.0 if float(torch.rand(1, generator=g)) < 0.5 else -1.0
     if kind == "orbit":
-        rate = sign * math.radians(float(_uniform(g, 1.5, 4.0))) * min(1.0, 24.0 / steps)
+        rate = factor * sign * math.radians(float(_uniform(g, 1.5, 4.0))) * min(1.0, 24.0 / steps)
         centers = on_circle(az0 + rate * i, radius)
         c2w = _look_at(centers, look.expand(T, 3))
     elif kind == "dolly":
         c0 = on_circle(torch.tensor([az0]), radius)
         fwd = torch.nn.functional.normalize(look - c0[0], dim=0)
-        step = sign * float(_uniform(g, 0.04, 0.1)) * min(1.0, 16.0 / steps)
+        step = factor * sign * float(_uniform(g, 0.04, 0.1)) * min(1.0, 16.0 / steps)
         centers = c0 + (i - (T - 1) / 2)[:, None] * step * fwd
         c2w = _look_at(centers, centers + fwd)
     elif kind == "pan":
         c0 = on_circle(torch.tensor([az0]), radius).expand(T, 3)
-        rate = sign * math.radians(float(_uniform(g, 1.0, 3.0))) * min(1.0, 16.0 / steps)
+        rate = factor * sign * math.radians(float(_uniform(g, 1.0, 3.0))) * min(1.0, 16.0 / steps)
         yaw = (i - (T - 1) / 2) * rate
         base = look - c0[0]
         dirs = torch.stack(
@@ -189,6 +227,8 @@ class SyntheticScene:
         fov_deg: Sequence[float] = (45.0, 75.0),
         object_speed: Sequence[float] = (0.04, 0.12),
         primitives: Sequence[str] = PRIMITIVES,
+        camera_weights: Mapping[str, float] | None = None,
+        camera_speed: Mapping[str, Sequence[float]] | None = None,
     ) -> None:
         if num_views < 1 or height < 1 or width < 1:
             raise ValueError(f"need num_views, height, width >= 1, got {num_views}, {height}, {width}")
@@ -203,7 +243,9 @@ class SyntheticScene:
         T = self.T
         # ---- room, camera -------------------------------------------------------------
         self.room_half = torch.cat([_uniform(g, 3.0, 5.0), _uniform(g, 1.6, 2.5), _uniform(g, 3.0, 5.0)])
-        kind, look, c2w = _camera_path(g, self.room_half, camera_motion, T)
+        weights, speed = check_camera_mix(camera_weights, camera_speed)
+        side = torch.Generator().manual_seed(1_000_003 * self.seed + 11) if weights or speed else None
+        kind, look, c2w = _camera_path(g, self.room_half, camera_motion, T, side, weights, speed)
         self.camera_motion = kind
         i = torch.arange(T, dtype=torch.float32)
         steps = max(T - 1, 1)
@@ -564,7 +606,10 @@ class SyntheticDataset(Dataset):
     ``augment`` = True or ClipAugment kwargs adds photometric/blur/JPEG augmentation).
     ``num_views`` may be an int or a (min, max) range drawn per clip. ``object_speed``
     (metres per frame, (min, max)) sets how far objects move -- larger motion makes scene
-    flow easier to learn for small models.
+    flow easier to learn for small models. ``camera_weights`` ({kind: weight}, with
+    ``camera_motion: random``) sets the mix of camera motions (uniform when unset) and
+    ``camera_speed`` ({orbit|dolly|pan: [lo, hi]}) scales a kind's rate or step by a factor drawn
+    per clip; clips made without them are unchanged.
     """
 
     def __init__(
@@ -578,6 +623,8 @@ class SyntheticDataset(Dataset):
         camera_motion: str = "random",
         fov_deg: Sequence[float] = (45.0, 75.0),
         object_speed: Sequence[float] = (0.04, 0.12),
+        camera_weights: Mapping[str, float] | None = None,
+        camera_speed: Mapping[str, Sequence[float]] | None = None,
         dynamic_query_fraction: float = 0.5,
         self_pair_fraction: float = 0.25,
         subpixel: bool = False,
@@ -595,6 +642,7 @@ class SyntheticDataset(Dataset):
         self.height, self.width, self.num_queries = int(height), int(width), int(num_queries)
         self.num_objects, self.camera_motion, self.fov_deg = num_objects, camera_motion, tuple(fov_deg)
         self.object_speed = tuple(object_speed)
+        self.camera_weights, self.camera_speed = check_camera_mix(camera_weights, camera_speed)
         self.dynamic_query_fraction, self.self_pair_fraction = float(dynamic_query_fraction), float(self_pair_fraction)
         self.subpixel, self.normalize, self.seed = bool(subpixel), bool(normalize), int(seed)
         SyntheticScene(
@@ -626,6 +674,8 @@ class SyntheticDataset(Dataset):
             self.camera_motion,
             self.fov_deg,
             self.object_speed,
+            camera_weights=self.camera_weights,
+            camera_speed=self.camera_speed,
         )
 
     def __getitem__(self, index: int) -> dict[str, Any]:
