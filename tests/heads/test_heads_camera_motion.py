@@ -132,6 +132,71 @@ def test_bad_match_motion_options():
         MatchMotion(dim_out=8, token=False, readout=False)
     with pytest.raises(ValueError, match="window"):
         MatchMotion(dim_out=8, window=-1)
+    with pytest.raises(ValueError, match=r"pool must be one of \('mean', 'median'\)"):
+        MatchMotion(dim_out=8, pool="max")
+
+
+def _smooth_keys(zoom: float, h: int = 24, c: int = 16, seed: int = 0) -> torch.Tensor:
+    """(1, 2, h, h, c) unit keys of a smooth random texture: view 1 is view 0 magnified by ``zoom`` about the centre."""
+    g = torch.Generator().manual_seed(seed)
+    tex = torch.randn(1, c, 8 * h, 8 * h, generator=g)
+    for _ in range(2):
+        tex = nn.functional.avg_pool2d(tex, 9, 1, 4)
+
+    def view(z: float) -> torch.Tensor:
+        lin = torch.linspace(-1, 1, h) / z
+        yy, xx = torch.meshgrid(lin, lin, indexing="ij")
+        grid = 0.5 * torch.stack([xx, yy], -1)[None]  # the inner half of the texture: no padding at the border
+        return nn.functional.grid_sample(tex, grid, align_corners=True)[0].permute(1, 2, 0)
+
+    return nn.functional.normalize(torch.stack([view(1.0), view(zoom)])[None], dim=-1)
+
+
+def _radial(m: MatchMotion, keys: torch.Tensor) -> float:
+    """Mean radial component of view 1's field, per cell (m.grid = the key grid)."""
+    from uq4r.decoders.position import token_centres
+
+    h = keys.shape[2]
+    disp = m.features(keys, 30.0).reshape(1, 2, 3, h * h)[0, 1, :2].T
+    return float((disp * token_centres(h, h)).sum(-1).mean())
+
+
+def test_symmetric_field_cancels_the_borders_pull_inwards():
+    """The window, cut at the border, pulls a diffuse soft-argmax to the centre: an expansion then reads smaller
+    and a contraction larger. The field averaged with view 1 matched back, negated, reads both alike."""
+    kw = {"dim_out": 8, "grid": 24, "window": 4, "token": False, "readout": True}
+    plain, sym = MatchMotion(**kw), MatchMotion(**kw, symmetric=True)
+    expand, contract = _smooth_keys(1.03), _smooth_keys(1 / 1.03)
+    p_out, p_in = _radial(plain, expand), _radial(plain, contract)
+    s_out, s_in = _radial(sym, expand), _radial(sym, contract)
+    assert p_out > 0 > p_in and s_out > 0 > s_in
+    assert abs(p_out + p_in) > 0.1 * abs(p_in)  # lopsided: the pull inwards adds to a contraction
+    assert abs(s_out + s_in) < 0.5 * abs(p_out + p_in)
+    assert _radial(sym, _smooth_keys(1.0)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_median_pool_ignores_an_object_over_a_minority_of_a_region():
+    """View 1 is view 0 moved one cell right, except a 'moving object' over 2 of each 4 x 4 region's 16 cells that
+    matches 3 cells left: the mean pools the object in, the median the camera's shift."""
+    h, w = 8, 8
+    keys = _keys_shifted(h, w, 1)
+    c = keys.shape[-1]
+    moved = keys[0, 1].clone()
+    obj = [(r, x) for r in range(0, h, 4) for x in (4, 5)]  # 2 cells per region (the right-hand regions)
+    base = torch.eye(c).reshape(h, w, c)
+    for r, x in obj:  # cell (r, x) of view 0 is seen 3 cells left in view 1, not 1 right
+        moved[r, x - 3 + 0] = base[r, x]
+        moved[r, (x + 1) % w] = 0.0
+    keys = torch.stack([keys[0, 0], nn.functional.normalize(moved + 1e-6, dim=-1)])[None]
+
+    def dx(pool: str) -> torch.Tensor:
+        m = MatchMotion(dim_out=8, grid=2, window=4, token=False, readout=True, pool=pool)
+        return m.features(keys, 200.0).reshape(1, 2, 3, 2, 2)[0, 1, 0]
+
+    # the right-hand regions (columns 4..7) without the wrapped last column in play: the median holds 2 / w
+    assert torch.allclose(dx("median")[:, 1], torch.full((2,), 2.0 / w), atol=1e-3)
+    assert (dx("mean")[:, 1] - 2.0 / w).abs().min() > 0.05
+    assert torch.allclose(dx("median")[:, 0], torch.full((2,), 2.0 / w), atol=1e-3)
 
 
 def test_fov_prior_is_a_bounded_residual():

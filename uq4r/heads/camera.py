@@ -76,6 +76,9 @@ __all__ = [
 FOV_MIN = math.radians(1.0)
 FOV_MAX = math.radians(170.0)
 
+# ``camera_head.match_motion.pool`` values: how the field is pooled to its grid
+MOTION_POOLS = ("mean", "median")
+
 # ``camera_head.motion_prior`` values (null: none, VGGT's head)
 MOTION_PRIORS = ("constant_velocity",)
 
@@ -146,7 +149,9 @@ class MatchMotion(nn.Module):
     expansion for a dolly, parallax for an orbit). ``readout``: a linear map of the same features
     regresses each view's pose change directly (:meth:`pose`, translation and quaternion xyz), as a
     small rotation or translation moves the field linearly. ``detach`` stops the camera loss at the
-    matcher's keys. Every last layer starts at zero: the head starts as it is without it.
+    matcher's keys. ``symmetric`` averages the field with the negated field of view t matched back
+    in view 0, which cancels the border's pull towards the centre; ``pool: median`` pools by the
+    median, which moving objects covering under half of a region do not move (docs/cameras.md). Every last layer starts at zero: the head starts as it is without it.
     """
 
     # the pooled displacements are fractions of the image (a 3 deg pan is ~0.1); the readout sees O(1) inputs
@@ -161,10 +166,14 @@ class MatchMotion(nn.Module):
         token: bool = True,
         readout: bool = False,
         detach: bool = False,
+        symmetric: bool = False,
+        pool: str = "mean",
     ) -> None:
         super().__init__()
         if int(grid) < 1 or int(hidden) < 1:
             raise ValueError(f"camera_head.match_motion: grid and hidden must be >= 1, got {grid}, {hidden}")
+        if pool not in MOTION_POOLS:
+            raise ValueError(f"camera_head.match_motion.pool must be one of {MOTION_POOLS}, got '{pool}'")
         if window is not None and int(window) < 0:
             raise ValueError(f"camera_head.match_motion.window must be >= 0 cells or null, got {window}")
         if not (token or readout):
@@ -172,7 +181,10 @@ class MatchMotion(nn.Module):
         self.grid = int(grid)
         self.window = None if window is None else int(window)
         self.detach = bool(detach)
+        self.symmetric = bool(symmetric)
+        self.pool = pool
         self._near_masks: dict[tuple[int, int, str], Tensor] = {}
+        self._regions: dict[tuple[int, int, str], Tensor] = {}
         c = 3 * self.grid * self.grid
         self.mlp: nn.Sequential | None = None
         if token:
@@ -188,6 +200,21 @@ class MatchMotion(nn.Module):
 
     def features(self, keys: Tensor, scale: Tensor | float) -> Tensor:
         """keys (B, T, h, w, c) unit matching keys, scale () logit temperature -> pooled motion (B, T, 3 grid^2)."""
+        feat = self.field(keys, scale)
+        B, T, N, _ = feat.shape
+        h, w = keys.shape[2:4]
+        if self.pool == "median":
+            # per region, the median over its cells: a moving object covering less than half of a region
+            # leaves it at the camera's motion, where the mean follows the object (docs/cameras.md)
+            regions = self._region_cells(h, w, keys.device)  # (grid^2, K), -1 pads a shorter region
+            vals = feat[:, :, regions.clamp_min(0)]  # (B, T, grid^2, K, 3)
+            vals = vals.masked_fill((regions < 0)[None, None, :, :, None], float("nan"))
+            return vals.nanmedian(dim=3).values.permute(0, 1, 3, 2).reshape(B, T, -1)
+        grid = feat.reshape(B * T, h, w, 3).permute(0, 3, 1, 2)
+        return nn.functional.adaptive_avg_pool2d(grid, self.grid).reshape(B, T, -1)
+
+    def field(self, keys: Tensor, scale: Tensor | float) -> Tensor:
+        """keys (B, T, h, w, c), scale () -> per-cell (B, T, h*w, 3): view 0 -> view t displacement (uv), peak probability."""
         if keys.ndim != 5:
             raise ValueError(f"match_motion keys must be (B, T, h, w, c), got shape {tuple(keys.shape)}")
         if self.detach:
@@ -201,8 +228,30 @@ class MatchMotion(nn.Module):
         p = logits.softmax(-1)
         centres = token_centres(h, w, device=keys.device)  # (N, 2)
         disp = p @ centres - centres  # (B, T, N, 2)
-        feat = torch.cat([disp, p.amax(-1, keepdim=True)], -1).reshape(B * T, h, w, 3).permute(0, 3, 1, 2)
-        return nn.functional.adaptive_avg_pool2d(feat, self.grid).reshape(B, T, -1)
+        peak = p.amax(-1, keepdim=True)
+        if self.symmetric:
+            # view t's cells matched back in view 0, negated: a window cut by the border pulls both soft-argmaxes
+            # towards the image centre, so their mean keeps an expansion (a dolly) without that pull
+            p_back = logits.transpose(-1, -2).softmax(-1)
+            disp = 0.5 * (disp - (p_back @ centres - centres))
+            peak = 0.5 * (peak + p_back.amax(-1, keepdim=True))
+        return torch.cat([disp, peak], -1)
+
+    def _region_cells(self, h: int, w: int, device: torch.device) -> Tensor:
+        """(grid^2, K) flat cell indices of each pooling region (adaptive pooling's bounds), -1 padded; built once."""
+        key = (h, w, str(device))
+        if key not in self._regions:
+            g = self.grid
+
+            def bounds(n: int) -> list[tuple[int, int]]:
+                return [((i * n) // g, -((-(i + 1) * n) // g)) for i in range(g)]
+
+            cells = [
+                [r * w + c for r in range(r0, r1) for c in range(c0, c1)] for r0, r1 in bounds(h) for c0, c1 in bounds(w)
+            ]
+            K = max(len(c) for c in cells)
+            self._regions[key] = torch.tensor([c + [-1] * (K - len(c)) for c in cells], device=device)
+        return self._regions[key]
 
     def _near(self, h: int, w: int, device: torch.device) -> Tensor:
         """(h*w, h*w) bool: cell j within ``window`` cells of cell i in x and y; built once per grid and device."""
