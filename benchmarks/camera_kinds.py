@@ -4,7 +4,8 @@
         [--json PATH]
 
 Held-out generator clips of the quickstart's regime (fast objects, 112 px, T = 4), one camera
-motion each: 4 orbit, 4 dolly, 4 pan, 2 static (``SyntheticScene`` seeds 1,000,000 + 10,000 k for
+motion each: 4 orbit, 4 dolly, 4 pan, 2 static (``--clips-per-kind N``: N, N, N, N / 2, the first
+14 the same) (``SyntheticScene`` seeds 1,000,000 + 10,000 k for
 kind k, so each kind has its own clips). Rows: ``static_camera``, ``constant_velocity``,
 ``pose_from_gt`` and the checkpoint's camera head (and, with ``--estimator``, the pose solvers on
 its own query outputs: ``pose_from_queries``, ``pose_from_correspondence``; ``--pose-from-queries``
@@ -41,12 +42,18 @@ CLIPS_PER_KIND = {"orbit": 4, "dolly": 4, "pan": 4, "static": 2}
 KEYS = ("auc@30", "ate", "rpe_trans", "rpe_rot")
 
 
-def balanced_clips() -> list[dict[str, Any]]:
-    """The 14 held-out clips, grouped by camera motion (each kind from its own seed range)."""
+def balanced_clips(per_kind: int = 4) -> list[dict[str, Any]]:
+    """Held-out clips grouped by camera motion: ``per_kind`` orbits, dollies and pans, half as many static clips.
+
+    Each kind draws from its own seed range, so a larger ``per_kind`` keeps the default 14 clips and adds more.
+    """
+    if per_kind < 2:
+        raise ValueError(f"per_kind must be >= 2 (two or more clips per kind for the constant-velocity row), got {per_kind}")
+    counts = {kind: per_kind * n // CLIPS_PER_KIND["orbit"] for kind, n in CLIPS_PER_KIND.items()}
     clips: list[dict[str, Any]] = []
     for k, kind in enumerate(KINDS):
         clips += synthetic_eval_clips(
-            num_clips=CLIPS_PER_KIND[kind],
+            num_clips=counts[kind],
             num_views=4,
             height=112,
             width=112,
@@ -87,10 +94,13 @@ def head_poses(model: torch.nn.Module, clips: list[dict[str, Any]]) -> list[torc
 
 
 def measure(
-    ckpt: Path | None, estimators: list[str] | tuple[str, ...] = (), overrides: list[str] | None = None
+    ckpt: Path | None,
+    estimators: list[str] | tuple[str, ...] = (),
+    overrides: list[str] | None = None,
+    per_kind: int = 4,
 ) -> dict[str, dict[str, float]]:
     """Checkpoint (or None: baselines only) -> {row: {"<key>|<kind>" and pooled keys: value}}."""
-    clips = balanced_clips()
+    clips = balanced_clips(per_kind)
     rows: dict[str, dict[str, float]] = {}
     static = [torch.eye(4).repeat(len(c["images"]), 1, 1) for c in clips]
     with warnings.catch_warnings():
@@ -136,12 +146,20 @@ def main(argv: list[str] | None = None) -> int:
         help="add a row of this pose solver on the model's own query outputs (repeatable)",
     )
     ap.add_argument("--override", nargs="+", default=[], metavar="KEY=VALUE", help="config keys for the checkpoint")
+    ap.add_argument(
+        "--clips-per-kind",
+        type=int,
+        default=4,
+        help="orbits, dollies and pans each (static: half); the default 4 gives the 14 clips of docs/cameras.md",
+    )
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     if args.checkpoint is not None and not args.checkpoint.is_file():
         ap.error(f"no checkpoint file {args.checkpoint}")
     estimators = list(dict.fromkeys((["pose_from_queries"] if args.pose_from_queries else []) + args.estimator))
-    rows = measure(args.checkpoint, estimators, args.override)
+    if args.clips_per_kind < 2:
+        ap.error(f"--clips-per-kind must be >= 2, got {args.clips_per_kind}")
+    rows = measure(args.checkpoint, estimators, args.override, args.clips_per_kind)
     table = [[name] + [r.get(key, math.nan) for key, _ in COLUMNS] for name, r in rows.items()]
     print(markdown_table(["row"] + [label for _, label in COLUMNS], table))
     if args.json:
@@ -149,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             "machine": machine_info(torch.device("cpu")),
             "checkpoint": str(args.checkpoint),
             "overrides": args.override,
+            "clips_per_kind": args.clips_per_kind,
             "rows": rows,
         }
         args.json.write_text(json.dumps(result, indent=1, default=float) + "\n")

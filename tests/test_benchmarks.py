@@ -268,6 +268,52 @@ def test_camera_kinds_rotation_error_of_a_known_offset() -> None:
         ck.pair_rotation_error(pred[:, :3], true)
 
 
+def test_camera_kinds_more_clips_per_kind_keep_the_default_clips(monkeypatch: pytest.MonkeyPatch) -> None:
+    """--clips-per-kind N: N orbits, dollies and pans and N / 2 static clips, each kind from its own seeds, so the
+    default 14 clips are the first of any larger set; fewer than 2 per kind is refused."""
+    ck = _load("camera_kinds")
+    calls: list[dict] = []
+
+    def fake(**kw):
+        calls.append(kw)
+        return [{"seed": kw["seed"] + i, "camera_motion": kw["camera_motion"]} for i in range(kw["num_clips"])]
+
+    monkeypatch.setattr(ck, "synthetic_eval_clips", fake)
+    default, larger = ck.balanced_clips(), ck.balanced_clips(8)
+    assert [c["camera_motion"] for c in default].count("static") == 2 and len(default) == 14
+    assert [c["camera_motion"] for c in larger].count("static") == 4 and len(larger) == 28
+    for kind in ck.KINDS:
+        a = [c["seed"] for c in default if c["camera_motion"] == kind]
+        b = [c["seed"] for c in larger if c["camera_motion"] == kind]
+        assert b[: len(a)] == a
+    with pytest.raises(ValueError, match="per_kind must be >= 2"):
+        ck.balanced_clips(1)
+
+
+def test_camera_field_solve_recovers_a_known_small_motion() -> None:
+    """camera_field: the exact field of a known camera motion, solved with the true depth, gives the motion back."""
+    cf = _load("camera_field")
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    g = torch.Generator().manual_seed(0)
+    H = W = 56
+    depth = 2.0 + 3.0 * torch.rand(1, H, W, generator=g)  # a rough scene: parallax separates w from t
+    K = torch.tensor([[50.0, 0.0, 27.5], [0.0, 50.0, 27.5], [0.0, 0.0, 1.0]])
+    w_true = torch.tensor([0.004, -0.02, 0.003], dtype=torch.float64)
+    t_true = torch.tensor([0.03, -0.005, 0.02], dtype=torch.float64)
+    E = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    E[1, :3, :3] = axis_angle_to_rotation_matrix(w_true[None])[0]
+    E[1, :3, 3] = t_true
+    clip = {"images": torch.zeros(2, 3, H, W), "depth": depth.expand(2, H, W), "intrinsics": K.expand(2, 3, 3), "extrinsics": E}
+    disp, d = cf.exact_field(clip, 14, 14)
+    assert disp.shape == (2, 196, 2) and disp[0].abs().max() < 1e-12
+    sol = cf.solve_motion(disp[1:], torch.ones(1, 196, dtype=torch.float64), 1 / d, K.double(), (H, W))[0]
+    # first order in the motion: a 1.2 deg rotation and 3.6 cm at 2-5 m leave a few percent of second-order terms
+    assert torch.allclose(sol[:3], w_true, atol=1.5e-3)
+    rot_err, dir_err = cf._angle_errors(sol, E[1])
+    assert rot_err < 0.1 and dir_err < 5.0
+
+
 def test_layout_counts_a_long_function_and_an_inner_import(tmp_path: Path) -> None:
     """layout.code_stats on a toy package: one function of 81 lines with one uq4r import inside, one root module."""
     lay = _load("layout")
