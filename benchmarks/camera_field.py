@@ -57,7 +57,9 @@ def exact_field(clip: dict[str, Any], h: int, w: int) -> tuple[Tensor, Tensor]:
     return uv - cen, depth
 
 
-def solve_motion(disp: Tensor, weight: Tensor, inv_depth: Tensor, K: Tensor, size: tuple[int, int], iters: int = 3) -> Tensor:
+def solve_motion(
+    disp: Tensor, weight: Tensor, inv_depth: Tensor, K: Tensor, size: tuple[int, int], iters: int = 3
+) -> Tensor:
     """disp (V, N, 2) normalized uv, weight (V, N), inv_depth (N,), K (3, 3) -> (V, 6) rotation vector, translation.
 
     Small-motion model of a point moved by ``P' = P + w x P + t``; Cauchy re-weighting (``iters`` rounds)
@@ -105,7 +107,9 @@ def measure(ckpt: Path, per_kind: int = 8) -> dict[str, dict[str, float]]:
     model = load_model(str(ckpt)).eval()
     mm = getattr(model.camera_head, "match_motion", None)
     if mm is None or model.matcher is None:
-        raise SystemExit(f"{ckpt}: the camera head has no match_motion (model.camera_head.match_motion), nothing to measure")
+        raise SystemExit(
+            f"{ckpt}: the camera head has no match_motion (model.camera_head.match_motion), nothing to measure"
+        )
     acc: dict[str, dict[str, list[float]]] = {}
     for clip in balanced_clips(per_kind):
         images = clip["images"][None].float()
@@ -127,7 +131,9 @@ def measure(ckpt: Path, per_kind: int = 8) -> dict[str, dict[str, float]]:
         solves = {
             "exact field, true depth": solve_motion(exact[1:], ones, 1 / depth, K, size),
             "field, true depth": solve_motion(field[1:, :, :2], field[1:, :, 2], 1 / depth, K, size),
-            "field, model depth": solve_motion(field[1:, :, :2], field[1:, :, 2], 1 / pred_depth.clamp_min(1e-6), K, size),
+            "field, model depth": solve_motion(
+                field[1:, :, :2], field[1:, :, 2], 1 / pred_depth.clamp_min(1e-6), K, size
+            ),
         }
         px = torch.tensor([size[1] / 2, size[0] / 2], dtype=torch.float64)
         for t in range(1, T):
@@ -179,7 +185,10 @@ def main(argv: list[str] | None = None) -> int:
     md = (
         f"# The camera head's input field: `{args.checkpoint}`\n\n`python benchmarks/camera_field.py "
         f"{args.checkpoint} --clips-per-kind {args.clips_per_kind}` on {res['machine'].get('cpu', 'cpu')}.\n\n"
-        + markdown_table(["kind | view"] + COLUMNS, [[k] + [rows[k].get(c, math.nan) for c in COLUMNS] for k in order])
+        + markdown_table(
+            ["kind, view"] + COLUMNS,
+            [[k.replace("|", ", ")] + [rows[k].get(c, math.nan) for c in COLUMNS] for k in order],
+        )
     )
     return emit(res, md, args.json, args.markdown)
 

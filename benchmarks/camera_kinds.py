@@ -48,7 +48,9 @@ def balanced_clips(per_kind: int = 4) -> list[dict[str, Any]]:
     Each kind draws from its own seed range, so a larger ``per_kind`` keeps the default 14 clips and adds more.
     """
     if per_kind < 2:
-        raise ValueError(f"per_kind must be >= 2 (two or more clips per kind for the constant-velocity row), got {per_kind}")
+        raise ValueError(
+            f"per_kind must be >= 2 (two or more clips per kind for the constant-velocity row), got {per_kind}"
+        )
     counts = {kind: per_kind * n // CLIPS_PER_KIND["orbit"] for kind, n in CLIPS_PER_KIND.items()}
     clips: list[dict[str, Any]] = []
     for k, kind in enumerate(KINDS):

@@ -304,7 +304,12 @@ def test_camera_field_solve_recovers_a_known_small_motion() -> None:
     E = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
     E[1, :3, :3] = axis_angle_to_rotation_matrix(w_true[None])[0]
     E[1, :3, 3] = t_true
-    clip = {"images": torch.zeros(2, 3, H, W), "depth": depth.expand(2, H, W), "intrinsics": K.expand(2, 3, 3), "extrinsics": E}
+    clip = {
+        "images": torch.zeros(2, 3, H, W),
+        "depth": depth.expand(2, H, W),
+        "intrinsics": K.expand(2, 3, 3),
+        "extrinsics": E,
+    }
     disp, d = cf.exact_field(clip, 14, 14)
     assert disp.shape == (2, 196, 2) and disp[0].abs().max() < 1e-12
     sol = cf.solve_motion(disp[1:], torch.ones(1, 196, dtype=torch.float64), 1 / d, K.double(), (H, W))[0]

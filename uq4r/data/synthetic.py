@@ -127,18 +127,18 @@ def check_camera_mix(
 ) -> tuple[dict[str, float], dict[str, tuple[float, float]]]:
     """``camera_weights`` {kind: weight >= 0}, ``camera_speed`` {kind: [lo, hi] factor > 0} -> checked copies."""
     w = {str(k): float(v) for k, v in dict(weights or {}).items()}
-    sp = {str(k): tuple(float(x) for x in v) for k, v in dict(speed or {}).items()}
-    bad = sorted(set(w) - set(CAMERA_MOTIONS)) + sorted(set(sp) - set(CAMERA_MOTIONS[:3]))
+    raw = {str(k): [float(x) for x in v] for k, v in dict(speed or {}).items()}
+    bad = sorted(set(w) - set(CAMERA_MOTIONS)) + sorted(set(raw) - set(CAMERA_MOTIONS[:3]))
     if bad:
         raise ValueError(
             f"camera_weights names one of {CAMERA_MOTIONS} and camera_speed one of {CAMERA_MOTIONS[:3]}, got {bad}"
         )
     if w and (min(w.values()) < 0 or sum(w.values()) <= 0):
         raise ValueError(f"camera_weights must be >= 0 with a positive sum, got {w}")
-    for k, v in sp.items():
+    for k, v in raw.items():
         if len(v) != 2 or not 0 < v[0] <= v[1]:
-            raise ValueError(f"camera_speed.{k} must be [lo, hi] with 0 < lo <= hi, got {list(v)}")
-    return w, sp  # type: ignore[return-value]
+            raise ValueError(f"camera_speed.{k} must be [lo, hi] with 0 < lo <= hi, got {v}")
+    return w, {k: (v[0], v[1]) for k, v in raw.items()}
 
 
 def _camera_path(
@@ -243,9 +243,9 @@ class SyntheticScene:
         T = self.T
         # ---- room, camera -------------------------------------------------------------
         self.room_half = torch.cat([_uniform(g, 3.0, 5.0), _uniform(g, 1.6, 2.5), _uniform(g, 3.0, 5.0)])
-        weights, speed = check_camera_mix(camera_weights, camera_speed)
-        side = torch.Generator().manual_seed(1_000_003 * self.seed + 11) if weights or speed else None
-        kind, look, c2w = _camera_path(g, self.room_half, camera_motion, T, side, weights, speed)
+        mix, rates = check_camera_mix(camera_weights, camera_speed)
+        side = torch.Generator().manual_seed(1_000_003 * self.seed + 11) if mix or rates else None
+        kind, look, c2w = _camera_path(g, self.room_half, camera_motion, T, side, mix, rates)
         self.camera_motion = kind
         i = torch.arange(T, dtype=torch.float32)
         steps = max(T - 1, 1)

@@ -247,7 +247,9 @@ class MatchMotion(nn.Module):
                 return [((i * n) // g, -((-(i + 1) * n) // g)) for i in range(g)]
 
             cells = [
-                [r * w + c for r in range(r0, r1) for c in range(c0, c1)] for r0, r1 in bounds(h) for c0, c1 in bounds(w)
+                [r * w + c for r in range(r0, r1) for c in range(c0, c1)]
+                for r0, r1 in bounds(h)
+                for c0, c1 in bounds(w)
             ]
             K = max(len(c) for c in cells)
             self._regions[key] = torch.tensor([c + [-1] * (K - len(c)) for c in cells], device=device)
