@@ -92,6 +92,37 @@ variants:
                 "model.camera_head.match_motion={grid: 8, hidden: 128, window: 4, readout: true, detach: true}",
                 "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
                 "loss.terms.camera.huber_delta=0.05"]
+  # the round after (docs/cameras.md, "A cleaner field, a wider loss, more dolly"): each changes one thing of constant_rate
+  - name: constant_rate_symmetric
+    label: "constant rate, the field averaged with view t matched back in view 0 (no pull of the border inwards)"
+    overrides: ["model.camera_head.motion_prior=constant_velocity",
+                "model.camera_head.match_motion={grid: 4, hidden: 128, window: 4, readout: true, detach: true, symmetric: true}",
+                "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
+                "loss.terms.camera.huber_delta=0.05"]
+  - name: constant_rate_median
+    label: "constant rate, the field pooled by the median (moving objects under half a region leave it)"
+    overrides: ["model.camera_head.motion_prior=constant_velocity",
+                "model.camera_head.match_motion={grid: 4, hidden: 128, window: 4, readout: true, detach: true, pool: median}",
+                "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
+                "loss.terms.camera.huber_delta=0.05"]
+  - name: constant_rate_symmetric_median
+    label: "constant rate, symmetric field pooled by the median"
+    overrides: ["model.camera_head.motion_prior=constant_velocity",
+                "model.camera_head.match_motion={grid: 4, hidden: 128, window: 4, readout: true, detach: true, symmetric: true, pool: median}",
+                "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
+                "loss.terms.camera.huber_delta=0.05"]
+  - name: constant_rate_fast_dolly
+    label: "constant rate, training dollies 1-3x faster (0.04-0.3 m per view; the held-out clips keep 0.04-0.1)"
+    overrides: ["model.camera_head.motion_prior=constant_velocity",
+                "model.camera_head.match_motion={grid: 4, hidden: 128, window: 4, readout: true, detach: true}",
+                "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
+                "loss.terms.camera.huber_delta=0.05", "data.train.datasets.synthetic.camera_speed={dolly: [1.0, 3.0]}"]
+  - name: constant_rate_delta02
+    label: "constant rate, Huber delta 0.2 (a 12 deg pair's quaternion error, 0.1, in the quadratic zone)"
+    overrides: ["model.camera_head.motion_prior=constant_velocity",
+                "model.camera_head.match_motion={grid: 4, hidden: 128, window: 4, readout: true, detach: true}",
+                "model.camera_head.fov_prior=[60.0, 30.0]", "loss.terms.camera.robust=huber",
+                "loss.terms.camera.huber_delta=0.2"]
 seeds: [2024, 12024]
 budget_minutes: 60            # a safety cap only: max_steps ends every run
 eval: {num_clips: 12, num_views: 4, height: 112, width: 112, num_tracks: 256, max_targets: 64, depth_stride: 2, object_speed: [0.15, 0.4]}
