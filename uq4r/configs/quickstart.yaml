@@ -48,8 +48,10 @@ loss:
     match_nll: {name: match_nll, weight: 3.0}
     dense_depth_images: {name: dense_depth_silog, queries: images, weight: 30.0}  # ... on data.train.depth_images
     # Huber (not L1) on the clip-normalized relative poses: with half the clips not translating and half not
-    # rotating, L1's optimum (the conditional median) is "no motion" (docs/cameras.md)
-    camera: {robust: huber, huber_delta: 0.05}
+    # rotating, L1's optimum (the conditional median) is "no motion" (docs/cameras.md). Delta 0.2, not 0.05:
+    # an orbit's 8-12 deg pairs (quaternion errors ~0.1) fell in the L1 zone, and the head read a third of
+    # their rotation; 8 minutes: orbit AUC@30 0.10 -> 0.27, dolly 0.08 -> 0.18 (docs/cameras.md)
+    camera: {robust: huber, huber_delta: 0.2}
 data:
   train:
     datasets:
