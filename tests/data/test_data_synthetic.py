@@ -248,5 +248,9 @@ def test_bad_camera_mix_is_named():
         SyntheticDataset(camera_speed={"static": [1, 2]})
     with pytest.raises(ValueError, match="positive sum"):
         SyntheticDataset(camera_weights={"orbit": 0.0})
+    with pytest.raises(ValueError, match="not of 'pan'"):
+        SyntheticDataset(camera_motion="pan", camera_weights={"dolly": 1.0})
+    with pytest.raises(ValueError, match="not of 'orbit'"):
+        SyntheticScene(0, 2, 4, 4, camera_motion="orbit", camera_weights={"dolly": 1.0})
     with pytest.raises(ValueError, match=r"camera_speed.dolly must be \[lo, hi\]"):
         SyntheticDataset(camera_speed={"dolly": [2.0, 1.0]})

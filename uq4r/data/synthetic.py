@@ -244,6 +244,8 @@ class SyntheticScene:
         # ---- room, camera -------------------------------------------------------------
         self.room_half = torch.cat([_uniform(g, 3.0, 5.0), _uniform(g, 1.6, 2.5), _uniform(g, 3.0, 5.0)])
         mix, rates = check_camera_mix(camera_weights, camera_speed)
+        if mix and camera_motion != "random":
+            raise ValueError(f"camera_weights mix the motions of camera_motion 'random', not of '{camera_motion}'")
         side = torch.Generator().manual_seed(1_000_003 * self.seed + 11) if mix or rates else None
         kind, look, c2w = _camera_path(g, self.room_half, camera_motion, T, side, mix, rates)
         self.camera_motion = kind
@@ -643,6 +645,8 @@ class SyntheticDataset(Dataset):
         self.num_objects, self.camera_motion, self.fov_deg = num_objects, camera_motion, tuple(fov_deg)
         self.object_speed = tuple(object_speed)
         self.camera_weights, self.camera_speed = check_camera_mix(camera_weights, camera_speed)
+        if self.camera_weights and camera_motion != "random":
+            raise ValueError(f"camera_weights mix the motions of camera_motion 'random', not of '{camera_motion}'")
         self.dynamic_query_fraction, self.self_pair_fraction = float(dynamic_query_fraction), float(self_pair_fraction)
         self.subpixel, self.normalize, self.seed = bool(subpixel), bool(normalize), int(seed)
         SyntheticScene(
