@@ -38,22 +38,25 @@ from camera_kinds import KINDS, balanced_clips  # noqa: E402
 
 from uq4r.decoders.position import token_centres  # noqa: E402
 from uq4r.factory import load_model  # noqa: E402
+from uq4r.geometry import invert_extrinsics, normalized_to_pixel, project, transform_points  # noqa: E402
+
+
+def _camera_rays(cen: Tensor, K: Tensor, size: tuple[int, int]) -> Tensor:
+    """Normalized uv (N, 2) of cell centres, K (3, 3), (H, W) -> their rays (N, 3) at z = 1 in the camera."""
+    px = normalized_to_pixel(cen, *size)
+    return torch.cat([(px - K[:2, 2]) / K.diagonal()[:2], torch.ones_like(px[:, :1])], -1)
 
 
 def exact_field(clip: dict[str, Any], h: int, w: int) -> tuple[Tensor, Tensor]:
     """Clip -> (exact static-scene displacement (T, h*w, 2) in normalized uv of view 0's cells, true depth (h*w,))."""
-    H, W = clip["images"].shape[-2:]
+    size = (int(clip["images"].shape[-2]), int(clip["images"].shape[-1]))
     depth = torch.nn.functional.adaptive_avg_pool2d(clip["depth"][:1].double()[None], (h, w))[0, 0].flatten()
     K = clip["intrinsics"][0].double()
     cen = token_centres(h, w).double()
-    px = (cen[:, 0] + 1) * 0.5 * W - 0.5, (cen[:, 1] + 1) * 0.5 * H - 0.5
-    ray = torch.stack([(px[0] - K[0, 2]) / K[0, 0], (px[1] - K[1, 2]) / K[1, 1], torch.ones_like(px[0])], -1)
     E = clip["extrinsics"].double()
-    rel = E @ torch.linalg.inv(E[0])  # (T, 4, 4) view 0 -> view t
-    P = (rel[:, None, :3, :3] @ (ray * depth[:, None])[None, :, :, None])[..., 0] + rel[:, None, :3, 3]
-    u = P[..., 0] / P[..., 2] * K[0, 0] + K[0, 2]
-    v = P[..., 1] / P[..., 2] * K[1, 1] + K[1, 2]
-    uv = torch.stack([(u + 0.5) / W * 2 - 1, (v + 0.5) / H * 2 - 1], -1)
+    rel = E @ invert_extrinsics(E[0])  # (T, 4, 4) view 0 -> view t
+    points = transform_points(rel, (_camera_rays(cen, K, size) * depth[:, None]).expand(len(E), -1, 3))
+    uv, _ = project(points, K.expand(len(E), 3, 3), *size)
     return uv - cen, depth
 
 
@@ -67,9 +70,7 @@ def solve_motion(
     """
     H, W = size
     h = w = int(math.isqrt(disp.shape[1]))
-    cen = token_centres(h, w).double()
-    x = ((cen[:, 0] + 1) * 0.5 * W - 0.5 - K[0, 2]) / K[0, 0]
-    y = ((cen[:, 1] + 1) * 0.5 * H - 0.5 - K[1, 2]) / K[1, 1]
+    x, y, _ = _camera_rays(token_centres(h, w).double(), K, size).unbind(-1)
     rho, zero = inv_depth.double(), torch.zeros_like(x)
     A = torch.cat(
         [
@@ -114,11 +115,10 @@ def measure(ckpt: Path, per_kind: int = 8) -> dict[str, dict[str, float]]:
     for clip in balanced_clips(per_kind):
         images = clip["images"][None].float()
         with torch.no_grad():
-            feats = model.backbone(images)
-            pyramid = model.pyramid(feats.layers)
-            inputs = model._camera_match_inputs(pyramid, model.matcher.embed_targets(pyramid, images))
+            enc = model.encode(images)  # one encoding: the matcher's keys and the dense depth both come from it
+            inputs = model._camera_match_inputs(enc.pyramid, enc.match)
             field = mm.field(inputs["match_keys"], inputs["match_scale"])[0].double()  # (T, N, 3)
-            dense = model.encode(images).dense["depth"][0, :1].double()  # (1, h2, w2)
+            dense = enc.dense["depth"][0, :1].double()  # (1, h2, w2)
         h, w = inputs["match_keys"].shape[2:4]
         exact, depth = exact_field(clip, h, w)
         pred_depth = torch.nn.functional.adaptive_avg_pool2d(dense[None], (h, w))[0, 0].flatten()
@@ -126,7 +126,7 @@ def measure(ckpt: Path, per_kind: int = 8) -> dict[str, dict[str, float]]:
         size = tuple(clip["images"].shape[-2:])
         T = exact.shape[0]
         E = clip["extrinsics"].double()
-        rel = E @ torch.linalg.inv(E[0])
+        rel = E @ invert_extrinsics(E[0])
         ones = torch.ones(T - 1, h * w, dtype=torch.float64)
         solves = {
             "exact field, true depth": solve_motion(exact[1:], ones, 1 / depth, K, size),

@@ -645,12 +645,19 @@ class SyntheticDataset(Dataset):
         self.num_objects, self.camera_motion, self.fov_deg = num_objects, camera_motion, tuple(fov_deg)
         self.object_speed = tuple(object_speed)
         self.camera_weights, self.camera_speed = check_camera_mix(camera_weights, camera_speed)
-        if self.camera_weights and camera_motion != "random":
-            raise ValueError(f"camera_weights mix the motions of camera_motion 'random', not of '{camera_motion}'")
         self.dynamic_query_fraction, self.self_pair_fraction = float(dynamic_query_fraction), float(self_pair_fraction)
         self.subpixel, self.normalize, self.seed = bool(subpixel), bool(normalize), int(seed)
         SyntheticScene(
-            self.seed, 1, 2, 2, num_objects, camera_motion, fov_deg, self.object_speed
+            self.seed,
+            1,
+            2,
+            2,
+            num_objects,
+            camera_motion,
+            fov_deg,
+            self.object_speed,
+            camera_weights=self.camera_weights,
+            camera_speed=self.camera_speed,
         )  # fail early on bad options
         self.augment = None
         if augment:

@@ -151,7 +151,8 @@ class MatchMotion(nn.Module):
     small rotation or translation moves the field linearly. ``detach`` stops the camera loss at the
     matcher's keys. ``symmetric`` averages the field with the negated field of view t matched back
     in view 0, which cancels the border's pull towards the centre; ``pool: median`` pools by the
-    median, which moving objects covering under half of a region do not move (docs/cameras.md). Every last layer starts at zero: the head starts as it is without it.
+    median, which moving objects covering under half of a region do not move (docs/cameras.md).
+    Every last layer starts at zero: the head starts as it is without it.
     """
 
     # the pooled displacements are fractions of the image (a 3 deg pan is ~0.1); the readout sees O(1) inputs
